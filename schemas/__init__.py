@@ -1,0 +1,40 @@
+"""Message schemas, codec and key expressions shared by every safefollow service."""
+
+from schemas.codec import PayloadError, PayloadErrorKind, decode, decode_any, encode, encoding_for
+from schemas.keys import Keys
+from schemas.models import (
+    ALL_MESSAGES,
+    FilterStatus,
+    Message,
+    PoseEstimate,
+    SafeCommand,
+    ServiceState,
+    ServiceStatus,
+    SourceSelection,
+    StateSource,
+    TrackState,
+    VehicleState,
+    VelocityCommand,
+)
+
+__all__ = [
+    "ALL_MESSAGES",
+    "FilterStatus",
+    "Keys",
+    "Message",
+    "PayloadError",
+    "PayloadErrorKind",
+    "PoseEstimate",
+    "SafeCommand",
+    "ServiceState",
+    "ServiceStatus",
+    "SourceSelection",
+    "StateSource",
+    "TrackState",
+    "VehicleState",
+    "VelocityCommand",
+    "decode",
+    "decode_any",
+    "encode",
+    "encoding_for",
+]

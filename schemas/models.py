@@ -1,0 +1,231 @@
+"""Every message of DESIGN.md as a pydantic v2 model: the one source of every schema.
+
+Conventions (DESIGN.md "Messages"):
+
+- One local NED frame: x north, y east, z down, metres and m/s; altitude is ``-z``.
+- ``stamp`` is Unix time in seconds of when the quantity was *true* (not when it was sent);
+  ``seq`` counts messages per publisher.
+- Every float is finite: NaN and inf are rejected at the boundary, never passed on.
+- Models are frozen and forbid unknown fields, so a typo in a producer is an error, not a
+  silently dropped value.
+
+The JSON Schema files in ``schemas/json/`` are exported from these models
+(``python -m schemas.export``); never edit them by hand.
+"""
+
+from __future__ import annotations
+
+import math
+from enum import StrEnum
+from typing import Annotated, ClassVar, Literal
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints
+
+SCHEMA_NAMESPACE = "safefollow"
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+NonNegFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+Vec3 = Annotated[tuple[FiniteFloat, FiniteFloat, FiniteFloat], Field(description="3-vector")]
+Name = Annotated[
+    str,
+    StringConstraints(pattern=r"^[A-Za-z0-9_\-]{1,64}$"),
+    Field(description="identifier usable as one key-expression chunk: letters, digits, _ and -"),
+]
+Stamp = Annotated[
+    float,
+    Field(
+        ge=0.0,
+        allow_inf_nan=False,
+        description="Unix time (s) when the quantity was true, not when it was sent",
+    ),
+]
+Seq = Annotated[int, Field(ge=0, lt=2**63, description="per-publisher message counter")]
+
+
+def _symmetric_psd_diag(values: tuple[float, ...]) -> tuple[float, ...]:
+    """Reject covariances that are not symmetric or have a negative diagonal."""
+    n = math.isqrt(len(values))
+    for i in range(n):
+        if values[i * n + i] < 0.0:
+            raise ValueError(f"covariance diagonal element {i} is negative: {values[i * n + i]}")
+        for j in range(i + 1, n):
+            a, b = values[i * n + j], values[j * n + i]
+            if abs(a - b) > 1e-9 * max(1.0, abs(a), abs(b)):
+                raise ValueError(f"covariance not symmetric at ({i},{j}): {a} != {b}")
+    return values
+
+
+Cov3 = Annotated[
+    tuple[FiniteFloat, ...],
+    Field(min_length=9, max_length=9, description="3x3 covariance, row-major, m^2"),
+    AfterValidator(_symmetric_psd_diag),
+]
+Cov6 = Annotated[
+    tuple[FiniteFloat, ...],
+    Field(
+        min_length=36,
+        max_length=36,
+        description="6x6 covariance of [position_ned_m, velocity_ned_mps], row-major",
+    ),
+    AfterValidator(_symmetric_psd_diag),
+]
+
+
+class Message(BaseModel):
+    """Base of every wire message: frozen, strict about unknown fields, finite floats."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    SCHEMA_NAME: ClassVar[str]
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    stamp: Stamp
+    seq: Seq = 0
+
+    @classmethod
+    def schema_id(cls) -> str:
+        """Versioned type name carried with every sample, e.g. ``safefollow.PoseEstimate/v1``."""
+        return f"{SCHEMA_NAMESPACE}.{cls.SCHEMA_NAME}/v{cls.SCHEMA_VERSION}"
+
+
+class StateSource(StrEnum):
+    SIM = "sim"  # ground truth from the simulator
+    AUTOPILOT = "autopilot"  # the autopilot's own estimate (LOCAL_POSITION_NED)
+
+
+class VehicleState(Message):
+    """Full state of one vehicle: sim ground truth (`truth`) or autopilot telemetry."""
+
+    SCHEMA_NAME: ClassVar[str] = "VehicleState"
+
+    vehicle: Name
+    source: StateSource
+    position_ned_m: Vec3
+    velocity_ned_mps: Vec3
+    acceleration_ned_mps2: Vec3 = (0.0, 0.0, 0.0)
+    attitude_rpy_rad: Vec3 = Field(
+        default=(0.0, 0.0, 0.0), description="roll, pitch, yaw (rad), body FRD w.r.t. NED"
+    )
+    armed: bool | None = Field(default=None, description="autopilot armed; None if unknown")
+    mode: str | None = Field(default=None, max_length=32, description="autopilot flight mode")
+    landed_state: Literal["unknown", "on_ground", "in_air", "takeoff", "landing"] = "unknown"
+
+
+class PoseEstimate(Message):
+    """One position measurement of one vehicle by one localisation source."""
+
+    SCHEMA_NAME: ClassVar[str] = "PoseEstimate"
+
+    vehicle: Name
+    source: Name = Field(description="localisation source: gps, mocap, uips, mavlink, ...")
+    position_ned_m: Vec3
+    covariance_ned_m2: Cov3 = Field(description="measurement covariance, 3x3 row-major, m^2")
+    velocity_ned_mps: Vec3 | None = Field(default=None, description="if the source measures it")
+    sent_at: Stamp | None = Field(
+        default=None, description="Unix time (s) the adapter published it (for latency)"
+    )
+
+
+class TrackState(Message):
+    """The tracker's estimate of a vehicle, predicted to ``stamp``."""
+
+    SCHEMA_NAME: ClassVar[str] = "TrackState"
+
+    follower: Name
+    target: Name
+    source: Name = Field(description="localisation source the track was built from")
+    position_ned_m: Vec3
+    velocity_ned_mps: Vec3
+    covariance: Cov6
+    newest_measurement_stamp: Stamp
+    measurement_age_s: NonNegFloat = Field(description="stamp - newest_measurement_stamp (s)")
+    oldest_input_stamp: Stamp = Field(
+        description="stamp of the localisation sample this estimate rests on (for e2e latency)"
+    )
+
+
+class VelocityCommand(Message):
+    """Nominal (unfiltered) follower velocity command from the following law."""
+
+    SCHEMA_NAME: ClassVar[str] = "VelocityCommand"
+
+    follower: Name
+    velocity_ned_mps: Vec3
+    law: Name = Field(description="nominal law that produced it: paper, follow")
+    input_stamp: Stamp = Field(description="stamp of the oldest input it was computed from")
+
+
+class FilterStatus(StrEnum):
+    UNCHANGED = "unchanged"  # u_des already safe, passed through exactly
+    FILTERED = "filtered"  # QP modified u_des
+    RETREAT_INFEASIBLE = "retreat_infeasible"  # constraints could not all hold: best retreat
+    RETREAT_SOLVER_ERROR = "retreat_solver_error"
+    RETREAT_BAD_INPUT = "retreat_bad_input"
+    BRAKE_STALE_INPUT = "brake_stale_input"  # an input is older than its deadline
+
+
+class SafeCommand(Message):
+    """The only command the MAVLink bridge acts on: the safety filter's output."""
+
+    SCHEMA_NAME: ClassVar[str] = "SafeCommand"
+
+    follower: Name
+    velocity_ned_mps: Vec3
+    desired_velocity_ned_mps: Vec3 = Field(description="u_des the filter started from")
+    filter_mode: Name = Field(description="paper, aware or robust")
+    status: FilterStatus
+    h_m: FiniteFloat = Field(description="barrier value lambda - d_min (m)")
+    active_constraints: tuple[Annotated[str, StringConstraints(max_length=64)], ...] = Field(
+        default=(), max_length=256, description="names of the constraint rows at equality"
+    )
+    solver_status: str = Field(max_length=64)
+    solve_time_us: NonNegFloat
+    input_ages_s: dict[Name, NonNegFloat] = Field(
+        default_factory=dict, description="age of each input at the tick (s)"
+    )
+    input_stamp: Stamp = Field(description="stamp of the oldest sensor sample it rests on")
+    valid_for_s: NonNegFloat = Field(
+        default=0.5, description="the bridge must not use it after stamp + valid_for_s"
+    )
+
+
+class ServiceState(StrEnum):
+    STARTING = "starting"
+    OK = "ok"
+    DEGRADED = "degraded"
+    FAILED = "failed"
+    STOPPING = "stopping"
+
+
+class ServiceStatus(Message):
+    """Periodic health report of one service instance."""
+
+    SCHEMA_NAME: ClassVar[str] = "ServiceStatus"
+
+    service: Name
+    instance: Name
+    state: ServiceState
+    detail: str = Field(default="", max_length=1024)
+    uptime_s: NonNegFloat = 0.0
+    counters: dict[str, int] = Field(default_factory=dict, max_length=256)
+
+
+class SourceSelection(Message):
+    """Which localisation source the follower's tracker uses (put to switch at runtime)."""
+
+    SCHEMA_NAME: ClassVar[str] = "SourceSelection"
+
+    follower: Name
+    source: Name
+    requested_by: str = Field(default="", max_length=128)
+
+
+ALL_MESSAGES: tuple[type[Message], ...] = (
+    VehicleState,
+    PoseEstimate,
+    TrackState,
+    VelocityCommand,
+    SafeCommand,
+    ServiceStatus,
+    SourceSelection,
+)

@@ -1,0 +1,1 @@
+"""Lock-step (no I/O) closed-loop demo of the follower and the CBF safety filter."""

@@ -1,0 +1,45 @@
+"""``safefollow service router``: a zenoh router in a Python session.
+
+Peers connect to it to meet, then talk directly by gossip (and keep talking if it dies).
+A Python session in router mode serves here, so the default stack needs no ``zenohd`` binary.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from services.runtime import RuntimeSettings, ServiceRuntime, load_config
+from services.runtime.args import runtime_overrides, service_parser
+from services.runtime.config import DEFAULT_ZENOH_PORT, ZenohSettings
+
+
+class RouterConfig(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    runtime: RuntimeSettings = Field(
+        default=RuntimeSettings(
+            zenoh=ZenohSettings(
+                mode="router", listen=(f"tcp/127.0.0.1:{DEFAULT_ZENOH_PORT}",), connect=()
+            )
+        )
+    )
+
+
+def main(argv: Sequence[str]) -> int:
+    parser = service_parser("safefollow service router", __doc__.splitlines()[0])
+    args = parser.parse_args(list(argv))
+    overrides = runtime_overrides(args)
+    overrides.setdefault("runtime", {}).setdefault("zenoh", {}).setdefault("mode", "router")
+    base = RouterConfig().runtime.model_dump()
+    from services.runtime.config import deep_merge
+
+    merged = {"runtime": deep_merge(base, overrides["runtime"])}
+    config = load_config(RouterConfig, args.config, section="router", overrides=merged)
+    with ServiceRuntime("router", config.runtime, scope="system") as rt:
+        from schemas.models import ServiceState
+
+        rt.set_state(ServiceState.OK, "listening on " + ", ".join(config.runtime.zenoh.listen))
+        while not rt.wait(0.2):
+            pass
+    return 0

@@ -1,0 +1,384 @@
+"""The thin shell every service shares: zenoh session, liveliness, status, signals, inboxes.
+
+Rules this module enforces (DESIGN.md "Zenoh in practice"):
+
+- The session is always closed, and everything declared on it undeclared first: a process
+  that exits with callback subscribers or tokens still declared hangs forever.
+- Subscriber callbacks run on zenoh's threads and a slow one stalls the session: they only
+  decode, store the latest value (or append to a bounded inbox) and signal. Bad payloads are
+  counted and logged (rate-limited), never passed on, and never raise into zenoh.
+- Each service sets a short transport lease so a frozen (SIGSTOPped) peer is dropped, and its
+  liveliness token with it, within about 2 s.
+- SIGTERM and SIGINT set one stop event; loops wait on it, so shutdown takes well under 1 s.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from types import FrameType, TracebackType
+from typing import Any, Generic, TypeVar
+
+import zenoh
+
+from schemas.codec import PayloadError, decode, encode, encoding_for
+from schemas.keys import Keys
+from schemas.models import Message, ServiceState, ServiceStatus
+from services.runtime.config import RuntimeSettings, ZenohSettings
+from services.runtime.logs import RateLimitedLog, setup_logging
+
+M = TypeVar("M", bound=Message)
+
+log = logging.getLogger("safefollow.runtime")
+
+
+def build_zenoh_config(settings: ZenohSettings) -> zenoh.Config:
+    """A zenoh config from our settings: explicit endpoints, no multicast, short lease."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(settings.mode))
+    conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
+    conf.insert_json5("scouting/gossip/enabled", "true")
+    conf.insert_json5("transport/link/tx/lease", json.dumps(settings.lease_ms))
+    conf.insert_json5("transport/link/tx/keep_alive", json.dumps(settings.keep_alive))
+    for path, value in settings.extra.items():
+        conf.insert_json5(path, json.dumps(value))
+    return conf
+
+
+class Mailbox(Generic[M]):
+    """Latest value of one key, with its arrival time (monotonic) and a change event."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._value: M | None = None
+        self._received_mono_s = 0.0
+        self.count = 0
+        self.changed = threading.Event()
+
+    def put(self, value: M) -> None:
+        with self._lock:
+            self._value = value
+            self._received_mono_s = time.monotonic()
+            self.count += 1
+        self.changed.set()
+
+    def get(self) -> M | None:
+        with self._lock:
+            return self._value
+
+    def get_with_arrival(self) -> tuple[M | None, float]:
+        with self._lock:
+            return self._value, self._received_mono_s
+
+    def clear(self) -> None:
+        with self._lock:
+            self._value = None
+
+
+class Inbox(Generic[M]):
+    """Bounded FIFO of decoded messages; when full the oldest is dropped (and counted)."""
+
+    def __init__(self, maxlen: int = 1024) -> None:
+        self._items: collections.deque[M] = collections.deque(maxlen=maxlen)
+        self._lock = threading.Lock()
+        self.dropped = 0
+        self.ready = threading.Event()
+
+    def put(self, value: M) -> None:
+        with self._lock:
+            if len(self._items) == self._items.maxlen:
+                self.dropped += 1
+            self._items.append(value)
+        self.ready.set()
+
+    def drain(self) -> list[M]:
+        with self._lock:
+            items = list(self._items)
+            self._items.clear()
+            self.ready.clear()
+        return items
+
+
+class TypedPublisher(Generic[M]):
+    """A zenoh publisher that only takes messages of one model and numbers them."""
+
+    def __init__(self, session: zenoh.Session, key: str, model: type[M]) -> None:
+        self.key = key
+        self.model = model
+        self._publisher = session.declare_publisher(key, encoding=encoding_for(model))
+        self._seq = 0
+        self._lock = threading.Lock()
+
+    def next_seq(self) -> int:
+        with self._lock:
+            self._seq += 1
+            return self._seq
+
+    def put(self, message: M) -> None:
+        if not isinstance(message, self.model):
+            raise TypeError(f"{self.key} takes {self.model.__name__}, got {type(message).__name__}")
+        self._publisher.put(encode(message))
+
+    def undeclare(self) -> None:
+        self._publisher.undeclare()
+
+
+@dataclass
+class Tick:
+    """One iteration of a fixed-rate loop."""
+
+    index: int
+    now_mono_s: float
+    late_s: float  # how late this tick started against its deadline
+
+
+class ServiceRuntime:
+    """Context manager owning one service instance's zenoh session and housekeeping.
+
+    ``scope`` is the first key chunk of the status key (usually the follower's name).
+    """
+
+    def __init__(
+        self,
+        service: str,
+        settings: RuntimeSettings,
+        *,
+        scope: str = "follower",
+        install_signals: bool = True,
+    ) -> None:
+        self.service = service
+        self.settings = settings
+        self.instance = settings.instance or f"{service}-{os.getpid()}"
+        self.scope = scope
+        self.keys: Keys = settings.keys()
+        self.stop_event = threading.Event()
+        self.state = ServiceState.STARTING
+        self.detail = ""
+        self._counters: collections.Counter[str] = collections.Counter()
+        self._counter_lock = threading.Lock()
+        self._declared: list[Any] = []
+        self._install_signals = install_signals
+        self._started_mono_s = time.monotonic()
+        self._status_seq = 0
+        self._status_thread: threading.Thread | None = None
+        self._session: zenoh.Session | None = None
+        self._bad_payload_log = RateLimitedLog(log, period_s=1.0)
+        self.log = logging.getLogger(f"safefollow.{service}")
+        setup_logging(service, self.instance, settings.log_level, settings.log_format)
+
+    # ---- lifecycle -------------------------------------------------------------------------
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise RuntimeError("ServiceRuntime used outside its 'with' block")
+        return self._session
+
+    def __enter__(self) -> ServiceRuntime:
+        if self._install_signals and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, self._on_signal)
+            signal.signal(signal.SIGINT, self._on_signal)
+        self._session = zenoh.open(build_zenoh_config(self.settings.zenoh))
+        try:
+            token = self._session.liveliness().declare_token(
+                self.keys.alive(self.service, self.instance)
+            )
+            self._declared.append(token)
+            self._status_pub = TypedPublisher(
+                self._session, self.keys.status(self.scope, self.service), ServiceStatus
+            )
+            self._declared.append(self._status_pub)
+            self._status_thread = threading.Thread(
+                target=self._status_loop, name=f"{self.service}-status", daemon=True
+            )
+            self._status_thread.start()
+        except BaseException:
+            self._close()
+            raise
+        self.log.info("started", extra={"zid": str(self._session.zid())})
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if exc is not None and not isinstance(exc, KeyboardInterrupt):
+            self.log.error("stopping on error: %s: %s", type(exc).__name__, exc)
+            self.state = ServiceState.FAILED
+        self.stop_event.set()
+        self._close()
+
+    def _close(self) -> None:
+        self.stop_event.set()
+        if self._status_thread is not None:
+            self._status_thread.join(timeout=1.0)
+        if self._session is not None and self.state is not ServiceState.FAILED:
+            self.state = ServiceState.STOPPING
+            self._publish_status()
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception as exc:  # closing must go on whatever one entity does
+                log.debug("undeclare failed: %s", exc)
+        self._declared.clear()
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+        self.log.info("stopped")
+
+    def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
+        self.log.info("signal %s: stopping", signal.Signals(signum).name)
+        self.stop_event.set()
+
+    @property
+    def stopping(self) -> bool:
+        return self.stop_event.is_set()
+
+    # ---- status & counters -----------------------------------------------------------------
+
+    def count(self, name: str, n: int = 1) -> None:
+        with self._counter_lock:
+            self._counters[name] += n
+
+    def counters(self) -> dict[str, int]:
+        with self._counter_lock:
+            return dict(self._counters)
+
+    def set_state(self, state: ServiceState, detail: str = "") -> None:
+        changed = state is not self.state or detail != self.detail
+        self.state, self.detail = state, detail
+        if changed:
+            self.log.info("state %s %s", state.value, detail)
+            self._publish_status()
+
+    def _publish_status(self) -> None:
+        if self._session is None:
+            return
+        self._status_seq += 1
+        try:
+            self._status_pub.put(
+                ServiceStatus(
+                    stamp=time.time(),
+                    seq=self._status_seq,
+                    service=self.service,
+                    instance=self.instance,
+                    state=self.state,
+                    detail=self.detail[:1024],
+                    uptime_s=time.monotonic() - self._started_mono_s,
+                    counters=self.counters(),
+                )
+            )
+        except Exception as exc:  # status is best effort; the service goes on
+            log.warning("status publish failed: %s", exc)
+
+    def _status_loop(self) -> None:
+        while not self.stop_event.wait(self.settings.status_period_s):
+            self._publish_status()
+
+    # ---- zenoh entities --------------------------------------------------------------------
+
+    def _track(self, entity: Any) -> Any:
+        self._declared.append(entity)
+        return entity
+
+    def publisher(self, key: str, model: type[M]) -> TypedPublisher[M]:
+        return self._track(TypedPublisher(self.session, key, model))
+
+    def subscribe(self, key: str, model: type[M], on_message: Callable[[M, str], None]) -> None:
+        """Decode samples on ``key`` as ``model`` and hand each good one to ``on_message``.
+
+        ``on_message(message, key)`` runs on a zenoh thread: it must be quick (store, signal).
+        """
+        counter_prefix = f"rx.{model.SCHEMA_NAME}"
+
+        def _callback(sample: zenoh.Sample) -> None:
+            try:
+                message = decode(sample.payload.to_bytes(), model, encoding=str(sample.encoding))
+            except PayloadError as exc:
+                self.count(f"{counter_prefix}.rejected")
+                self.count(f"rejected.{exc.kind.value}")
+                self._bad_payload_log.warning(
+                    str(sample.key_expr), "rejected payload on %s: %s", sample.key_expr, exc
+                )
+                return
+            except Exception as exc:  # never raise into zenoh's thread
+                self.count(f"{counter_prefix}.error")
+                self._bad_payload_log.warning("decode", "decode crashed: %r", exc)
+                return
+            self.count(f"{counter_prefix}.ok")
+            try:
+                on_message(message, str(sample.key_expr))
+            except Exception as exc:
+                self.count(f"{counter_prefix}.handler_error")
+                self._bad_payload_log.error("handler", "handler failed on %s: %r", key, exc)
+
+        self._track(self.session.declare_subscriber(key, _callback))
+
+    def mailbox(self, key: str, model: type[M]) -> Mailbox[M]:
+        box: Mailbox[M] = Mailbox()
+        self.subscribe(key, model, lambda msg, _key: box.put(msg))
+        return box
+
+    def inbox(self, key: str, model: type[M], maxlen: int = 1024) -> Inbox[M]:
+        box: Inbox[M] = Inbox(maxlen)
+        self.subscribe(key, model, lambda msg, _key: box.put(msg))
+        return box
+
+    def queryable(self, key: str, handler: Callable[[zenoh.Query], None]) -> None:
+        def _callback(query: zenoh.Query) -> None:
+            try:
+                handler(query)
+            except Exception as exc:
+                self.count("query.handler_error")
+                self._bad_payload_log.error("query", "query handler failed: %r", exc)
+
+        self._track(self.session.declare_queryable(key, _callback))
+
+    def liveliness_subscriber(
+        self, key: str, on_change: Callable[[str, bool], None], *, history: bool = True
+    ) -> None:
+        def _callback(sample: zenoh.Sample) -> None:
+            try:
+                on_change(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            except Exception as exc:
+                self._bad_payload_log.error("liveliness", "liveliness handler failed: %r", exc)
+
+        self._track(self.session.liveliness().declare_subscriber(key, _callback, history=history))
+
+    # ---- loops -----------------------------------------------------------------------------
+
+    def every(self, rate_hz: float) -> Iterator[Tick]:
+        """Yield at a fixed rate until stopped; ticks that fall a whole period behind are
+        skipped (and counted as ``ticks.missed``) rather than bunched up."""
+        period_s = 1.0 / rate_hz
+        next_mono_s = time.monotonic()
+        index = 0
+        while not self.stop_event.is_set():
+            now = time.monotonic()
+            if now < next_mono_s:
+                if self.stop_event.wait(next_mono_s - now):
+                    return
+                now = time.monotonic()
+            late_s = now - next_mono_s
+            if late_s > period_s:
+                missed = int(late_s // period_s)
+                self.count("ticks.missed", missed)
+                next_mono_s += missed * period_s
+            yield Tick(index=index, now_mono_s=now, late_s=now - next_mono_s)
+            index += 1
+            next_mono_s += period_s
+
+    def wait(self, timeout_s: float) -> bool:
+        """Sleep up to ``timeout_s``; True if the service is stopping."""
+        return self.stop_event.wait(timeout_s)

@@ -1,0 +1,559 @@
+r"""Pure CBF-QP safety filter core (no I/O): keeps the follower at least ``d_min`` from others.
+
+Derivation (NED frame: x north, y east, z down; SI units)
+---------------------------------------------------------
+Follower position ``p_f``, target position ``p_t``, follower modelled as a single integrator
+``ṗ_f = u`` where ``u`` is the commanded follower velocity (m/s, NED).
+
+    r = p_t − p_f,   λ = |r|,   n = r / λ,   h = λ − d_min   (h ≥ 0 is the safe set)
+
+Gradient of h with respect to the *follower* position (the state we control):
+
+    ∂λ/∂p_f = −r/λ = −n         ⇒   ∂h/∂p_f = −n,   ∂h/∂p_t = +n
+
+The paper writes ∇h = +r/λ (wrong sign for the follower) and L_g h = (r/λ)·[1 1 1]ᵀ, which
+collapses the three input channels into one scalar (wrong: g(x) is the 3×3 identity for a
+velocity-commanded integrator, so L_g h = −nᵀ, a row vector).
+
+Mode ``paper`` (target treated as fixed, ṗ_t = 0, as in the paper):
+
+    ḣ = −n·u ≥ −α h        ⇔   n·u ≤ α h
+
+Mode ``aware`` (target velocity v_t known):
+
+    ḣ = n·(v_t − u) ≥ −α h  ⇔   n·u ≤ n·v_t + α h
+
+With the paper's row, a target flying at the follower at speed s is "not seen": the follower
+only retreats at α|h|, so the pair settles where α(d_min − λ) = s, i.e. λ = d_min − s/α.
+The aware row makes h decay no faster than e^{−αt}, so h stays ≥ 0.
+
+Every constraint is a row ``a·u ≤ b`` with a name:
+
+* ``cbf:target`` (and ``cbf:<name>`` for each extra obstacle): ``a = n``, ``b = α h`` (+ ``n·v``
+  in aware mode). One barrier row per vehicle, so more vehicles (or an altitude floor or a
+  geofence later) are just more rows.
+* ``limit:xy:<k>``: horizontal speed. ``limit_shape="norm"`` uses the regular N-gon INSCRIBED in
+  the circle |u_xy| = v_xy_max (vertices on the circle, one on the north and east axes when
+  N % 4 == 0), so a command never exceeds the true norm limit; it is conservative by at most a
+  factor cos(π/N) (0.981 for N = 16, i.e. 11.77 m/s instead of 12 m/s mid-edge).
+  ``limit_shape="box"`` uses |u_x| ≤ v_xy_max, |u_y| ≤ v_xy_max (``limit:xy:north`` …), which
+  allows √2·v_xy_max on diagonals (the paper's per-axis v_max; PX4 would then saturate).
+  ``limit_shape="none"`` drops all input limits (for the closed-form cross-check).
+* ``limit:z_up``: −u_z ≤ v_z_up_max (climb is negative u_z in NED);
+  ``limit:z_dn``: u_z ≤ v_z_dn_max.
+
+The QP ``min |u − u_des|² s.t. rows`` is solved with piqp's dense interior-point solver.
+
+Failure policy (a defined result, never an exception, never an unfiltered command):
+
+* u_des already satisfies every row: returned exactly unchanged, solver not called (UNCHANGED).
+* QP solved: FILTERED.
+* QP infeasible (e.g. the target approaches faster than the limits allow a retreat): safety
+  wins over tracking and over the limits' shape. The limits are dropped and the minimum-norm
+  point of the barrier half-spaces is returned (the slowest command that is still safe;
+  RETREAT_INFEASIBLE).
+* Non-finite or malformed inputs (RETREAT_BAD_INPUT) or a solver error/exception
+  (RETREAT_SOLVER_ERROR): retreat along −n of the most critical vehicle at
+  ``retreat_speed_mps``, scaled down into the limits; zero velocity when no direction is
+  defined (e.g. own position unknown).
+* Coincident vehicles (λ < ``coincident_tol_m``): n is undefined; we use n = +z (treat the
+  other vehicle as directly below), so the barrier commands a climb. Chosen because it is
+  deterministic, does not depend on (noisy) velocity estimates and moves away from the ground.
+  Reported as RETREAT_COINCIDENT.
+* Every output is checked against the barrier rows last; if it violates one by more than
+  ``barrier_tol`` the minimum-norm safe point replaces it, and if no command satisfies all
+  barrier rows at once (vehicles pinching from opposite sides) the result says
+  ``barrier_satisfied=False``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Literal
+
+import numpy as np
+import piqp
+
+_log = logging.getLogger(__name__)
+
+FilterMode = Literal["paper", "aware"]
+LimitShape = Literal["norm", "box", "none"]
+RowKind = Literal["barrier", "limit"]
+
+_MODES: tuple[str, ...] = ("paper", "aware")
+_LIMIT_SHAPES: tuple[str, ...] = ("norm", "box", "none")
+# Direction used as n when the vehicles coincide: "other vehicle directly below" -> climb.
+_COINCIDENT_N_NED = np.array([0.0, 0.0, 1.0])
+# u_des counts as satisfying a row up to this slack (m/s); far below the 1e-6 check.
+_UNCHANGED_TOL = 1e-12
+
+
+def _check_positive(name: str, value: float) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    if not math.isfinite(value) or value <= 0.0:
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Safety-filter parameters. Defaults follow the paper (d_min 3 m, α 1/s) and PX4
+    (MPC_XY_VEL_MAX 12 m/s, MPC_Z_VEL_MAX_UP 3 m/s, MPC_Z_VEL_MAX_DN 1.5 m/s)."""
+
+    mode: FilterMode = "paper"
+    alpha_per_s: float = 1.0
+    d_min_m: float = 3.0
+    v_xy_max_mps: float = 12.0
+    v_z_up_max_mps: float = 3.0
+    v_z_dn_max_mps: float = 1.5
+    limit_shape: LimitShape = "norm"
+    polygon_sides: int = 16
+    retreat_speed_mps: float = 2.0
+    coincident_tol_m: float = 1e-3
+    active_tol: float = 1e-6
+    barrier_tol: float = 1e-6
+
+    def __post_init__(self) -> None:
+        if self.mode not in _MODES:
+            raise ValueError(f"mode must be one of {_MODES}, got {self.mode!r}")
+        if self.limit_shape not in _LIMIT_SHAPES:
+            raise ValueError(
+                f"limit_shape must be one of {_LIMIT_SHAPES}, got {self.limit_shape!r}"
+            )
+        for name in (
+            "alpha_per_s",
+            "d_min_m",
+            "v_xy_max_mps",
+            "v_z_up_max_mps",
+            "v_z_dn_max_mps",
+            "coincident_tol_m",
+            "active_tol",
+            "barrier_tol",
+        ):
+            _check_positive(name, getattr(self, name))
+        rs = self.retreat_speed_mps
+        rs_ok = isinstance(rs, int | float) and not isinstance(rs, bool)
+        if not rs_ok or not math.isfinite(rs) or rs < 0:
+            raise ValueError(f"retreat_speed_mps must be a finite number >= 0, got {rs!r}")
+        ps = self.polygon_sides
+        if isinstance(ps, bool) or not isinstance(ps, int) or ps < 3:
+            raise ValueError(f"polygon_sides must be an int >= 3, got {ps!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class Obstacle:
+    """Another vehicle to keep clear of; gets its own barrier row ``cbf:<name>``."""
+
+    position_ned_m: np.ndarray
+    velocity_ned_mps: np.ndarray
+    name: str = "obstacle"
+    d_min_m: float | None = None  # None: use FilterConfig.d_min_m
+
+
+@dataclass(frozen=True, eq=False)
+class FilterInputs:
+    """One filter step's inputs (NED; arrays of shape (3,))."""
+
+    follower_position_ned_m: np.ndarray
+    target_position_ned_m: np.ndarray
+    target_velocity_ned_mps: np.ndarray
+    u_des_ned_mps: np.ndarray
+    obstacles: Sequence[Obstacle] = ()
+
+
+@dataclass(frozen=True, eq=False)
+class ConstraintRow:
+    """Linear constraint ``a·u ≤ b`` on the follower velocity command u (NED, m/s)."""
+
+    name: str
+    a: np.ndarray
+    b: float
+    kind: RowKind
+
+    def slack(self, u_ned_mps: np.ndarray) -> float:
+        """b − a·u (m/s): ≥ 0 when satisfied."""
+        return float(self.b - self.a @ u_ned_mps)
+
+
+class FilterStatus(StrEnum):
+    UNCHANGED = "unchanged"
+    FILTERED = "filtered"
+    RETREAT_COINCIDENT = "retreat_coincident"
+    RETREAT_INFEASIBLE = "retreat_infeasible"
+    RETREAT_SOLVER_ERROR = "retreat_solver_error"
+    RETREAT_BAD_INPUT = "retreat_bad_input"
+
+    @property
+    def is_retreat(self) -> bool:
+        return self.value.startswith("retreat")
+
+
+@dataclass(frozen=True, eq=False)
+class FilterResult:
+    u_safe_ned_mps: np.ndarray
+    h_m: float  # target barrier value λ − d_min (nan if unknown)
+    status: FilterStatus
+    active_constraints: tuple[str, ...]
+    solve_time_us: float
+    solver_iterations: int
+    cbf_margin_mps: float  # min over barrier rows of b − a·u (≥ 0 safe; nan if no rows)
+    barrier_satisfied: bool
+
+    @property
+    def cbf_margin(self) -> float:
+        return self.cbf_margin_mps
+
+
+def closed_form_projection(a: np.ndarray, b: float, u_des: np.ndarray) -> np.ndarray:
+    """The paper's single half-space projection: u = u_des − max(0, a·u_des − b)/|a|² · a."""
+    a = np.asarray(a, dtype=float)
+    u_des = np.asarray(u_des, dtype=float)
+    aa = float(a @ a)
+    excess = float(a @ u_des) - b
+    if aa == 0.0:
+        if b >= 0.0:
+            return u_des.copy()
+        raise ValueError(f"row 0·u <= {b!r} has no solution")
+    return u_des - max(0.0, excess) / aa * a
+
+
+def _barrier_row(
+    config: FilterConfig,
+    name: str,
+    follower_ned_m: np.ndarray,
+    other_ned_m: np.ndarray,
+    other_velocity_ned_mps: np.ndarray,
+    d_min_m: float,
+) -> tuple[ConstraintRow, float, bool]:
+    """Barrier row for one other vehicle; returns (row, h_m, coincident)."""
+    r = other_ned_m - follower_ned_m
+    lam = float(np.linalg.norm(r))
+    coincident = lam < config.coincident_tol_m
+    n = _COINCIDENT_N_NED.copy() if coincident else r / lam
+    h = lam - d_min_m
+    b = config.alpha_per_s * h
+    if config.mode == "aware":
+        b += float(n @ other_velocity_ned_mps)
+    return ConstraintRow(name=f"cbf:{name}", a=n, b=b, kind="barrier"), h, coincident
+
+
+def barrier_rows(config: FilterConfig, inputs: FilterInputs) -> list[ConstraintRow]:
+    """One barrier row per vehicle (target first). Inputs must be finite (else ValueError)."""
+    rows, _, _ = _barrier_rows_detail(config, inputs)
+    return rows
+
+
+def _vec3(x: object) -> np.ndarray | None:
+    """Float copy of shape (3,), or None if malformed or non-finite."""
+    try:
+        v = np.array(x, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        return None
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        return None
+    return v
+
+
+def _barrier_rows_detail(
+    config: FilterConfig, inputs: FilterInputs
+) -> tuple[list[ConstraintRow], float, bool]:
+    pf = _vec3(inputs.follower_position_ned_m)
+    pt = _vec3(inputs.target_position_ned_m)
+    vt = _vec3(inputs.target_velocity_ned_mps)
+    if pf is None or pt is None or vt is None:
+        raise ValueError("follower/target position and target velocity must be finite 3-vectors")
+    row, h_target, coincident = _barrier_row(config, "target", pf, pt, vt, config.d_min_m)
+    rows = [row]
+    for obs in inputs.obstacles:
+        po, vo = _vec3(obs.position_ned_m), _vec3(obs.velocity_ned_mps)
+        if po is None or vo is None:
+            raise ValueError(f"obstacle {obs.name!r} position/velocity must be finite 3-vectors")
+        d_min = config.d_min_m if obs.d_min_m is None else obs.d_min_m
+        row, _, c = _barrier_row(config, obs.name, pf, po, vo, d_min)
+        rows.append(row)
+        coincident = coincident or c
+    return rows, h_target, coincident
+
+
+def limit_rows(config: FilterConfig) -> list[ConstraintRow]:
+    """Input-limit rows for the configured shape (empty for ``limit_shape="none"``)."""
+    if config.limit_shape == "none":
+        return []
+    rows: list[ConstraintRow] = []
+    v = config.v_xy_max_mps
+    if config.limit_shape == "norm":
+        sides = config.polygon_sides
+        # Edge normals offset by π/N put the vertices (on the circle) at multiples of 2π/N.
+        b = v * math.cos(math.pi / sides)
+        for k in range(sides):
+            theta = 2.0 * math.pi * k / sides + math.pi / sides
+            a = np.array([math.cos(theta), math.sin(theta), 0.0])
+            rows.append(ConstraintRow(f"limit:xy:{k}", a, b, "limit"))
+    else:
+        for label, a in (
+            ("north", (1.0, 0.0, 0.0)),
+            ("south", (-1.0, 0.0, 0.0)),
+            ("east", (0.0, 1.0, 0.0)),
+            ("west", (0.0, -1.0, 0.0)),
+        ):
+            rows.append(ConstraintRow(f"limit:xy:{label}", np.array(a), v, "limit"))
+    up, dn = config.v_z_up_max_mps, config.v_z_dn_max_mps
+    rows.append(ConstraintRow("limit:z_up", np.array([0.0, 0.0, -1.0]), up, "limit"))
+    rows.append(ConstraintRow("limit:z_dn", np.array([0.0, 0.0, 1.0]), dn, "limit"))
+    return rows
+
+
+def constraint_rows(config: FilterConfig, inputs: FilterInputs) -> list[ConstraintRow]:
+    """All rows ``a·u ≤ b`` (barrier rows first, then input limits). Pure."""
+    return barrier_rows(config, inputs) + limit_rows(config)
+
+
+def _stack(rows: Sequence[ConstraintRow]) -> tuple[np.ndarray, np.ndarray]:
+    G = np.asfortranarray(np.array([r.a for r in rows], dtype=float).reshape(len(rows), 3))
+    h = np.array([r.b for r in rows], dtype=float)
+    return G, h
+
+
+def _max_violation(rows: Sequence[ConstraintRow], u: np.ndarray) -> float:
+    if not rows:
+        return 0.0
+    G, h = _stack(rows)
+    return float(np.max(G @ u - h))
+
+
+def _new_solver() -> piqp.DenseSolver:
+    solver = piqp.DenseSolver()
+    solver.settings.verbose = False
+    return solver
+
+
+class SafetyFilter:
+    """Stateful wrapper: one piqp solver, re-used via ``update`` while the row count is fixed."""
+
+    def __init__(self, config: FilterConfig) -> None:
+        self._config = config
+        self._limit_rows = limit_rows(config)
+        self._P = np.asfortranarray(np.eye(3))  # ½uᵀPu + cᵀu with c = −u_des ≡ ½|u − u_des|²
+        self._solver: piqp.DenseSolver | None = None
+        self._solver_rows = -1
+        self.setup_count = 0  # how often the main solver was (re)built; for tests/telemetry
+
+    @property
+    def config(self) -> FilterConfig:
+        return self._config
+
+    def reset(self) -> None:
+        """Forget the solver (next call does a fresh setup)."""
+        self._solver = None
+        self._solver_rows = -1
+
+    # -- public entry point ---------------------------------------------------------------
+    def filter(self, inputs: FilterInputs) -> FilterResult:
+        """Return the safe command; never raises."""
+        try:
+            return self._filter(inputs)
+        except Exception:  # a bug or a solver exception must not leave the vehicle unfiltered
+            _log.exception("safety filter failed; retreating")
+            self.reset()
+            try:
+                return self._retreat_from_inputs(inputs, FilterStatus.RETREAT_SOLVER_ERROR)
+            except Exception:
+                _log.exception("retreat computation failed; commanding zero velocity")
+                return FilterResult(
+                    u_safe_ned_mps=np.zeros(3),
+                    h_m=math.nan,
+                    status=FilterStatus.RETREAT_SOLVER_ERROR,
+                    active_constraints=(),
+                    solve_time_us=0.0,
+                    solver_iterations=0,
+                    cbf_margin_mps=math.nan,
+                    barrier_satisfied=False,
+                )
+
+    __call__ = filter
+
+    # -- internals ------------------------------------------------------------------------
+    def _filter(self, inputs: FilterInputs) -> FilterResult:
+        u_des = _vec3(inputs.u_des_ned_mps)
+        try:
+            barriers, h_m, coincident = _barrier_rows_detail(self._config, inputs)
+        except ValueError:
+            barriers = None
+        if barriers is None or u_des is None:
+            _log.warning("safety filter: non-finite or malformed input; retreating")
+            return self._retreat_from_inputs(inputs, FilterStatus.RETREAT_BAD_INPUT)
+
+        rows = barriers + self._limit_rows
+        G, h = _stack(rows)
+        ok_status = FilterStatus.RETREAT_COINCIDENT if coincident else None
+        if np.all(G @ u_des - h <= _UNCHANGED_TOL):
+            return self._result(u_des, h_m, ok_status or FilterStatus.UNCHANGED, rows, 0.0, 0, True)
+
+        t0 = time.perf_counter()
+        status, x, iters = self._solve(G, h, u_des)
+        solve_us = (time.perf_counter() - t0) * 1e6
+
+        if status == piqp.PIQP_SOLVED and x is not None:
+            tol = self._config.barrier_tol
+            if _max_violation(rows, x) <= tol:
+                return self._result(
+                    x, h_m, ok_status or FilterStatus.FILTERED, rows, solve_us, iters, True
+                )
+            _log.warning("piqp reported solved but the solution violates a row; retreating")
+            status = piqp.PIQP_NUMERICS
+
+        if status == piqp.PIQP_PRIMAL_INFEASIBLE:
+            t1 = time.perf_counter()
+            u, ok, it2 = self._min_norm_safe(barriers)
+            solve_us += (time.perf_counter() - t1) * 1e6
+            if u is not None:
+                return self._result(
+                    u, h_m, FilterStatus.RETREAT_INFEASIBLE, rows, solve_us, iters + it2, ok
+                )
+            # No barrier-only solution either: fall through to the plain retreat.
+            return self._retreat(
+                barriers, h_m, FilterStatus.RETREAT_INFEASIBLE, solve_us, iters + it2
+            )
+
+        _log.warning("piqp status %s; retreating", status)
+        return self._retreat(barriers, h_m, FilterStatus.RETREAT_SOLVER_ERROR, solve_us, iters)
+
+    def _solve(
+        self, G: np.ndarray, h: np.ndarray, u_des: np.ndarray
+    ) -> tuple[object, np.ndarray | None, int]:
+        c = -u_des
+        if self._solver is None or self._solver_rows != G.shape[0]:
+            # piqp 0.7 `update` with a different shape only prints an error and keeps stale
+            # data, so the row count is tracked here and a new setup is done on change.
+            self._solver = _new_solver()
+            self._solver.setup(self._P, c, None, None, G, None, h)
+            self._solver_rows = G.shape[0]
+            self.setup_count += 1
+        else:
+            self._solver.update(c=c, G=G, h_u=h)
+        status = self._solver.solve()
+        result = self._solver.result
+        iters = int(result.info.iter)
+        if status != piqp.PIQP_SOLVED:
+            # Do not update from a solver left in a failed state.
+            self.reset()
+            return status, None, iters
+        x = np.array(result.x, dtype=float).reshape(3)
+        if not np.all(np.isfinite(x)):
+            self.reset()
+            return piqp.PIQP_NUMERICS, None, iters
+        return status, x, iters
+
+    def _min_norm_safe(
+        self, barriers: Sequence[ConstraintRow]
+    ) -> tuple[np.ndarray | None, bool, int]:
+        """Slowest command satisfying all barrier rows (limits dropped): min |u|² s.t. a·u ≤ b."""
+        if not barriers:
+            return np.zeros(3), True, 0
+        if len(barriers) == 1:
+            row = barriers[0]
+            return closed_form_projection(row.a, row.b, np.zeros(3)), True, 0
+        G, h = _stack(barriers)
+        solver = _new_solver()  # rare path with its own shape; keep the main solver intact
+        solver.setup(self._P, np.zeros(3), None, None, G, None, h)
+        status = solver.solve()
+        iters = int(solver.result.info.iter)
+        if status != piqp.PIQP_SOLVED:
+            _log.warning("no command satisfies all barrier rows at once (piqp %s)", status)
+            return None, False, iters
+        x = np.array(solver.result.x, dtype=float).reshape(3)
+        if not np.all(np.isfinite(x)):
+            return None, False, iters
+        return x, _max_violation(barriers, x) <= self._config.barrier_tol, iters
+
+    def _bounded(self, d: np.ndarray) -> np.ndarray:
+        """Scale d down (keeping its direction) until it satisfies the input limits."""
+        scale = 1.0
+        for row in self._limit_rows:
+            ad = float(row.a @ d)
+            if ad > row.b > 0.0:
+                scale = min(scale, row.b / ad)
+        return d * scale
+
+    def _retreat(
+        self,
+        barriers: Sequence[ConstraintRow],
+        h_m: float,
+        status: FilterStatus,
+        solve_us: float,
+        iters: int,
+    ) -> FilterResult:
+        """Retreat along −n of the most critical barrier; final check against all barriers."""
+        if barriers:
+            worst = min(barriers, key=lambda r: r.b)  # smallest allowed approach speed
+            u = self._bounded(-worst.a * self._config.retreat_speed_mps)
+        else:
+            u = np.zeros(3)
+        ok = _max_violation(barriers, u) <= self._config.barrier_tol
+        if not ok:
+            alt, alt_ok, it2 = self._min_norm_safe(barriers)
+            iters += it2
+            if alt is not None and alt_ok:
+                u, ok = alt, True
+        if not ok:
+            _log.warning("retreat command violates a barrier row; no safe command exists")
+        rows = list(barriers) + self._limit_rows
+        return self._result(u, h_m, status, rows, solve_us, iters, ok)
+
+    def _retreat_from_inputs(self, inputs: FilterInputs, status: FilterStatus) -> FilterResult:
+        """Retreat using whatever vehicles have finite positions (velocity taken as 0 if bad)."""
+        pf = _vec3(inputs.follower_position_ned_m)
+        if pf is None:  # own position unknown: no direction is defined
+            return self._result(np.zeros(3), math.nan, status, [], 0.0, 0, False)
+        others: list[tuple[str, np.ndarray | None, np.ndarray | None, float]] = [
+            (
+                "target",
+                _vec3(inputs.target_position_ned_m),
+                _vec3(inputs.target_velocity_ned_mps),
+                self._config.d_min_m,
+            )
+        ]
+        for obs in getattr(inputs, "obstacles", ()) or ():
+            d_min = self._config.d_min_m if obs.d_min_m is None else obs.d_min_m
+            others.append((obs.name, _vec3(obs.position_ned_m), _vec3(obs.velocity_ned_mps), d_min))
+        barriers: list[ConstraintRow] = []
+        h_m = math.nan
+        for name, p, v, d_min in others:
+            if p is None:
+                continue
+            row, h, _ = _barrier_row(
+                self._config, name, pf, p, np.zeros(3) if v is None else v, d_min
+            )
+            barriers.append(row)
+            if name == "target":
+                h_m = h
+        return self._retreat(barriers, h_m, status, 0.0, 0)
+
+    def _result(
+        self,
+        u: np.ndarray,
+        h_m: float,
+        status: FilterStatus,
+        rows: Sequence[ConstraintRow],
+        solve_us: float,
+        iters: int,
+        barrier_ok: bool,
+    ) -> FilterResult:
+        tol = self._config.active_tol
+        active = tuple(r.name for r in rows if abs(r.slack(u)) <= tol)
+        margins = [r.slack(u) for r in rows if r.kind == "barrier"]
+        return FilterResult(
+            u_safe_ned_mps=np.array(u, dtype=float).reshape(3),
+            h_m=float(h_m),
+            status=status,
+            active_constraints=active,
+            solve_time_us=float(solve_us),
+            solver_iterations=int(iters),
+            cbf_margin_mps=min(margins) if margins else math.nan,
+            barrier_satisfied=bool(barrier_ok),
+        )

@@ -1,0 +1,90 @@
+"""Small operator tools: ``safefollow echo`` (decoded messages) and ``safefollow alive``."""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+from collections.abc import Sequence
+
+import zenoh
+
+from schemas.codec import PayloadError, decode_any
+from services.runtime import RuntimeSettings, load_config
+from services.runtime.args import runtime_overrides, service_parser
+from services.runtime.service import build_zenoh_config
+
+
+def _settings(args: object) -> RuntimeSettings:
+    from pydantic import BaseModel, ConfigDict
+
+    class _Cfg(BaseModel):
+        model_config = ConfigDict(frozen=True, extra="forbid")
+        runtime: RuntimeSettings = RuntimeSettings()
+
+    return load_config(
+        _Cfg, getattr(args, "config", None), overrides=runtime_overrides(args)
+    ).runtime  # type: ignore[arg-type]
+
+
+def echo_main(argv: Sequence[str]) -> int:
+    parser = service_parser("safefollow echo", "print decoded messages as JSON lines")
+    parser.add_argument("key", nargs="?", help="key expression (default <prefix>/**)")
+    parser.add_argument("--count", type=int, default=0, help="exit after N messages")
+    parser.add_argument("--timeout", type=float, default=0.0, help="exit after S seconds")
+    args = parser.parse_args(list(argv))
+    settings = _settings(args)
+    key = args.key or settings.keys().everything()
+    done = threading.Event()
+    seen = 0
+    lock = threading.Lock()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        nonlocal seen
+        try:
+            msg = decode_any(sample.payload.to_bytes())
+            line = {
+                "key": str(sample.key_expr),
+                "schema": msg.schema_id(),
+                **msg.model_dump(mode="json"),
+            }
+        except PayloadError as exc:
+            line = {"key": str(sample.key_expr), "error": str(exc)}
+        with lock:
+            print(json.dumps(line), flush=True)
+            seen += 1
+            if args.count and seen >= args.count:
+                done.set()
+
+    deadline = time.monotonic() + args.timeout if args.timeout > 0 else None
+    with zenoh.open(build_zenoh_config(settings.zenoh)) as session:
+        sub = session.declare_subscriber(key, on_sample)
+        try:
+            while not done.wait(0.1):
+                if deadline is not None and time.monotonic() > deadline:
+                    break
+        except KeyboardInterrupt:
+            pass
+        finally:
+            sub.undeclare()
+    return 0 if (not args.count or seen >= args.count) else 1
+
+
+def alive_main(argv: Sequence[str]) -> int:
+    parser = service_parser("safefollow alive", "list live service instances")
+    parser.add_argument("--wait", type=float, default=1.0, help="seconds to wait for replies")
+    args = parser.parse_args(list(argv))
+    settings = _settings(args)
+    keys = settings.keys()
+    with zenoh.open(build_zenoh_config(settings.zenoh)) as session:
+        time.sleep(min(args.wait, 0.5))  # let the session meet its peers before asking
+        found = []
+        for reply in session.liveliness().get(keys.alive("*", "*"), timeout=args.wait):
+            if reply.ok is not None:
+                found.append(keys.parse_alive(str(reply.ok.key_expr)))
+    for service, instance in sorted(found):
+        print(f"{service}\t{instance}")
+    if not found:
+        print("no live services", file=sys.stderr)
+    return 0
