@@ -326,6 +326,33 @@ def _max_violation(rows: Sequence[ConstraintRow], u: np.ndarray) -> float:
     return float(np.max(G @ u - h))
 
 
+def _polish(G: np.ndarray, h: np.ndarray, u_des: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Snap the interior-point solution onto its active set (exact projection).
+
+    The IPM answer is only eps-accurate (~1e-9 m/s off-axis noise). On a head-on approach that
+    noise seeds a real transverse saddle of the radial barrier and the follower drifts sideways,
+    so we solve the equality-constrained projection on the active rows and keep it if it is a
+    KKT point (feasible, multipliers ≥ 0, close to x); otherwise x is returned unchanged.
+    """
+    slack = h - G @ x
+    active = slack <= 1e-7 * max(1.0, float(np.max(np.abs(h))))
+    if not np.any(active):
+        return x
+    A, b = G[active], h[active]
+    try:
+        mult, *_ = np.linalg.lstsq(A @ A.T, A @ u_des - b, rcond=None)
+    except np.linalg.LinAlgError:
+        return x
+    u = u_des - A.T @ mult
+    ok = (
+        bool(np.all(np.isfinite(u)))
+        and float(np.max(G @ u - h)) <= 1e-12 * max(1.0, float(np.max(np.abs(h))))
+        and bool(np.all(mult >= -1e-9))
+        and float(np.max(np.abs(u - x))) <= 1e-5
+    )
+    return u if ok else x
+
+
 def _new_solver() -> piqp.DenseSolver:
     solver = piqp.DenseSolver()
     solver.settings.verbose = False
@@ -447,7 +474,7 @@ class SafetyFilter:
         if not np.all(np.isfinite(x)):
             self.reset()
             return piqp.PIQP_NUMERICS, None, iters
-        return status, x, iters
+        return status, _polish(G, h, u_des, x), iters
 
     def _min_norm_safe(
         self, barriers: Sequence[ConstraintRow]

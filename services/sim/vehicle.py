@@ -74,6 +74,7 @@ class Px4MulticopterParams:
     # Calibrated (see module docstring): attitude loop lag and loop latency.
     attitude_time_constant_s: float = 0.10
     control_delay_s: float = 0.06
+    estimator_delay_s: float = 0.0
     # What LOCAL_POSITION_NED reports: velocity with a slowly varying bias in this range.
     ekf_velocity_bias_min_mps: float = 0.3
     ekf_velocity_bias_max_mps: float = 0.6
@@ -192,6 +193,8 @@ class MulticopterModel:
         self._euler_prev = (0.0, 0.0, self._yaw)
         self._euler_rates = (0.0, 0.0, 0.0)
         self._hover_ok = airborne
+        n_est = round(p.estimator_delay_s / SUBSTEP_S)
+        self._vel_history: deque[np.ndarray] = deque([np.zeros(3)] * (n_est + 1), maxlen=n_est + 1)
         n_delay = round(p.control_delay_s / SUBSTEP_S)
         idle = (np.array([0.0, 0.0, 1.0]), self._thrust)
         self._delay_line: deque[tuple[np.ndarray, float]] = deque(
@@ -318,7 +321,7 @@ class MulticopterModel:
         ki = np.array([p.MPC_XY_VEL_I_ACC, p.MPC_XY_VEL_I_ACC, p.MPC_Z_VEL_I_ACC])
         kd = np.array([p.MPC_XY_VEL_D_ACC, p.MPC_XY_VEL_D_ACC, p.MPC_Z_VEL_D_ACC])
         th = p.MPC_THR_HOVER
-        vel_err = vel_sp - self._vel
+        vel_err = vel_sp - self._vel_meas
         acc_sp = kp * vel_err + self._vel_int - kd * self._vel_dot_f
 
         # _accelerationControl: attitude from the xy acceleration, gravity assumed vertical.
@@ -394,8 +397,10 @@ class MulticopterModel:
         self._update_gust(h)
 
         # PX4 differentiates the (estimated) velocity and low-pass filters it (MPC_VELD_LP).
-        raw_dot = (self._vel - self._vel_prev) / h
-        self._vel_prev = self._vel.copy()
+        self._vel_history.append(self._vel.copy())
+        self._vel_meas = self._vel_history[0]
+        raw_dot = (self._vel_meas - self._vel_prev) / h
+        self._vel_prev = self._vel_meas.copy()
         alpha = h / (h + 1.0 / (2.0 * math.pi * p.MPC_VELD_LP)) if p.MPC_VELD_LP > 0 else 1.0
         self._vel_dot_f += alpha * (raw_dot - self._vel_dot_f)
 
