@@ -71,10 +71,10 @@ class Px4MulticopterParams:
     SIH_T_TAU: float = 0.05  # s, motor (collective thrust) time constant
     mass_kg: float = 1.0  # SIH_MASS
     drag_per_s: float = 1.0  # SIH_KDV / SIH_MASS: linear drag against airspeed
-    # Calibrated (see module docstring): attitude loop lag and loop latency.
-    attitude_time_constant_s: float = 0.10
-    control_delay_s: float = 0.06
-    estimator_delay_s: float = 0.0
+    # Calibrated (see module docstring): attitude loop lag and the two loop latencies.
+    attitude_time_constant_s: float = 0.05  # thrust-direction lag (attitude + rate loops)
+    control_delay_s: float = 0.085  # setpoint -> thrust/attitude command latency
+    estimator_delay_s: float = 0.10  # age of the velocity the controller acts on
     # What LOCAL_POSITION_NED reports: velocity with a slowly varying bias in this range.
     ekf_velocity_bias_min_mps: float = 0.3
     ekf_velocity_bias_max_mps: float = 0.6

@@ -1,0 +1,1207 @@
+"""PX4 autopilot emulation core: commander state machine + MAVLink message handling.
+
+Pure core: no sockets, no threads, no wall clock. Time is injected as ``now_s`` (monotonic
+seconds) into every call, so the same code runs in lock-step tests and behind the real-time
+UDP endpoint (:mod:`services.sim.mavlink_endpoint`).
+
+Inputs are decoded pymavlink (MAVLink 2, dialect ``common``) message objects; outputs are
+pymavlink message objects queued in an outbox that the caller drains with
+:meth:`Px4AutopilotCore.take_outgoing` and packs/sends itself.
+
+What is emulated, and the PX4 source each behaviour follows, is listed in the module-level
+docs of each handler; the summary lives in ``Px4AutopilotCore``'s docstring.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+import os
+from collections import Counter, deque
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+from services.sim.vehicle import MulticopterModel  # noqa: E402
+
+__all__ = [
+    "AutopilotConfig",
+    "AutopilotStatus",
+    "FlightMode",
+    "LandedState",
+    "OffboardLossAction",
+    "OffboardSetpoint",
+    "Px4AutopilotCore",
+    "decode_px4_custom_mode",
+    "ned_to_geodetic",
+    "px4_custom_mode",
+]
+
+log = logging.getLogger(__name__)
+
+_EARTH_RADIUS_M = 6_378_137.0
+
+# PX4 main modes (src/modules/commander/px4_custom_mode.h)
+PX4_MAIN_MANUAL = 1
+PX4_MAIN_ALTCTL = 2
+PX4_MAIN_POSCTL = 3
+PX4_MAIN_AUTO = 4
+PX4_MAIN_ACRO = 5
+PX4_MAIN_OFFBOARD = 6
+PX4_MAIN_STABILIZED = 7
+# PX4 AUTO sub modes
+PX4_AUTO_READY = 1
+PX4_AUTO_TAKEOFF = 2
+PX4_AUTO_LOITER = 3
+PX4_AUTO_MISSION = 4
+PX4_AUTO_RTL = 5
+PX4_AUTO_LAND = 6
+
+# POSITION_TARGET_TYPEMASK bits (MAVLink common.xml)
+_TM_X, _TM_Y, _TM_Z = 1, 2, 4
+_TM_VX, _TM_VY, _TM_VZ = 8, 16, 32
+_TM_AX, _TM_AY, _TM_AZ = 64, 128, 256
+_TM_FORCE = 512
+_TM_YAW = 1024
+_TM_YAW_RATE = 2048
+
+FORCE_DISARM_MAGIC = 21196
+MAV_COMP_ID_ALL = 0
+
+# PX4 release 1.15.4 encoded as in AUTOPILOT_VERSION: major<<24 | minor<<16 | patch<<8 | type
+_PX4_SW_VERSION = (1 << 24) | (15 << 16) | (4 << 8) | 0xFF
+
+
+def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
+    """Pack PX4's HEARTBEAT custom_mode: ``(sub_mode << 24) | (main_mode << 16)``."""
+    return ((sub_mode & 0xFF) << 24) | ((main_mode & 0xFF) << 16)
+
+
+def decode_px4_custom_mode(custom_mode: int) -> tuple[int, int]:
+    """Inverse of :func:`px4_custom_mode`: returns ``(main_mode, sub_mode)``."""
+    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+
+
+class FlightMode(enum.Enum):
+    """PX4 navigation states that this emulation can report, as (main_mode, sub_mode)."""
+
+    MANUAL = (PX4_MAIN_MANUAL, 0)
+    ALTCTL = (PX4_MAIN_ALTCTL, 0)
+    POSCTL = (PX4_MAIN_POSCTL, 0)
+    AUTO_READY = (PX4_MAIN_AUTO, PX4_AUTO_READY)
+    AUTO_TAKEOFF = (PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF)
+    AUTO_LOITER = (PX4_MAIN_AUTO, PX4_AUTO_LOITER)
+    AUTO_MISSION = (PX4_MAIN_AUTO, PX4_AUTO_MISSION)
+    AUTO_RTL = (PX4_MAIN_AUTO, PX4_AUTO_RTL)
+    AUTO_LAND = (PX4_MAIN_AUTO, PX4_AUTO_LAND)
+    ACRO = (PX4_MAIN_ACRO, 0)
+    OFFBOARD = (PX4_MAIN_OFFBOARD, 0)
+    STABILIZED = (PX4_MAIN_STABILIZED, 0)
+
+    @property
+    def main_mode(self) -> int:
+        return self.value[0]
+
+    @property
+    def sub_mode(self) -> int:
+        return self.value[1]
+
+    @property
+    def custom_mode(self) -> int:
+        return px4_custom_mode(self.main_mode, self.sub_mode)
+
+    @classmethod
+    def from_px4(cls, main_mode: int, sub_mode: int) -> FlightMode | None:
+        """Map DO_SET_MODE params like Commander::handle_command (None = unsupported)."""
+        if main_mode == PX4_MAIN_AUTO:
+            if sub_mode == 0:
+                return cls.AUTO_MISSION  # PX4: AUTO without sub mode means mission
+            for m in cls:
+                if m.value == (main_mode, sub_mode):
+                    return m
+            return None
+        for m in cls:
+            if m.main_mode == main_mode:
+                return m
+        return None
+
+
+class LandedState(enum.IntEnum):
+    """MAV_LANDED_STATE values."""
+
+    UNDEFINED = 0
+    ON_GROUND = 1
+    IN_AIR = 2
+    TAKEOFF = 3
+    LANDING = 4
+
+
+class OffboardLossAction(enum.IntEnum):
+    """COM_OBL_RC_ACT values (PX4 parameter reference). Only the listed ones are modelled."""
+
+    POSITION = 0
+    ALTITUDE = 1
+    LAND = 4
+    HOLD = 5
+
+
+_LOSS_ACTION_MODE: dict[OffboardLossAction, FlightMode] = {
+    OffboardLossAction.POSITION: FlightMode.POSCTL,
+    OffboardLossAction.ALTITUDE: FlightMode.ALTCTL,
+    OffboardLossAction.LAND: FlightMode.AUTO_LAND,
+    OffboardLossAction.HOLD: FlightMode.AUTO_LOITER,
+}
+
+# Message ids of the periodic streams (PX4 "onboard" mavlink mode rates by default).
+_DEFAULT_STREAM_RATES_HZ: dict[str, float] = {
+    "HEARTBEAT": 1.0,
+    "SYS_STATUS": 1.0,
+    "EXTENDED_SYS_STATE": 5.0,
+    "LOCAL_POSITION_NED": 30.0,
+    "ATTITUDE": 100.0,
+    "GLOBAL_POSITION_INT": 50.0,
+    "HOME_POSITION": 0.5,
+}
+_STREAM_MSG_IDS: dict[str, int] = {
+    "HEARTBEAT": mavlink2.MAVLINK_MSG_ID_HEARTBEAT,
+    "SYS_STATUS": mavlink2.MAVLINK_MSG_ID_SYS_STATUS,
+    "EXTENDED_SYS_STATE": mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+    "LOCAL_POSITION_NED": mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    "ATTITUDE": mavlink2.MAVLINK_MSG_ID_ATTITUDE,
+    "GLOBAL_POSITION_INT": mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    "HOME_POSITION": mavlink2.MAVLINK_MSG_ID_HOME_POSITION,
+}
+
+
+@dataclass(frozen=True)
+class AutopilotConfig:
+    """Emulated PX4 parameters. Names in comments are the PX4 parameters they stand for."""
+
+    system_id: int = 1  # MAV_SYS_ID
+    component_id: int = 1  # MAV_COMP_ID_AUTOPILOT1
+    estimator_ready_delay_s: float = 2.0  # real SITL: ~45 s until EKF2 lets you arm
+    offboard_loss_timeout_s: float = 1.0  # COM_OF_LOSS_T
+    offboard_loss_action: OffboardLossAction = OffboardLossAction.POSITION  # COM_OBL_RC_ACT
+    failsafe_action_delay_s: float = 1.0  # COM_FAIL_ACT_T-like (observed 1.0 s on SITL)
+    # True: heartbeat shows AUTO_LOITER (Hold) during the failsafe delay, as PX4 >= 1.14's
+    # failsafe framework does; False: still OFFBOARD until the action (what was observed).
+    failsafe_hold_mode_during_delay: bool = False
+    offboard_min_rate_hz: float = 2.0  # setpoints must arrive >= 2 Hz before the switch
+    # PX4 code rejects a switch to a mode that cannot run while ARMED (TEMPORARILY_REJECTED);
+    # while disarmed it always ACCEPTs and latches the intention (UserModeIntention.cpp).
+    reject_unavailable_mode_when_armed: bool = True
+    disarm_land_delay_s: float = 2.0  # COM_DISARM_LAND
+    disarm_preflight_s: float = 10.0  # COM_DISARM_PRFLT (armed but never took off)
+    takeoff_alt_m: float = 2.5  # MIS_TAKEOFF_ALT
+    xy_cruise_mps: float = 5.0  # MPC_XY_CRUISE
+    takeoff_speed_mps: float = 1.5  # MPC_TKO_SPEED
+    land_speed_mps: float = 0.7  # MPC_LAND_SPEED
+    z_vel_max_up_mps: float = 3.0  # MPC_Z_VEL_MAX_UP
+    z_vel_max_down_mps: float = 1.5  # MPC_Z_VEL_MAX_DN
+    xy_p_gain: float = 0.95  # MPC_XY_P
+    z_p_gain: float = 1.0  # MPC_Z_P
+    takeoff_acceptance_m: float = 0.3
+    home_lat_deg: float = 47.397742  # PX4 SITL default home (Zurich)
+    home_lon_deg: float = 8.545594
+    home_alt_amsl_m: float = 488.0
+    stream_rates_hz: Mapping[str, float] = field(
+        default_factory=lambda: dict(_DEFAULT_STREAM_RATES_HZ)
+    )
+    max_physics_dt_s: float = 0.01  # longer steps are subdivided
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.system_id <= 255:
+            raise ValueError("system_id must be 1..255")
+        OffboardLossAction(self.offboard_loss_action)  # raises for unmodelled actions
+        unknown = set(self.stream_rates_hz) - set(_STREAM_MSG_IDS)
+        if unknown:
+            raise ValueError(f"unknown streams: {sorted(unknown)}")
+
+
+@dataclass(frozen=True)
+class OffboardSetpoint:
+    """A decoded SET_POSITION_TARGET_LOCAL_NED in the local NED frame; NaN = not controlled."""
+
+    t_s: float
+    position_ned_m: np.ndarray
+    velocity_ned_mps: np.ndarray
+    acceleration_ned_mps2: np.ndarray
+    yaw_rad: float
+    yaw_rate_radps: float
+
+
+@dataclass(frozen=True)
+class AutopilotStatus:
+    """Small typed snapshot for shells and tests."""
+
+    t_s: float
+    mode: FlightMode
+    intended_mode: FlightMode
+    custom_mode: int
+    armed: bool
+    landed_state: LandedState
+    estimator_ready: bool
+    offboard_signal_ok: bool
+    offboard_setpoint_rate_hz: float
+    failsafe_active: bool
+    failsafe_reason: str | None
+    counters: Mapping[str, int]
+
+
+def ned_to_geodetic(
+    lat0_deg: float, lon0_deg: float, alt0_m: float, position_ned_m: np.ndarray
+) -> tuple[float, float, float]:
+    """Local NED (m) about a home point to (lat deg, lon deg, alt AMSL m).
+
+    Flat-earth (equirectangular) approximation, good to centimetres within a few km.
+    The single place that converts; swap for pymap3d.ned2geodetic if it is added.
+    """
+    n, e, d = (float(v) for v in position_ned_m)
+    lat = lat0_deg + math.degrees(n / _EARTH_RADIUS_M)
+    lon = lon0_deg + math.degrees(e / (_EARTH_RADIUS_M * math.cos(math.radians(lat0_deg))))
+    return lat, lon, alt0_m - d
+
+
+def _wrap_pi(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _finite_or_nan(v: float) -> float:
+    return float(v) if math.isfinite(v) else math.nan
+
+
+class _Stream:
+    __slots__ = ("builder", "msg_id", "name", "next_due_s", "period_s")
+
+    def __init__(
+        self, name: str, msg_id: int, rate_hz: float, builder: Callable[[float], Any]
+    ) -> None:
+        self.name = name
+        self.msg_id = msg_id
+        self.period_s = 1.0 / rate_hz if rate_hz > 0 else math.inf
+        self.next_due_s = -math.inf
+        self.builder = builder
+
+
+class Px4AutopilotCore:
+    """Emulates the parts of PX4's commander, navigator and mavlink modules a companion sees.
+
+    Follows (PX4-Autopilot, v1.14/1.15 era):
+      * ``src/modules/mavlink/mavlink_receiver.cpp``: SET_POSITION_TARGET_LOCAL_NED decoding
+        (type-mask bits → NaN, LOCAL_NED and BODY_NED with velocity rotated by yaw only,
+        other frames rejected with STATUSTEXT, all-NaN setpoints "invalid" and not counted as
+        offboard signal, target sysid/compid 0 = broadcast); COMMAND_LONG/INT dispatch;
+        REQUEST_MESSAGE / REQUEST_AUTOPILOT_CAPABILITIES / SET_MESSAGE_INTERVAL; SET_MODE.
+      * ``src/modules/commander/Commander.cpp`` handle_command: DO_SET_MODE reads param1
+        (custom-mode flag), param2 (main mode), param3 (sub mode); ARM_DISARM with 21196 force;
+        NAV_TAKEOFF / NAV_LAND; commands for another sysid/compid ignored.
+      * ``UserModeIntention.cpp``: disarmed mode changes always accepted (intention latched,
+        effective mode follows once the mode can run); armed: TEMPORARILY_REJECTED if it
+        cannot run.
+      * ``HealthAndArmingChecks/checks/offboardCheck.cpp``: offboard signal = a valid setpoint
+        newer than COM_OF_LOSS_T; COM_OBL_RC_ACT failsafe after a further delay.
+      * docs.px4.io "Offboard Mode": stream >= 2 Hz before switching, loss failsafe.
+    """
+
+    def __init__(
+        self,
+        vehicle: MulticopterModel,
+        config: AutopilotConfig | None = None,
+        *,
+        boot_time_s: float = 0.0,
+    ) -> None:
+        self.config = config or AutopilotConfig()
+        self.vehicle = vehicle
+        self._boot_s = boot_time_s
+        self._t_s = boot_time_s
+        self._outbox: list[Any] = []
+        self.counters: Counter[str] = Counter()
+
+        self._armed = False
+        self._armed_at_s = boot_time_s
+        self._has_flown_since_arm = False
+        self._landed_since_s: float | None = None
+        self._nav_mode = FlightMode.AUTO_LOITER  # PX4 SITL multicopter boots in Hold
+        self._intended_mode = FlightMode.AUTO_LOITER
+        self._hold_target_ned_m: np.ndarray | None = None
+        self._hold_yaw_rad = float(self._truth_yaw())
+        self._takeoff_target_ned_m: np.ndarray | None = None
+        self._rtl_phase = 0
+
+        self._sp_times: deque[float] = deque(maxlen=64)
+        self._last_sp: OffboardSetpoint | None = None
+        self._offboard_entered_s = -math.inf
+
+        self._failsafe_active = False
+        self._failsafe_reason: str | None = None
+        self._failsafe_started_s = 0.0
+        self._failsafe_action_done = False
+
+        self._estimator_ready_announced = False
+        self._streams: dict[int, _Stream] = {}
+        builders: dict[str, Callable[[float], Any]] = {
+            "HEARTBEAT": self._msg_heartbeat,
+            "SYS_STATUS": self._msg_sys_status,
+            "EXTENDED_SYS_STATE": self._msg_extended_sys_state,
+            "LOCAL_POSITION_NED": self._msg_local_position_ned,
+            "ATTITUDE": self._msg_attitude,
+            "GLOBAL_POSITION_INT": self._msg_global_position_int,
+            "HOME_POSITION": self._msg_home_position,
+        }
+        self._builders_by_id = {_STREAM_MSG_IDS[n]: b for n, b in builders.items()}
+        self._builders_by_id[mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION] = (
+            self._msg_autopilot_version
+        )
+        for name, rate in self.config.stream_rates_hz.items():
+            self._streams[_STREAM_MSG_IDS[name]] = _Stream(
+                name, _STREAM_MSG_IDS[name], rate, builders[name]
+            )
+        self._default_periods = {k: s.period_s for k, s in self._streams.items()}
+
+    # ------------------------------------------------------------------ public API
+    @property
+    def t_s(self) -> float:
+        return self._t_s
+
+    @property
+    def mode(self) -> FlightMode:
+        return self._nav_mode
+
+    @property
+    def armed(self) -> bool:
+        return self._armed
+
+    def estimator_ready(self, now_s: float | None = None) -> bool:
+        t = self._t_s if now_s is None else now_s
+        return t - self._boot_s >= self.config.estimator_ready_delay_s
+
+    def offboard_signal_ok(self, now_s: float | None = None) -> bool:
+        """PX4 offboardCheck: a valid setpoint newer than COM_OF_LOSS_T."""
+        t = self._t_s if now_s is None else now_s
+        return bool(self._sp_times) and t - self._sp_times[-1] < self.config.offboard_loss_timeout_s
+
+    def offboard_stream_ready(self, now_s: float | None = None) -> bool:
+        """Entry condition: signal fresh and >= offboard_min_rate_hz over the last second."""
+        t = self._t_s if now_s is None else now_s
+        if not self.offboard_signal_ok(t):
+            return False
+        window = 1.0
+        n = sum(1 for ts in self._sp_times if t - ts <= window)
+        return n >= max(1, math.ceil(self.config.offboard_min_rate_hz * window))
+
+    def setpoint_rate_hz(self, now_s: float | None = None) -> float:
+        t = self._t_s if now_s is None else now_s
+        return float(sum(1 for ts in self._sp_times if t - ts <= 1.0))
+
+    def status(self) -> AutopilotStatus:
+        return AutopilotStatus(
+            t_s=self._t_s,
+            mode=self._nav_mode,
+            intended_mode=self._intended_mode,
+            custom_mode=self._nav_mode.custom_mode,
+            armed=self._armed,
+            landed_state=self._landed_state(),
+            estimator_ready=self.estimator_ready(),
+            offboard_signal_ok=self.offboard_signal_ok(),
+            offboard_setpoint_rate_hz=self.setpoint_rate_hz(),
+            failsafe_active=self._failsafe_active,
+            failsafe_reason=self._failsafe_reason,
+            counters=dict(self.counters),
+        )
+
+    def take_outgoing(self) -> list[Any]:
+        """Return and clear the queued outgoing MAVLink messages (pymavlink objects)."""
+        out, self._outbox = self._outbox, []
+        return out
+
+    def handle_message(self, msg: Any, now_s: float) -> None:
+        """Handle one decoded incoming MAVLink message. Never raises on bad content."""
+        self._t_s = max(self._t_s, now_s)
+        self.counters["rx_total"] += 1
+        try:
+            mtype = msg.get_type()
+            handler = self._rx_handlers.get(mtype)
+            if handler is None:
+                if mtype == "BAD_DATA":
+                    self.counters["rx_bad_data"] += 1
+                else:
+                    self.counters["rx_unhandled"] += 1
+                return
+            handler(self, msg)
+        except Exception:
+            self.counters["rx_errors"] += 1
+            log.exception("error handling %r", msg)
+
+    def step(self, now_s: float) -> None:
+        """Advance the vehicle and the state machine to ``now_s`` and queue due streams."""
+        dt_total = now_s - self._t_s
+        if dt_total < 0:
+            return
+        n_sub = max(1, math.ceil(dt_total / self.config.max_physics_dt_s - 1e-9))
+        dt = dt_total / n_sub
+        for i in range(n_sub):
+            t = self._t_s + dt * (i + 1) if i < n_sub - 1 else now_s
+            self._update_state_machine(t)
+            if dt > 0:
+                self._step_vehicle(dt, t)
+        self._t_s = now_s
+        self._update_state_machine(now_s)
+        self._emit_streams(now_s)
+
+    # ------------------------------------------------------------------ vehicle access
+    def _truth(self) -> Any:
+        return self.vehicle.state
+
+    def _truth_yaw(self) -> float:
+        return float(self.vehicle.state.yaw_rad)
+
+    def _est_position(self) -> np.ndarray:
+        return np.asarray(self.vehicle.estimate().position_ned_m, dtype=float)
+
+    def _landed(self) -> bool:
+        return bool(self.vehicle.state.landed)
+
+    # ------------------------------------------------------------------ state machine
+    def _set_mode(self, mode: FlightMode, now_s: float, *, intended: bool = True) -> None:
+        if intended:
+            self._intended_mode = mode
+        if mode is self._nav_mode:
+            return
+        prev = self._nav_mode
+        self._nav_mode = mode
+        log.info("mode %s -> %s", prev.name, mode.name)
+        self.counters["mode_changes"] += 1
+        pos = self._est_position()
+        if mode in (
+            FlightMode.POSCTL,
+            FlightMode.ALTCTL,
+            FlightMode.AUTO_LOITER,
+            FlightMode.AUTO_READY,
+            FlightMode.AUTO_LAND,
+            FlightMode.AUTO_MISSION,
+        ):
+            self._hold_target_ned_m = pos.copy()
+            self._hold_yaw_rad = self._truth_yaw()
+        if mode is FlightMode.AUTO_RTL:
+            self._rtl_phase = 0
+            self._hold_yaw_rad = self._truth_yaw()
+        if mode is FlightMode.OFFBOARD:
+            self._offboard_entered_s = now_s
+            self._hold_target_ned_m = pos.copy()
+            self._hold_yaw_rad = self._truth_yaw()
+        if mode is not FlightMode.OFFBOARD:
+            self._clear_failsafe()
+
+    def _clear_failsafe(self) -> None:
+        self._failsafe_active = False
+        self._failsafe_reason = None
+        self._failsafe_action_done = False
+
+    def _mode_can_run(self, mode: FlightMode, now_s: float) -> bool:
+        if mode is FlightMode.OFFBOARD:
+            return self.offboard_stream_ready(now_s)
+        return mode not in (
+            FlightMode.MANUAL,
+            FlightMode.ACRO,
+            FlightMode.STABILIZED,
+            FlightMode.AUTO_MISSION,
+        )
+
+    def _update_state_machine(self, now_s: float) -> None:
+        cfg = self.config
+        if not self._estimator_ready_announced and self.estimator_ready(now_s):
+            self._estimator_ready_announced = True
+            self._statustext(mavlink2.MAV_SEVERITY_INFO, "Ready for takeoff!")
+
+        # Latched intention (disarmed, or after the signal came back) becomes effective.
+        if (
+            self._intended_mode is not self._nav_mode
+            and not self._failsafe_active
+            and self._mode_can_run(self._intended_mode, now_s)
+        ):
+            self._set_mode(self._intended_mode, now_s)
+
+        # Offboard loss detection and failsafe (COM_OF_LOSS_T, COM_OBL_RC_ACT).
+        in_offboard = self._nav_mode is FlightMode.OFFBOARD or (
+            self._failsafe_active and not self._failsafe_action_done
+        )
+        if in_offboard and not self.offboard_signal_ok(now_s):
+            if not self._armed:
+                if self._nav_mode is FlightMode.OFFBOARD:
+                    # disarmed: no failsafe, the effective mode just falls back to Hold
+                    self._set_mode(FlightMode.AUTO_LOITER, now_s, intended=False)
+            elif not self._failsafe_active:
+                self._failsafe_active = True
+                self._failsafe_reason = "offboard control signal lost"
+                self._failsafe_started_s = now_s
+                self._failsafe_action_done = False
+                self.counters["offboard_loss"] += 1
+                self._hold_target_ned_m = self._est_position()
+                self._hold_yaw_rad = self._truth_yaw()
+                action = _LOSS_ACTION_MODE[OffboardLossAction(cfg.offboard_loss_action)]
+                self._statustext(
+                    mavlink2.MAV_SEVERITY_CRITICAL,
+                    f"Failsafe activated: No offboard signal, {_mode_label(action)} "
+                    f"in {cfg.failsafe_action_delay_s:g} s",
+                )
+                log.warning("offboard signal lost at t=%.3f", now_s)
+                if cfg.failsafe_hold_mode_during_delay:
+                    self._nav_mode_hold_during_failsafe(now_s)
+        if self._failsafe_active and not self._failsafe_action_done:
+            if self.offboard_signal_ok(now_s) and self._intended_mode is FlightMode.OFFBOARD:
+                # signal back within the delay: PX4 cancels the pending failsafe
+                self._clear_failsafe()
+                if self._nav_mode is not FlightMode.OFFBOARD:
+                    self._set_mode(FlightMode.OFFBOARD, now_s)
+                self._statustext(mavlink2.MAV_SEVERITY_INFO, "Failsafe cleared: offboard signal")
+            elif now_s - self._failsafe_started_s >= cfg.failsafe_action_delay_s:
+                action = _LOSS_ACTION_MODE[OffboardLossAction(cfg.offboard_loss_action)]
+                self._failsafe_action_done = True
+                # the failsafe action overwrites the intention: no automatic return to OFFBOARD
+                self._set_mode(action, now_s)
+                self._failsafe_active = True
+                self._failsafe_reason = "offboard control signal lost"
+                self._failsafe_action_done = True
+                self.counters["failsafe_actions"] += 1
+                self._statustext(
+                    mavlink2.MAV_SEVERITY_WARNING,
+                    f"Failsafe: offboard signal lost, switching to {_mode_label(action)}",
+                )
+
+        # Takeoff completion → Hold (navigator takeoff.cpp behaviour).
+        if (
+            self._nav_mode is FlightMode.AUTO_TAKEOFF
+            and self._armed
+            and self._takeoff_target_ned_m is not None
+        ):
+            z = float(self._est_position()[2])
+            if abs(z - float(self._takeoff_target_ned_m[2])) < cfg.takeoff_acceptance_m:
+                self._set_mode(FlightMode.AUTO_LOITER, now_s)
+
+        # Land detector + auto-disarm (COM_DISARM_LAND, COM_DISARM_PRFLT).
+        if self._armed:
+            landed = self._landed()
+            if not landed:
+                self._has_flown_since_arm = True
+                self._landed_since_s = None
+            elif self._landed_since_s is None:
+                self._landed_since_s = now_s
+            if (
+                landed
+                and self._has_flown_since_arm
+                and cfg.disarm_land_delay_s > 0
+                and self._landed_since_s is not None
+                and now_s - self._landed_since_s >= cfg.disarm_land_delay_s
+            ):
+                self._statustext(mavlink2.MAV_SEVERITY_INFO, "Landing detected")
+                self._disarm(now_s, "auto disarm after landing")
+            elif (
+                landed
+                and not self._has_flown_since_arm
+                and cfg.disarm_preflight_s > 0
+                and now_s - self._armed_at_s >= cfg.disarm_preflight_s
+            ):
+                self._disarm(now_s, "auto disarm: no takeoff")
+
+    def _nav_mode_hold_during_failsafe(self, now_s: float) -> None:
+        self._set_mode(FlightMode.AUTO_LOITER, now_s, intended=False)
+        # _set_mode clears the failsafe for non-offboard modes; restore it
+        self._failsafe_active = True
+        self._failsafe_reason = "offboard control signal lost"
+        self._failsafe_started_s = now_s
+
+    def _disarm(self, now_s: float, reason: str) -> None:
+        self._armed = False
+        self._landed_since_s = None
+        self.counters["disarms"] += 1
+        log.info("disarmed (%s) at t=%.3f", reason, now_s)
+        self._statustext(mavlink2.MAV_SEVERITY_INFO, f"Disarmed by {reason}")
+        if self._nav_mode is FlightMode.OFFBOARD and not self.offboard_signal_ok(now_s):
+            self._set_mode(FlightMode.AUTO_LOITER, now_s, intended=False)
+        self._clear_failsafe()
+
+    # ------------------------------------------------------------------ control
+    def _position_controller(
+        self, target_ned_m: np.ndarray, *, vz_up_max: float, vz_down_max: float
+    ) -> np.ndarray:
+        cfg = self.config
+        pos = self._est_position()
+        err = target_ned_m - pos
+        v = np.array([cfg.xy_p_gain * err[0], cfg.xy_p_gain * err[1], cfg.z_p_gain * err[2]])
+        vxy = float(np.hypot(v[0], v[1]))
+        if vxy > cfg.xy_cruise_mps:
+            v[:2] *= cfg.xy_cruise_mps / vxy
+        v[2] = float(np.clip(v[2], -vz_up_max, vz_down_max))
+        return v
+
+    def _hold_velocity(self) -> np.ndarray:
+        if self._hold_target_ned_m is None:
+            self._hold_target_ned_m = self._est_position()
+        if self._landed() and self._hold_target_ned_m[2] >= self._est_position()[2] - 0.05:
+            return np.zeros(3)
+        return self._position_controller(
+            self._hold_target_ned_m,
+            vz_up_max=self.config.z_vel_max_up_mps,
+            vz_down_max=self.config.z_vel_max_down_mps,
+        )
+
+    def _offboard_command(self) -> tuple[np.ndarray, float | None, float | None]:
+        sp = self._last_sp
+        if (
+            sp is None
+            or sp.t_s < self._offboard_entered_s
+            or (self._failsafe_active and not self._failsafe_action_done)
+        ):
+            return self._hold_velocity(), self._hold_yaw_rad, None
+        v = sp.velocity_ned_mps.copy()
+        pos = self._est_position()
+        cfg = self.config
+        for i, gain in ((0, cfg.xy_p_gain), (1, cfg.xy_p_gain), (2, cfg.z_p_gain)):
+            p_sp = sp.position_ned_m[i]
+            if math.isfinite(p_sp):
+                ff = v[i] if math.isfinite(v[i]) else 0.0
+                v[i] = ff + gain * (p_sp - pos[i])
+            elif not math.isfinite(v[i]):
+                v[i] = 0.0  # uncontrolled axis: PX4 would hold; we command zero velocity
+        yaw_sp: float | None = None
+        yaw_rate_sp: float | None = None
+        if math.isfinite(sp.yaw_rad):
+            yaw_sp = sp.yaw_rad
+        elif math.isfinite(sp.yaw_rate_radps):
+            yaw_rate_sp = sp.yaw_rate_radps
+        else:
+            yaw_sp = self._hold_yaw_rad
+        return v, yaw_sp, yaw_rate_sp
+
+    def _step_vehicle(self, dt_s: float, now_s: float) -> None:
+        if not self._armed:
+            self.vehicle.step(dt_s, None, armed=False)
+            return
+        cfg = self.config
+        yaw_sp: float | None = self._hold_yaw_rad
+        yaw_rate_sp: float | None = None
+        mode = self._nav_mode
+        if mode is FlightMode.OFFBOARD:
+            v, yaw_sp, yaw_rate_sp = self._offboard_command()
+            if yaw_rate_sp is not None:
+                self._hold_yaw_rad = self._truth_yaw()
+            elif yaw_sp is not None:
+                self._hold_yaw_rad = yaw_sp
+        elif mode is FlightMode.AUTO_TAKEOFF:
+            if self._takeoff_target_ned_m is None:
+                self._begin_takeoff(math.nan)
+            assert self._takeoff_target_ned_m is not None
+            v = self._position_controller(
+                self._takeoff_target_ned_m,
+                vz_up_max=cfg.takeoff_speed_mps,
+                vz_down_max=cfg.z_vel_max_down_mps,
+            )
+        elif mode is FlightMode.AUTO_LAND:
+            tgt = self._hold_target_ned_m if self._hold_target_ned_m is not None else (
+                self._est_position()
+            )
+            v = self._position_controller(tgt, vz_up_max=0.0, vz_down_max=0.0)
+            v[2] = 0.0 if self._landed() else cfg.land_speed_mps
+        elif mode is FlightMode.AUTO_RTL:
+            v = self._rtl_velocity()
+        else:  # POSCTL / ALTCTL / Hold / Ready / anything else: hold position
+            v = self._hold_velocity()
+        self.vehicle.step(
+            dt_s,
+            np.asarray(v, dtype=float),
+            armed=True,
+            yaw_setpoint_rad=yaw_sp,
+            yaw_rate_setpoint_radps=yaw_rate_sp,
+        )
+
+    def _rtl_velocity(self) -> np.ndarray:
+        cfg = self.config
+        pos = self._est_position()
+        home = np.array([0.0, 0.0, pos[2]])
+        if self._rtl_phase == 0:
+            if float(np.hypot(pos[0], pos[1])) < 0.5:
+                self._rtl_phase = 1
+            return self._position_controller(home, vz_up_max=0.0, vz_down_max=0.0)
+        v = self._position_controller(home, vz_up_max=0.0, vz_down_max=0.0)
+        v[2] = 0.0 if self._landed() else cfg.land_speed_mps
+        return v
+
+    def _begin_takeoff(self, alt_amsl_m: float) -> None:
+        cfg = self.config
+        pos = self._est_position()
+        if math.isfinite(alt_amsl_m):
+            z_target = -(alt_amsl_m - cfg.home_alt_amsl_m)
+        else:
+            z_target = min(float(pos[2]), 0.0) - cfg.takeoff_alt_m
+        self._takeoff_target_ned_m = np.array([pos[0], pos[1], z_target])
+
+    def _landed_state(self) -> LandedState:
+        if self._landed():
+            return LandedState.ON_GROUND
+        if not self._armed:
+            return LandedState.IN_AIR
+        if self._nav_mode is FlightMode.AUTO_TAKEOFF:
+            return LandedState.TAKEOFF
+        if self._nav_mode is FlightMode.AUTO_LAND or (
+            self._nav_mode is FlightMode.AUTO_RTL and self._rtl_phase == 1
+        ):
+            return LandedState.LANDING
+        return LandedState.IN_AIR
+
+    # ------------------------------------------------------------------ rx handlers
+    def _for_us(self, target_system: int, target_component: int) -> bool:
+        cfg = self.config
+        return target_system in (0, cfg.system_id) and target_component in (
+            MAV_COMP_ID_ALL,
+            cfg.component_id,
+        )
+
+    def _rx_set_position_target_local_ned(self, msg: Any) -> None:
+        now_s = self._t_s
+        if not self._for_us(msg.target_system, msg.target_component):
+            self.counters["rx_setpoint_other_target"] += 1
+            return
+        tm = int(msg.type_mask)
+        frame = int(msg.coordinate_frame)
+
+        def pick(bit: int, value: float) -> float:
+            return math.nan if tm & bit else _finite_or_nan(value)
+
+        nan3 = np.full(3, math.nan)
+        if frame == mavlink2.MAV_FRAME_LOCAL_NED:
+            pos = np.array([pick(_TM_X, msg.x), pick(_TM_Y, msg.y), pick(_TM_Z, msg.z)])
+            vel = np.array([pick(_TM_VX, msg.vx), pick(_TM_VY, msg.vy), pick(_TM_VZ, msg.vz)])
+            acc = np.array(
+                [pick(_TM_AX, msg.afx), pick(_TM_AY, msg.afy), pick(_TM_AZ, msg.afz)]
+            )
+        elif frame == mavlink2.MAV_FRAME_BODY_NED:
+            yaw = self._truth_yaw()
+            c, s = math.cos(yaw), math.sin(yaw)
+            if tm & (_TM_VX | _TM_VY | _TM_VZ):
+                vel = nan3.copy()
+            else:
+                bx, by, bz = (_finite_or_nan(v) for v in (msg.vx, msg.vy, msg.vz))
+                # mavlink_receiver.cpp: rotate by yaw only (not roll/pitch)
+                vel = np.array([c * bx - s * by, s * bx + c * by, bz])
+            if tm & (_TM_AX | _TM_AY | _TM_AZ):
+                acc = nan3.copy()
+            else:
+                ax, ay, az = (_finite_or_nan(v) for v in (msg.afx, msg.afy, msg.afz))
+                acc = np.array([c * ax - s * ay, s * ax + c * ay, az])
+            pos = nan3.copy()
+        else:
+            self.counters["rx_setpoint_bad_frame"] += 1
+            self._statustext(
+                mavlink2.MAV_SEVERITY_CRITICAL,
+                f"SET_POSITION_TARGET_LOCAL_NED coordinate frame {frame} unsupported",
+            )
+            return
+        has_p = not bool(np.all(np.isnan(pos)))
+        has_v = not bool(np.all(np.isnan(vel)))
+        has_a = not bool(np.all(np.isnan(acc)))
+        if has_a and tm & _TM_FORCE:
+            self.counters["rx_setpoint_invalid"] += 1
+            self._statustext(
+                mavlink2.MAV_SEVERITY_CRITICAL, "SET_POSITION_TARGET_LOCAL_NED force not supported"
+            )
+            return
+        if not (has_p or has_v or has_a):
+            self.counters["rx_setpoint_invalid"] += 1
+            self._statustext(mavlink2.MAV_SEVERITY_CRITICAL, "SET_POSITION_TARGET_LOCAL_NED invalid")
+            return
+        sp = OffboardSetpoint(
+            t_s=now_s,
+            position_ned_m=pos,
+            velocity_ned_mps=vel,
+            acceleration_ned_mps2=acc,
+            yaw_rad=pick(_TM_YAW, msg.yaw),
+            yaw_rate_radps=pick(_TM_YAW_RATE, msg.yaw_rate),
+        )
+        self.counters["rx_setpoints"] += 1
+        self._sp_times.append(now_s)  # offboard_control_mode heartbeat, in any mode
+        self._last_sp = sp
+        # A fresh signal can make a latched OFFBOARD intention effective right away.
+        self._update_state_machine(now_s)
+
+    def _rx_command_long(self, msg: Any) -> None:
+        self._handle_command(
+            msg,
+            int(msg.command),
+            [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7],
+        )
+
+    def _rx_command_int(self, msg: Any) -> None:
+        self._handle_command(
+            msg,
+            int(msg.command),
+            [msg.param1, msg.param2, msg.param3, msg.param4, msg.x / 1e7, msg.y / 1e7, msg.z],
+        )
+
+    def _rx_set_mode(self, msg: Any) -> None:
+        if msg.target_system not in (0, self.config.system_id):
+            self.counters["rx_cmd_other_target"] += 1
+            return
+        main, sub = decode_px4_custom_mode(int(msg.custom_mode))
+        result = self._cmd_set_mode(float(msg.base_mode), float(main), float(sub))
+        self._ack(msg, mavlink2.MAV_CMD_DO_SET_MODE, result)
+
+    def _rx_heartbeat(self, msg: Any) -> None:
+        self.counters["rx_heartbeat"] += 1
+
+    _rx_handlers: dict[str, Callable[[Px4AutopilotCore, Any], None]] = {
+        "SET_POSITION_TARGET_LOCAL_NED": _rx_set_position_target_local_ned,
+        "COMMAND_LONG": _rx_command_long,
+        "COMMAND_INT": _rx_command_int,
+        "SET_MODE": _rx_set_mode,
+        "HEARTBEAT": _rx_heartbeat,
+    }
+
+    # ------------------------------------------------------------------ commands
+    def _handle_command(self, msg: Any, command: int, p: list[float]) -> None:
+        self.counters["rx_commands"] += 1
+        cfg = self.config
+        if command in (
+            mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+            mavlink2.MAV_CMD_REQUEST_PROTOCOL_VERSION,
+        ):
+            target_ok = msg.target_system in (0, cfg.system_id)  # any component
+        else:
+            target_ok = self._for_us(msg.target_system, msg.target_component)
+        if not target_ok:
+            self.counters["rx_cmd_other_target"] += 1
+            return
+        result: int
+        if command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
+            result = self._cmd_arm_disarm(p[0], p[1])
+        elif command == mavlink2.MAV_CMD_DO_SET_MODE:
+            result = self._cmd_set_mode(p[0], p[1], p[2])
+        elif command == mavlink2.MAV_CMD_NAV_TAKEOFF:
+            result = self._cmd_request_mode(FlightMode.AUTO_TAKEOFF)
+            if result == mavlink2.MAV_RESULT_ACCEPTED:
+                self._begin_takeoff(float(p[6]))
+        elif command == mavlink2.MAV_CMD_NAV_LAND:
+            self._set_mode(FlightMode.AUTO_LAND, self._t_s)  # always allowed (force)
+            self._statustext(mavlink2.MAV_SEVERITY_INFO, "Landing at current position")
+            result = mavlink2.MAV_RESULT_ACCEPTED
+        elif command == mavlink2.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            result = self._cmd_request_mode(FlightMode.AUTO_RTL)
+        elif command == mavlink2.MAV_CMD_REQUEST_MESSAGE:
+            result = self._cmd_request_message(int(p[0]))
+        elif command == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            self._outbox.append(self._msg_autopilot_version(self._t_s))
+            result = mavlink2.MAV_RESULT_ACCEPTED
+        elif command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+            result = self._cmd_set_message_interval(int(p[0]), float(p[1]))
+        elif command == mavlink2.MAV_CMD_GET_HOME_POSITION:
+            self._outbox.append(self._msg_home_position(self._t_s))
+            result = mavlink2.MAV_RESULT_ACCEPTED
+        else:
+            self.counters["rx_cmd_unsupported"] += 1
+            result = mavlink2.MAV_RESULT_UNSUPPORTED
+        self._ack(msg, command, result)
+
+    def _ack(self, msg: Any, command: int, result: int) -> None:
+        self._outbox.append(
+            mavlink2.MAVLink_command_ack_message(
+                command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+            )
+        )
+
+    def _cmd_arm_disarm(self, p1: float, p2: float) -> int:
+        now_s = self._t_s
+        if not (math.isfinite(p1) and math.isfinite(p2 if math.isfinite(p2) else 0.0)):
+            return mavlink2.MAV_RESULT_DENIED
+        action = round(p1)
+        forced = math.isfinite(p2) and round(p2) == FORCE_DISARM_MAGIC
+        if action == 1:
+            if self._armed:
+                return mavlink2.MAV_RESULT_ACCEPTED
+            reason = self._arming_denied_reason(now_s)
+            if reason is not None:
+                self.counters["arm_denied"] += 1
+                self._statustext(mavlink2.MAV_SEVERITY_CRITICAL, f"Arming denied: {reason}")
+                return mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
+            self._armed = True
+            self._armed_at_s = now_s
+            self._has_flown_since_arm = False
+            self._landed_since_s = None
+            self.counters["arms"] += 1
+            self._hold_target_ned_m = self._est_position()
+            self._hold_yaw_rad = self._truth_yaw()
+            if self._nav_mode is FlightMode.AUTO_TAKEOFF and self._takeoff_target_ned_m is None:
+                self._begin_takeoff(math.nan)
+            self._statustext(mavlink2.MAV_SEVERITY_INFO, "Armed by external command")
+            log.info("armed at t=%.3f in %s", now_s, self._nav_mode.name)
+            return mavlink2.MAV_RESULT_ACCEPTED
+        if action == 0:
+            if not self._armed:
+                return mavlink2.MAV_RESULT_ACCEPTED
+            if not self._landed() and not forced:
+                self._statustext(mavlink2.MAV_SEVERITY_CRITICAL, "Disarming denied: not landed")
+                return mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
+            self._disarm(now_s, "external command")
+            return mavlink2.MAV_RESULT_ACCEPTED
+        self._statustext(mavlink2.MAV_SEVERITY_CRITICAL, f"Unsupported ARM_DISARM param: {p1:.3f}")
+        return mavlink2.MAV_RESULT_DENIED
+
+    def _arming_denied_reason(self, now_s: float) -> str | None:
+        if not self.estimator_ready(now_s):
+            return "Resolve system health failures first (estimator not ready: EKF2 aligning)"
+        if not self._landed():
+            return "vehicle not landed"
+        if self._intended_mode is FlightMode.OFFBOARD and not self.offboard_stream_ready(now_s):
+            return "No offboard signal"
+        if self._intended_mode in (FlightMode.MANUAL, FlightMode.ACRO, FlightMode.STABILIZED):
+            return "No manual control input"
+        return None
+
+    def _cmd_set_mode(self, p1: float, p2: float, p3: float) -> int:
+        if not (math.isfinite(p1) and math.isfinite(p2) and math.isfinite(p3)):
+            return mavlink2.MAV_RESULT_DENIED
+        base_mode = int(p1)
+        if not base_mode & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            self.counters["set_mode_base_only"] += 1
+            return mavlink2.MAV_RESULT_UNSUPPORTED
+        mode = FlightMode.from_px4(int(p2), int(p3))
+        if mode is None:
+            self._statustext(mavlink2.MAV_SEVERITY_CRITICAL, "Unsupported auto mode")
+            return mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
+        if mode is FlightMode.AUTO_LAND:
+            self._set_mode(mode, self._t_s)
+            return mavlink2.MAV_RESULT_ACCEPTED
+        if mode is FlightMode.AUTO_TAKEOFF:
+            result = self._cmd_request_mode(mode)
+            if result == mavlink2.MAV_RESULT_ACCEPTED:
+                self._begin_takeoff(math.nan)
+            return result
+        return self._cmd_request_mode(mode)
+
+    def _cmd_request_mode(self, mode: FlightMode) -> int:
+        """UserModeIntention::change: always allowed disarmed, armed only if it can run."""
+        now_s = self._t_s
+        can_run = self._mode_can_run(mode, now_s)
+        if self._armed and not can_run and self.config.reject_unavailable_mode_when_armed:
+            self._statustext(
+                mavlink2.MAV_SEVERITY_CRITICAL,
+                f"Switching to {_mode_label(mode)} is currently not available",
+            )
+            return mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
+        self._intended_mode = mode
+        if self._failsafe_active:
+            self._clear_failsafe()  # a user mode change clears the offboard-loss failsafe
+        if can_run:
+            self._set_mode(mode, now_s)
+        else:
+            log.info("mode %s latched as intention (cannot run yet)", mode.name)
+        return mavlink2.MAV_RESULT_ACCEPTED
+
+    def _cmd_request_message(self, msg_id: int) -> int:
+        builder = self._builders_by_id.get(msg_id)
+        if builder is None:
+            return mavlink2.MAV_RESULT_DENIED
+        self._outbox.append(builder(self._t_s))
+        return mavlink2.MAV_RESULT_ACCEPTED
+
+    def _cmd_set_message_interval(self, msg_id: int, interval_us: float) -> int:
+        stream = self._streams.get(msg_id)
+        if stream is None:
+            builder = {
+                i: b for i, b in self._builders_by_id.items() if i in _STREAM_MSG_IDS.values()
+            }.get(msg_id)
+            if builder is None:
+                return mavlink2.MAV_RESULT_FAILED
+            name = next(n for n, i in _STREAM_MSG_IDS.items() if i == msg_id)
+            stream = _Stream(name, msg_id, 0.0, builder)
+            self._streams[msg_id] = stream
+            self._default_periods[msg_id] = math.inf
+        if interval_us < 0:
+            stream.period_s = math.inf
+        elif interval_us == 0:
+            stream.period_s = self._default_periods[msg_id]
+        else:
+            stream.period_s = max(interval_us * 1e-6, 0.002)
+        stream.next_due_s = self._t_s
+        return mavlink2.MAV_RESULT_ACCEPTED
+
+    # ------------------------------------------------------------------ tx
+    def _statustext(self, severity: int, text: str) -> None:
+        self.counters["tx_statustext"] += 1
+        log.info("STATUSTEXT[%d] %s", severity, text)
+        self._outbox.append(
+            mavlink2.MAVLink_statustext_message(severity, text[:50].encode(), 0, 0)
+        )
+
+    def _emit_streams(self, now_s: float) -> None:
+        for s in self._streams.values():
+            if not math.isfinite(s.period_s) or now_s < s.next_due_s:
+                continue
+            self._outbox.append(s.builder(now_s))
+            self.counters[f"tx_{s.name}"] += 1
+            nxt = s.next_due_s + s.period_s
+            s.next_due_s = nxt if nxt > now_s - s.period_s else now_s + s.period_s
+            if s.next_due_s <= now_s:
+                s.next_due_s = now_s + s.period_s
+
+    def _boot_ms(self, now_s: float) -> int:
+        return int(max(0.0, now_s - self._boot_s) * 1000.0) & 0xFFFFFFFF
+
+    def _msg_heartbeat(self, now_s: float) -> Any:
+        base = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        mode = self._nav_mode
+        if self._armed:
+            base |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+        if mode.main_mode in (PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD):
+            base |= mavlink2.MAV_MODE_FLAG_AUTO_ENABLED | mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED
+        if mode.main_mode in (
+            PX4_MAIN_POSCTL,
+            PX4_MAIN_ALTCTL,
+            PX4_MAIN_MANUAL,
+            PX4_MAIN_STABILIZED,
+            PX4_MAIN_ACRO,
+        ):
+            base |= mavlink2.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+        if mode.main_mode not in (PX4_MAIN_MANUAL, PX4_MAIN_ACRO):
+            base |= mavlink2.MAV_MODE_FLAG_STABILIZE_ENABLED
+        if self._failsafe_active and self._failsafe_action_done:
+            status = mavlink2.MAV_STATE_CRITICAL
+        elif self._armed:
+            status = mavlink2.MAV_STATE_ACTIVE
+        else:
+            status = mavlink2.MAV_STATE_STANDBY
+        return mavlink2.MAVLink_heartbeat_message(
+            mavlink2.MAV_TYPE_QUADROTOR,
+            mavlink2.MAV_AUTOPILOT_PX4,
+            base,
+            mode.custom_mode,
+            status,
+            3,
+        )
+
+    def _msg_sys_status(self, now_s: float) -> Any:
+        sensors = (
+            mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO
+            | mavlink2.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+            | mavlink2.MAV_SYS_STATUS_SENSOR_3D_MAG
+            | mavlink2.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+            | mavlink2.MAV_SYS_STATUS_SENSOR_GPS
+            | mavlink2.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+            | mavlink2.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+            | mavlink2.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+            | mavlink2.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+            | mavlink2.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+            | mavlink2.MAV_SYS_STATUS_AHRS
+            | mavlink2.MAV_SYS_STATUS_SENSOR_BATTERY
+            | mavlink2.MAV_SYS_STATUS_PREARM_CHECK
+        )
+        health = sensors
+        if not self.estimator_ready(now_s):
+            health &= ~(mavlink2.MAV_SYS_STATUS_AHRS | mavlink2.MAV_SYS_STATUS_PREARM_CHECK)
+        return mavlink2.MAVLink_sys_status_message(
+            sensors, sensors, health, 200, 16200, 500, 95, 0, 0, 0, 0, 0, 0, 0, 0, 0
+        )
+
+    def _msg_extended_sys_state(self, now_s: float) -> Any:
+        return mavlink2.MAVLink_extended_sys_state_message(
+            mavlink2.MAV_VTOL_STATE_MC, int(self._landed_state())
+        )
+
+    def _msg_local_position_ned(self, now_s: float) -> Any:
+        est = self.vehicle.estimate()
+        p = np.asarray(est.position_ned_m, dtype=float)
+        v = np.asarray(est.velocity_ned_mps, dtype=float)
+        return mavlink2.MAVLink_local_position_ned_message(
+            self._boot_ms(now_s), p[0], p[1], p[2], v[0], v[1], v[2]
+        )
+
+    def _msg_attitude(self, now_s: float) -> Any:
+        s = self.vehicle.state
+        rates = np.asarray(s.angular_velocity_body_radps, dtype=float)
+        return mavlink2.MAVLink_attitude_message(
+            self._boot_ms(now_s),
+            float(s.roll_rad),
+            float(s.pitch_rad),
+            _wrap_pi(float(s.yaw_rad)),
+            float(rates[0]),
+            float(rates[1]),
+            float(rates[2]),
+        )
+
+    def _msg_global_position_int(self, now_s: float) -> Any:
+        cfg = self.config
+        est = self.vehicle.estimate()
+        p = np.asarray(est.position_ned_m, dtype=float)
+        v = np.asarray(est.velocity_ned_mps, dtype=float)
+        lat, lon, alt = ned_to_geodetic(cfg.home_lat_deg, cfg.home_lon_deg, cfg.home_alt_amsl_m, p)
+        hdg = math.degrees(self._truth_yaw()) % 360.0
+        return mavlink2.MAVLink_global_position_int_message(
+            self._boot_ms(now_s),
+            round(lat * 1e7),
+            round(lon * 1e7),
+            round(alt * 1000.0),
+            round(-p[2] * 1000.0),
+            int(np.clip(round(v[0] * 100.0), -32768, 32767)),
+            int(np.clip(round(v[1] * 100.0), -32768, 32767)),
+            int(np.clip(round(v[2] * 100.0), -32768, 32767)),
+            round(hdg * 100.0) % 36000,
+        )
+
+    def _msg_home_position(self, now_s: float) -> Any:
+        cfg = self.config
+        return mavlink2.MAVLink_home_position_message(
+            round(cfg.home_lat_deg * 1e7),
+            round(cfg.home_lon_deg * 1e7),
+            round(cfg.home_alt_amsl_m * 1000.0),
+            0.0,
+            0.0,
+            0.0,
+            [1.0, 0.0, 0.0, 0.0],
+            0.0,
+            0.0,
+            0.0,
+            int(max(0.0, now_s - self._boot_s) * 1e6),
+        )
+
+    def _msg_autopilot_version(self, now_s: float) -> Any:
+        caps = (
+            mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+            | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+            | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+            | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+            | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+            | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
+            | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+            | mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+        )
+        uid = 0x5AFE_F011_0000_0000 | self.config.system_id
+        return mavlink2.MAVLink_autopilot_version_message(
+            caps,
+            _PX4_SW_VERSION,
+            _PX4_SW_VERSION,
+            0,
+            0,
+            list(b"safefoll"),
+            [0] * 8,
+            [0] * 8,
+            0,
+            0,
+            uid,
+            [0] * 18,
+        )
+
+
+def _mode_label(mode: FlightMode) -> str:
+    return {
+        FlightMode.POSCTL: "Position",
+        FlightMode.ALTCTL: "Altitude",
+        FlightMode.AUTO_LOITER: "Hold",
+        FlightMode.AUTO_LAND: "Land",
+        FlightMode.AUTO_RTL: "Return",
+        FlightMode.AUTO_TAKEOFF: "Takeoff",
+        FlightMode.OFFBOARD: "Offboard",
+    }.get(mode, mode.name.title())
