@@ -12,6 +12,7 @@ No other file spells a key by hand: services, tools and tests call :class:`Keys`
 | ``<p>/<follower>/telemetry`` | VehicleState from the autopilot |
 | ``<p>/<follower>/status/<service>`` | ServiceStatus |
 | ``<p>/config/<follower>/localisation`` | SourceSelection (put / query) |
+| ``<p>/<follower>/operator`` | OperatorRequest (land / follow / hold, to the bridge) |
 | ``<p>/alive/<service>/<instance>`` | liveliness token |
 """
 
@@ -85,6 +86,9 @@ class Keys:
     def status(self, follower: str, service: str) -> str:
         f = _vehicle(follower, allow_wildcard=True)
         return f"{self.prefix}/{f}/status/{check_chunk(service, 'service', allow_wildcard=True)}"
+
+    def operator(self, follower: str) -> str:
+        return f"{self.prefix}/{_vehicle(follower, allow_wildcard=True)}/operator"
 
     def config_localisation(self, follower: str) -> str:
         return f"{self.prefix}/config/{_vehicle(follower, allow_wildcard=True)}/localisation"

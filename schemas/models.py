@@ -158,6 +158,7 @@ class VelocityCommand(Message):
 class FilterStatus(StrEnum):
     UNCHANGED = "unchanged"  # u_des already safe, passed through exactly
     FILTERED = "filtered"  # QP modified u_des
+    RETREAT_COINCIDENT = "retreat_coincident"  # vehicles at one point: climb (deterministic)
     RETREAT_INFEASIBLE = "retreat_infeasible"  # constraints could not all hold: best retreat
     RETREAT_SOLVER_ERROR = "retreat_solver_error"
     RETREAT_BAD_INPUT = "retreat_bad_input"
@@ -220,6 +221,17 @@ class SourceSelection(Message):
     requested_by: str = Field(default="", max_length=128)
 
 
+class OperatorRequest(Message):
+    """An operator's request to the MAVLink bridge (not a velocity: those come only from the
+    safety filter)."""
+
+    SCHEMA_NAME: ClassVar[str] = "OperatorRequest"
+
+    follower: Name
+    action: Literal["land", "follow", "hold"]
+    requested_by: str = Field(default="", max_length=128)
+
+
 ALL_MESSAGES: tuple[type[Message], ...] = (
     VehicleState,
     PoseEstimate,
@@ -228,4 +240,5 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     SafeCommand,
     ServiceStatus,
     SourceSelection,
+    OperatorRequest,
 )

@@ -21,14 +21,14 @@ import os
 from collections import Counter, deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink2
 
-from services.sim.vehicle import MulticopterModel  # noqa: E402
+from services.sim.vehicle import MulticopterModel
 
 __all__ = [
     "AutopilotConfig",
@@ -344,6 +344,7 @@ class Px4AutopilotCore:
         self._failsafe_action_done = False
 
         self._estimator_ready_announced = False
+        self._statustext_id = 0
         self._streams: dict[int, _Stream] = {}
         builders: dict[str, Callable[[float], Any]] = {
             "HEARTBEAT": self._msg_heartbeat,
@@ -703,8 +704,10 @@ class Px4AutopilotCore:
                 vz_down_max=cfg.z_vel_max_down_mps,
             )
         elif mode is FlightMode.AUTO_LAND:
-            tgt = self._hold_target_ned_m if self._hold_target_ned_m is not None else (
-                self._est_position()
+            tgt = (
+                self._hold_target_ned_m
+                if self._hold_target_ned_m is not None
+                else (self._est_position())
             )
             v = self._position_controller(tgt, vz_up_max=0.0, vz_down_max=0.0)
             v[2] = 0.0 if self._landed() else cfg.land_speed_mps
@@ -777,9 +780,7 @@ class Px4AutopilotCore:
         if frame == mavlink2.MAV_FRAME_LOCAL_NED:
             pos = np.array([pick(_TM_X, msg.x), pick(_TM_Y, msg.y), pick(_TM_Z, msg.z)])
             vel = np.array([pick(_TM_VX, msg.vx), pick(_TM_VY, msg.vy), pick(_TM_VZ, msg.vz)])
-            acc = np.array(
-                [pick(_TM_AX, msg.afx), pick(_TM_AY, msg.afy), pick(_TM_AZ, msg.afz)]
-            )
+            acc = np.array([pick(_TM_AX, msg.afx), pick(_TM_AY, msg.afy), pick(_TM_AZ, msg.afz)])
         elif frame == mavlink2.MAV_FRAME_BODY_NED:
             yaw = self._truth_yaw()
             c, s = math.cos(yaw), math.sin(yaw)
@@ -813,7 +814,9 @@ class Px4AutopilotCore:
             return
         if not (has_p or has_v or has_a):
             self.counters["rx_setpoint_invalid"] += 1
-            self._statustext(mavlink2.MAV_SEVERITY_CRITICAL, "SET_POSITION_TARGET_LOCAL_NED invalid")
+            self._statustext(
+                mavlink2.MAV_SEVERITY_CRITICAL, "SET_POSITION_TARGET_LOCAL_NED invalid"
+            )
             return
         sp = OffboardSetpoint(
             t_s=now_s,
@@ -854,7 +857,7 @@ class Px4AutopilotCore:
     def _rx_heartbeat(self, msg: Any) -> None:
         self.counters["rx_heartbeat"] += 1
 
-    _rx_handlers: dict[str, Callable[[Px4AutopilotCore, Any], None]] = {
+    _rx_handlers: ClassVar[dict[str, Callable[[Px4AutopilotCore, Any], None]]] = {
         "SET_POSITION_TARGET_LOCAL_NED": _rx_set_position_target_local_ned,
         "COMMAND_LONG": _rx_command_long,
         "COMMAND_INT": _rx_command_int,
@@ -1033,9 +1036,18 @@ class Px4AutopilotCore:
     def _statustext(self, severity: int, text: str) -> None:
         self.counters["tx_statustext"] += 1
         log.info("STATUSTEXT[%d] %s", severity, text)
-        self._outbox.append(
-            mavlink2.MAVLink_statustext_message(severity, text[:50].encode(), 0, 0)
-        )
+        data = text.encode("utf-8", "replace")
+        if len(data) <= 50:
+            self._outbox.append(mavlink2.MAVLink_statustext_message(severity, data, 0, 0))
+            return
+        # MAVLink 2 STATUSTEXT chunking: same id, increasing chunk_seq (max 50 bytes each)
+        self._statustext_id = self._statustext_id % 0xFFFF + 1
+        for seq, i in enumerate(range(0, len(data), 50)):
+            self._outbox.append(
+                mavlink2.MAVLink_statustext_message(
+                    severity, data[i : i + 50], self._statustext_id, seq
+                )
+            )
 
     def _emit_streams(self, now_s: float) -> None:
         for s in self._streams.values():
@@ -1121,15 +1133,14 @@ class Px4AutopilotCore:
 
     def _msg_attitude(self, now_s: float) -> Any:
         s = self.vehicle.state
-        rates = np.asarray(s.angular_velocity_body_radps, dtype=float)
         return mavlink2.MAVLink_attitude_message(
             self._boot_ms(now_s),
             float(s.roll_rad),
             float(s.pitch_rad),
             _wrap_pi(float(s.yaw_rad)),
-            float(rates[0]),
-            float(rates[1]),
-            float(rates[2]),
+            float(s.rollspeed_radps),
+            float(s.pitchspeed_radps),
+            float(s.yawspeed_radps),
         )
 
     def _msg_global_position_int(self, now_s: float) -> Any:

@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 from schemas import (
     ALL_MESSAGES,
     FilterStatus,
+    OperatorRequest,
     Keys,
     PayloadError,
     PayloadErrorKind,
@@ -96,6 +97,10 @@ STRATEGIES = {
         stamp=stamps, seq=seqs, service=names, instance=names,
         state=st.sampled_from(ServiceState), detail=st.text(max_size=100), uptime_s=nonneg,
         counters=st.dictionaries(st.text(max_size=20), st.integers(-(2**40), 2**40), max_size=5),
+    ),
+    OperatorRequest: st.builds(
+        OperatorRequest, stamp=stamps, seq=seqs, follower=names,
+        action=st.sampled_from(["land", "follow", "hold"]), requested_by=st.text(max_size=128),
     ),
     SourceSelection: st.builds(
         SourceSelection, stamp=stamps, seq=seqs, follower=names, source=names,
@@ -206,7 +211,7 @@ def test_that_every_key_is_built_under_the_prefix() -> None:
     built = [
         keys.truth("target"), keys.pose("target", "gps"), keys.track("f1", "target"),
         keys.cmd_desired("f1"), keys.cmd_safe("f1"), keys.telemetry("f1"),
-        keys.status("f1", "tracker"), keys.config_localisation("f1"), keys.alive("sim", "sim-1"),
+        keys.status("f1", "tracker"), keys.config_localisation("f1"), keys.operator("f1"), keys.alive("sim", "sim-1"),
     ]
     assert all(k.startswith("lab/site-2/") for k in built)
     assert len(set(built)) == len(built)

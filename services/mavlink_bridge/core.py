@@ -1,0 +1,382 @@
+"""Pure core of the MAVLink bridge: the offboard state machine and the command gate.
+
+No sockets, no clocks: the shell feeds it what the autopilot said (:class:`AutopilotView`), the
+latest safe command with its arrival time, operator requests and ``now``; each :meth:`tick`
+returns the one setpoint to stream and the MAVLink commands to send. Everything here follows
+PX4's documented offboard behaviour (docs.px4.io, "Offboard Mode"): a setpoint stream must be
+running before OFFBOARD is requested and must never stop while in it.
+
+Flight sequence: CONNECTING → PRESTREAM → OFFBOARD_REQUEST → ARMING → TAKEOFF → FOLLOW →
+LANDING → LANDED. Side states: HOLD (the safe command went stale: brake, then ask PX4 to hold,
+resume when fresh commands return) and FAILED (a step timed out; the bridge asks for hold).
+
+The command gate: a velocity from the safety filter reaches the autopilot only if it is
+fresh — its ``stamp`` (when its inputs were true) and its arrival are both within the deadline
+— and its sequence number moves forward. Otherwise the bridge streams zero velocity (brake) and
+after ``hold_after_s`` switches PX4 to AUTO.LOITER. The only setpoints the bridge makes itself
+are zero (brake/hold) and the vertical take-off climb above the start point.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+from pydantic import BaseModel, ConfigDict, Field
+
+# PX4 custom main modes and AUTO sub-modes (px4_custom_mode.h).
+PX4_MAIN_MANUAL = 1
+PX4_MAIN_POSCTL = 3
+PX4_MAIN_AUTO = 4
+PX4_MAIN_OFFBOARD = 6
+PX4_SUB_AUTO_TAKEOFF = 2
+PX4_SUB_AUTO_LOITER = 3
+PX4_SUB_AUTO_LAND = 6
+
+MAV_CMD_NAV_LAND = 21
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+MAV_RESULT_ACCEPTED = 0
+MAV_RESULT_IN_PROGRESS = 5
+
+LANDED_UNDEFINED = 0
+LANDED_ON_GROUND = 1
+LANDED_IN_AIR = 2
+LANDED_TAKEOFF = 3
+LANDED_LANDING = 4
+
+
+def px4_mode_name(main_mode: int, sub_mode: int) -> str:
+    """Human name of a PX4 custom mode, e.g. ``OFFBOARD`` or ``AUTO.LOITER``."""
+    mains = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
+             7: "STABILIZED", 8: "RATTITUDE"}
+    subs = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND"}
+    name = mains.get(main_mode, f"MODE{main_mode}")
+    if main_mode == PX4_MAIN_AUTO:
+        name += "." + subs.get(sub_mode, str(sub_mode))
+    return name
+
+
+def decode_px4_custom_mode(custom_mode: int) -> tuple[int, int]:
+    """(main_mode, sub_mode) of a HEARTBEAT custom_mode: ``(sub << 24) | (main << 16)``."""
+    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+
+
+class BridgeConfig(BaseModel):
+    """Bridge behaviour; every deadline is named with the reason it exists."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    setpoint_rate_hz: float = Field(20.0, ge=5.0, le=200.0, description="PX4 needs > 2 Hz")
+    prestream_s: float = Field(1.0, ge=0.3, le=10.0, description="stream before OFFBOARD")
+    takeoff_altitude_m: float = Field(10.0, gt=0.5, le=120.0, description="above start, m")
+    takeoff_climb_mps: float = Field(1.5, gt=0.1, le=3.0, description="climb speed (PX4 MPC_TKO_SPEED)")
+    takeoff_timeout_s: float = Field(40.0, gt=0.0)
+    auto_takeoff: bool = Field(True, description="arm and take off on start")
+    auto_follow: bool = Field(True, description="follow cmd/safe once at altitude")
+    cmd_deadline_s: float = Field(
+        0.3, gt=0.0, le=5.0, description="a safe command older than this is never forwarded"
+    )
+    hold_after_s: float = Field(1.0, ge=0.0, le=30.0, description="brake this long, then HOLD")
+    resume_after_s: float = Field(0.5, ge=0.0, le=30.0, description="fresh commands before resuming")
+    ack_timeout_s: float = Field(1.5, gt=0.0, le=10.0, description="per COMMAND_LONG attempt")
+    mode_switch_timeout_s: float = Field(5.0, gt=0.0, le=60.0)
+    arm_timeout_s: float = Field(
+        120.0, gt=0.0, le=600.0, description="real PX4 refuses to arm ~45 s after boot"
+    )
+    arm_retry_s: float = Field(1.0, gt=0.0, le=30.0)
+    heartbeat_timeout_s: float = Field(3.0, gt=0.0, le=30.0, description="autopilot lost after")
+    land_timeout_s: float = Field(60.0, gt=0.0)
+
+
+class Phase(StrEnum):
+    CONNECTING = "connecting"
+    PRESTREAM = "prestream"
+    OFFBOARD_REQUEST = "offboard_request"
+    ARMING = "arming"
+    TAKEOFF = "takeoff"
+    FOLLOW = "follow"
+    HOLD = "hold"
+    LANDING = "landing"
+    LANDED = "landed"
+    FAILED = "failed"
+
+
+class SetpointSource(StrEnum):
+    FILTER = "filter"  # a fresh cmd/safe velocity
+    BRAKE = "brake"  # zero velocity made by the bridge
+    CLIMB = "climb"  # vertical take-off climb made by the bridge
+
+
+@dataclass
+class AutopilotView:
+    """What the autopilot last told us (filled by the shell from MAVLink)."""
+
+    heartbeat_mono_s: float = -math.inf
+    armed: bool = False
+    main_mode: int = 0
+    sub_mode: int = 0
+    landed_state: int = LANDED_UNDEFINED
+    altitude_m: float | None = None  # -z of LOCAL_POSITION_NED
+    statustexts: list[str] = field(default_factory=list)  # newest last, bounded by the shell
+
+    @property
+    def mode_name(self) -> str:
+        return px4_mode_name(self.main_mode, self.sub_mode)
+
+    def in_mode(self, main: int, sub: int | None = None) -> bool:
+        return self.main_mode == main and (sub is None or self.sub_mode == sub)
+
+
+@dataclass(frozen=True)
+class SafeVelocity:
+    """The part of a SafeCommand the gate needs."""
+
+    seq: int
+    stamp_s: float  # Unix time its inputs were true
+    valid_for_s: float
+    velocity_ned_mps: tuple[float, float, float]
+    input_stamp_s: float
+
+
+@dataclass(frozen=True)
+class CommandRequest:
+    """A COMMAND_LONG for the shell to send (params 1..7)."""
+
+    command: int
+    params: tuple[float, float, float, float, float, float, float]
+    reason: str
+
+
+@dataclass
+class TickOutput:
+    phase: Phase
+    setpoint_ned_mps: tuple[float, float, float]
+    setpoint_source: SetpointSource
+    commands: list[CommandRequest]
+    forwarded: SafeVelocity | None = None  # the filter command sent this tick, if any
+    detail: str = ""
+
+
+@dataclass
+class _Pending:
+    request: CommandRequest
+    sent_mono_s: float
+    result: int | None = None
+
+
+def set_mode_command(main: int, sub: int = 0, reason: str = "") -> CommandRequest:
+    # PX4 reads param2 = main mode and param3 = sub mode, not the packed custom_mode.
+    return CommandRequest(
+        MAV_CMD_DO_SET_MODE,
+        (float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub), 0, 0, 0, 0),
+        reason or f"set mode {px4_mode_name(main, sub)}",
+    )
+
+
+ARM = CommandRequest(MAV_CMD_COMPONENT_ARM_DISARM, (1, 0, 0, 0, 0, 0, 0), "arm")
+DISARM = CommandRequest(MAV_CMD_COMPONENT_ARM_DISARM, (0, 0, 0, 0, 0, 0, 0), "disarm")
+LAND = CommandRequest(MAV_CMD_NAV_LAND, (0, 0, 0, math.nan, math.nan, math.nan, math.nan), "land")
+HOLD = set_mode_command(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER, "hold (AUTO.LOITER)")
+OFFBOARD = set_mode_command(PX4_MAIN_OFFBOARD, 0, "OFFBOARD")
+ZERO = (0.0, 0.0, 0.0)
+
+
+class OffboardStateMachine:
+    """The bridge's flight logic; see the module docstring."""
+
+    def __init__(self, config: BridgeConfig) -> None:
+        self.config = config
+        self.phase = Phase.CONNECTING
+        self.detail = ""
+        self._phase_mono_s = 0.0
+        self._pending: _Pending | None = None
+        self._start_altitude_m: float | None = None
+        self._last_forwarded_seq = -1
+        self._stale_since_mono_s: float | None = None
+        self._fresh_since_mono_s: float | None = None
+        self._hold_requested = False
+        self._land_requested = False
+        self._last_arm_attempt_mono_s = -math.inf
+        self.arm_refusals: list[str] = []
+        self.counters: dict[str, int] = {
+            "setpoints.filter": 0, "setpoints.brake": 0, "setpoints.climb": 0,
+            "cmd.stale_blocked": 0, "cmd.replay_blocked": 0, "cmd.future_blocked": 0,
+        }
+
+    # ---- inputs from the shell --------------------------------------------------------------
+
+    def on_ack(self, command: int, result: int) -> None:
+        if self._pending is not None and self._pending.request.command == command:
+            self._pending.result = result
+
+    def request_land(self) -> None:
+        self._land_requested = True
+
+    def request_follow(self) -> None:
+        """Operator asks to (re)start following after a HOLD or FAILED."""
+        if self.phase in {Phase.HOLD, Phase.FAILED}:
+            self._enter(Phase.HOLD, self._phase_mono_s, "operator asked to resume")
+            self._stale_since_mono_s = None
+
+    # ---- helpers ----------------------------------------------------------------------------
+
+    def _enter(self, phase: Phase, now_mono_s: float, detail: str = "") -> None:
+        self.phase = phase
+        self.detail = detail
+        self._phase_mono_s = now_mono_s
+        self._pending = None
+
+    def _in_phase_s(self, now_mono_s: float) -> float:
+        return now_mono_s - self._phase_mono_s
+
+    def _command(self, request: CommandRequest, now_mono_s: float) -> list[CommandRequest]:
+        """Send ``request`` unless one is already waiting for its ACK (then retry on timeout)."""
+        p = self._pending
+        if p is not None and p.request == request and p.result is None:
+            if now_mono_s - p.sent_mono_s < self.config.ack_timeout_s:
+                return []
+        self._pending = _Pending(request, now_mono_s)
+        return [request]
+
+    def gate(self, cmd: SafeVelocity | None, arrival_mono_s: float, now_mono_s: float,
+             now_unix_s: float) -> SafeVelocity | None:
+        """The command gate: the safe command if it may reach the autopilot now, else None."""
+        if cmd is None:
+            return None
+        deadline = min(self.config.cmd_deadline_s, cmd.valid_for_s or self.config.cmd_deadline_s)
+        age_s = now_unix_s - cmd.stamp_s
+        if age_s > deadline or now_mono_s - arrival_mono_s > deadline:
+            self.counters["cmd.stale_blocked"] += 1
+            return None
+        if age_s < -deadline:  # from the future: a clock is wrong; trust nothing
+            self.counters["cmd.future_blocked"] += 1
+            return None
+        if cmd.seq < self._last_forwarded_seq:
+            self.counters["cmd.replay_blocked"] += 1
+            return None
+        if not all(math.isfinite(v) for v in cmd.velocity_ned_mps):
+            return None
+        return cmd
+
+    # ---- the tick ---------------------------------------------------------------------------
+
+    def tick(self, now_mono_s: float, now_unix_s: float, ap: AutopilotView,
+             cmd: SafeVelocity | None, cmd_arrival_mono_s: float) -> TickOutput:
+        c = self.config
+        commands: list[CommandRequest] = []
+        setpoint, source = ZERO, SetpointSource.BRAKE
+        fresh = self.gate(cmd, cmd_arrival_mono_s, now_mono_s, now_unix_s)
+        ap_alive = now_mono_s - ap.heartbeat_mono_s <= c.heartbeat_timeout_s
+        forwarded: SafeVelocity | None = None
+
+        if self._land_requested and self.phase not in {Phase.LANDING, Phase.LANDED}:
+            self._land_requested = False
+            if ap.armed:
+                self._enter(Phase.LANDING, now_mono_s, "land requested")
+            else:
+                self._enter(Phase.LANDED, now_mono_s, "land requested while disarmed")
+
+        ph = self.phase
+        if ph is Phase.CONNECTING:
+            if ap_alive:
+                self._enter(Phase.PRESTREAM, now_mono_s, "autopilot heartbeat seen")
+        elif ph is Phase.PRESTREAM:
+            if c.auto_takeoff and self._in_phase_s(now_mono_s) >= c.prestream_s:
+                self._enter(Phase.OFFBOARD_REQUEST, now_mono_s)
+        elif ph is Phase.OFFBOARD_REQUEST:
+            if ap.in_mode(PX4_MAIN_OFFBOARD):
+                self._enter(Phase.ARMING, now_mono_s, "in OFFBOARD")
+            elif self._in_phase_s(now_mono_s) > c.mode_switch_timeout_s:
+                self._enter(Phase.FAILED, now_mono_s, f"OFFBOARD not entered (mode {ap.mode_name})")
+            else:
+                commands += self._command(OFFBOARD, now_mono_s)
+        elif ph is Phase.ARMING:
+            if ap.armed:
+                self._start_altitude_m = ap.altitude_m or 0.0
+                self._enter(Phase.TAKEOFF, now_mono_s, "armed")
+            elif self._in_phase_s(now_mono_s) > c.arm_timeout_s:
+                reasons = "; ".join(self.arm_refusals[-3:]) or "no reason given"
+                self._enter(Phase.FAILED, now_mono_s, f"arming refused until timeout: {reasons}")
+            elif not ap.in_mode(PX4_MAIN_OFFBOARD):
+                self._enter(Phase.OFFBOARD_REQUEST, now_mono_s, "left OFFBOARD while arming")
+            elif now_mono_s - self._last_arm_attempt_mono_s >= c.arm_retry_s:
+                self._last_arm_attempt_mono_s = now_mono_s
+                self._pending = None
+                commands += self._command(ARM, now_mono_s)
+        elif ph is Phase.TAKEOFF:
+            target = (self._start_altitude_m or 0.0) + c.takeoff_altitude_m
+            alt = ap.altitude_m if ap.altitude_m is not None else 0.0
+            error = target - alt
+            if error < 0.3:
+                self._enter(Phase.FOLLOW if c.auto_follow else Phase.HOLD, now_mono_s,
+                            f"at {alt:.1f} m")
+                self._stale_since_mono_s = None
+            elif self._in_phase_s(now_mono_s) > c.takeoff_timeout_s:
+                self._enter(Phase.FAILED, now_mono_s, f"take-off stuck at {alt:.1f} m")
+            elif not ap.armed:
+                self._enter(Phase.FAILED, now_mono_s, "disarmed during take-off")
+            else:
+                # NED: climbing is negative z velocity; slow down over the last metre.
+                setpoint = (0.0, 0.0, -min(c.takeoff_climb_mps, max(0.3, error)))
+                source = SetpointSource.CLIMB
+        elif ph is Phase.FOLLOW:
+            if fresh is not None and ap.in_mode(PX4_MAIN_OFFBOARD):
+                setpoint, source, forwarded = fresh.velocity_ned_mps, SetpointSource.FILTER, fresh
+                self._stale_since_mono_s = None
+            else:
+                if self._stale_since_mono_s is None:
+                    self._stale_since_mono_s = now_mono_s
+                stale_s = now_mono_s - self._stale_since_mono_s
+                if not ap.in_mode(PX4_MAIN_OFFBOARD):
+                    self._enter(Phase.HOLD, now_mono_s, f"autopilot left OFFBOARD ({ap.mode_name})")
+                elif stale_s >= c.hold_after_s:
+                    self._enter(Phase.HOLD, now_mono_s, f"no fresh cmd/safe for {stale_s:.1f} s")
+        elif ph is Phase.HOLD:
+            if not ap.in_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER) and not self._fresh_ok(
+                fresh, now_mono_s
+            ):
+                commands += self._command(HOLD, now_mono_s)
+            if c.auto_follow and self._fresh_ok(fresh, now_mono_s) and ap.armed:
+                if ap.in_mode(PX4_MAIN_OFFBOARD):
+                    self._enter(Phase.FOLLOW, now_mono_s, "fresh commands again")
+                else:
+                    commands += self._command(OFFBOARD, now_mono_s)
+        elif ph is Phase.LANDING:
+            if ap.landed_state == LANDED_ON_GROUND and not ap.armed:
+                self._enter(Phase.LANDED, now_mono_s, "landed and disarmed")
+            elif ap.landed_state == LANDED_ON_GROUND and self._in_phase_s(now_mono_s) > 3.0:
+                commands += self._command(DISARM, now_mono_s)
+            elif self._in_phase_s(now_mono_s) > c.land_timeout_s:
+                self._enter(Phase.FAILED, now_mono_s, "landing timed out")
+            elif not ap.in_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND):
+                commands += self._command(LAND, now_mono_s)
+        elif ph is Phase.FAILED:
+            if ap.armed and not ap.in_mode(PX4_MAIN_AUTO):
+                commands += self._command(HOLD, now_mono_s)
+
+        # Track how long fresh commands have been arriving (for resuming after HOLD).
+        if fresh is not None:
+            if self._fresh_since_mono_s is None:
+                self._fresh_since_mono_s = now_mono_s
+        else:
+            self._fresh_since_mono_s = None
+
+        if forwarded is not None:
+            self._last_forwarded_seq = forwarded.seq
+        self.counters[f"setpoints.{source.value}"] += 1
+        return TickOutput(self.phase, setpoint, source, commands, forwarded, self.detail)
+
+    def _fresh_ok(self, fresh: SafeVelocity | None, now_mono_s: float) -> bool:
+        return (
+            fresh is not None
+            and self._fresh_since_mono_s is not None
+            and now_mono_s - self._fresh_since_mono_s >= self.config.resume_after_s
+        )
+
+    def on_statustext(self, text: str) -> None:
+        if self.phase is Phase.ARMING and ("arm" in text.lower() or "denied" in text.lower()):
+            self.arm_refusals.append(text)
+            del self.arm_refusals[:-10]

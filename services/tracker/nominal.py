@@ -1,0 +1,172 @@
+"""Nominal following law: the velocity the follower would like before the safety filter.
+
+``r = p_t − p_f``, ``λ = |r|``, ``n = r/λ`` (NED, metres).
+
+- ``paper``: ``u = k·r`` with ``k = v_max_gain_1ps`` (the paper's law; no stand-off, it drives
+  at the target and leaves distance keeping to the CBF).
+- ``follow``: ``u = k_ff·v_t + k_d·(λ − d_follow)·n + k_path·(I − nnᵀ)(p_ref − p_f)``:
+  target-velocity feed-forward, a P on the distance error to the stand-off ``d_follow ≥ d_min``
+  along n, and optionally a lateral/vertical P toward ``p_ref = p_t − d_follow·w``, a point on
+  the target's path behind it (``w`` blends from n to the target's direction of travel as its
+  speed rises). The path term acts only across n, so it never drives the follower at the target;
+  if the follower is exactly ahead of the target on its path the term vanishes (the law does
+  not try to circle round; the safety filter keeps the distance either way).
+
+Limits (both laws unless ``apply_limits`` is false): horizontal speed ``≤ v_xy_max_mps``
+(scaled, direction kept), vertical clipped to PX4's ``MPC_Z_VEL_MAX_UP``/``_DN`` defaults (NED z
+down: ``−v_up_max ≤ u_z ≤ v_down_max``).
+
+Bad input (NaN/inf anywhere): :func:`nominal_command` does not raise; it returns zero velocity
+with ``valid=False`` and a ``reason`` — the caller (tracker service) publishes nothing or lets
+the safety filter brake, and counts it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+log = logging.getLogger(__name__)
+
+_EPS_M = 1e-9
+
+
+class NominalConfig(BaseModel):
+    """Parameters of the nominal following law."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    law: Literal["paper", "follow"] = Field(
+        default="follow", description="paper: u = k·r; follow: stand-off with feed-forward"
+    )
+    v_max_gain_1ps: float = Field(default=1.0, gt=0.0, description="paper law gain k (1/s)")
+    d_min_m: float = Field(default=3.0, gt=0.0, description="safety distance (m), for checks")
+    d_follow_m: float = Field(default=4.0, gt=0.0, description="stand-off distance (m)")
+    distance_gain_1ps: float = Field(
+        default=1.0, gt=0.0, description="P gain on λ − d_follow along n (1/s)"
+    )
+    feedforward_gain: float = Field(
+        default=1.0, ge=0.0, le=1.0, description="share of the target velocity fed forward"
+    )
+    path_gain_1ps: float = Field(
+        default=0.3, ge=0.0, description="P gain across n toward the target's path (1/s); 0: off"
+    )
+    path_speed_full_mps: float = Field(
+        default=1.0,
+        gt=0.0,
+        description="target speed at which the reference is fully behind it on its path (m/s)",
+    )
+    apply_limits: bool = Field(default=True, description="apply the speed limits below")
+    v_xy_max_mps: float = Field(default=5.0, gt=0.0, description="horizontal speed limit (m/s)")
+    v_up_max_mps: float = Field(default=3.0, gt=0.0, description="climb speed limit (m/s)")
+    v_down_max_mps: float = Field(default=1.5, gt=0.0, description="descent speed limit (m/s)")
+
+    @model_validator(mode="after")
+    def _stand_off_outside_d_min(self) -> NominalConfig:
+        if self.d_follow_m < self.d_min_m:
+            raise ValueError(f"d_follow_m ({self.d_follow_m}) must be >= d_min_m ({self.d_min_m})")
+        return self
+
+
+@dataclass(frozen=True, slots=True)
+class NominalCommand:
+    """The desired follower velocity and how it came about."""
+
+    velocity_ned_mps: np.ndarray  # (3,), always finite
+    valid: bool
+    saturated: bool  # a speed limit was active
+    distance_m: float  # λ (nan when invalid)
+    distance_error_m: float  # λ − d_follow (follow) or λ − d_min (paper); nan when invalid
+    reason: str = ""
+
+
+def _invalid(reason: str) -> NominalCommand:
+    return NominalCommand(np.zeros(3), False, False, math.nan, math.nan, reason)
+
+
+def apply_speed_limits(u_ned_mps: np.ndarray, config: NominalConfig) -> tuple[np.ndarray, bool]:
+    """Scale the horizontal part to ``v_xy_max``, clip the vertical part to the PX4 limits."""
+    u = u_ned_mps.copy()
+    saturated = False
+    speed_xy = math.hypot(u[0], u[1])
+    if speed_xy > config.v_xy_max_mps:
+        u[:2] *= config.v_xy_max_mps / speed_xy
+        saturated = True
+    if u[2] < -config.v_up_max_mps:
+        u[2] = -config.v_up_max_mps
+        saturated = True
+    elif u[2] > config.v_down_max_mps:
+        u[2] = config.v_down_max_mps
+        saturated = True
+    return u, saturated
+
+
+def nominal_command(
+    config: NominalConfig,
+    follower_position_ned_m: np.ndarray,
+    follower_velocity_ned_mps: np.ndarray,
+    target_position_ned_m: np.ndarray,
+    target_velocity_ned_mps: np.ndarray,
+) -> NominalCommand:
+    """The nominal velocity command (pure). Never raises on bad numbers: see module docstring.
+
+    ``follower_velocity_ned_mps`` is checked but not used by these laws (kept in the signature
+    so a lag-aware law can drop in without changing callers).
+    """
+    try:
+        p_f = np.asarray(follower_position_ned_m, dtype=float).reshape(3)
+        v_f = np.asarray(follower_velocity_ned_mps, dtype=float).reshape(3)
+        p_t = np.asarray(target_position_ned_m, dtype=float).reshape(3)
+        v_t = np.asarray(target_velocity_ned_mps, dtype=float).reshape(3)
+    except (TypeError, ValueError) as exc:
+        return _invalid(f"inputs must be 3-vectors: {exc}")
+    if not (
+        np.all(np.isfinite(p_f))
+        and np.all(np.isfinite(v_f))
+        and np.all(np.isfinite(p_t))
+        and np.all(np.isfinite(v_t))
+    ):
+        return _invalid("non-finite input")
+
+    r = p_t - p_f
+    lam = float(np.linalg.norm(r))
+    if config.law == "paper":
+        u = config.v_max_gain_1ps * r
+        err = lam - config.d_min_m
+    else:
+        err = lam - config.d_follow_m
+        u = config.feedforward_gain * v_t
+        if lam > _EPS_M:
+            n = r / lam
+            u = u + (config.distance_gain_1ps * err) * n
+            if config.path_gain_1ps > 0.0:
+                u = u + config.path_gain_1ps * _path_term(config, r, n, v_t)
+        # at λ = 0 there is no direction to keep distance along: feed-forward only; the
+        # safety filter owns the retreat.
+
+    saturated = False
+    if config.apply_limits:
+        u, saturated = apply_speed_limits(u, config)
+    if not np.all(np.isfinite(u)):  # overflow on huge but finite inputs
+        return _invalid("non-finite command")
+    return NominalCommand(u, True, saturated, lam, err)
+
+
+def _path_term(config: NominalConfig, r: np.ndarray, n: np.ndarray, v_t: np.ndarray) -> np.ndarray:
+    """Cross-n error to the point d_follow behind the target along its direction of travel."""
+    speed_t = float(np.linalg.norm(v_t))
+    if speed_t <= _EPS_M:
+        return np.zeros(3)
+    beta = min(1.0, speed_t / config.path_speed_full_mps)
+    w = (1.0 - beta) * n + beta * (v_t / speed_t)
+    w_norm = float(np.linalg.norm(w))
+    if w_norm <= 1e-6:  # follower straight ahead of the target: no preferred side
+        return np.zeros(3)
+    w /= w_norm
+    e = r - config.d_follow_m * w  # p_ref − p_f
+    return e - float(e @ n) * n
