@@ -50,8 +50,16 @@ LANDED_LANDING = 4
 
 def px4_mode_name(main_mode: int, sub_mode: int) -> str:
     """Human name of a PX4 custom mode, e.g. ``OFFBOARD`` or ``AUTO.LOITER``."""
-    mains = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
-             7: "STABILIZED", 8: "RATTITUDE"}
+    mains = {
+        1: "MANUAL",
+        2: "ALTCTL",
+        3: "POSCTL",
+        4: "AUTO",
+        5: "ACRO",
+        6: "OFFBOARD",
+        7: "STABILIZED",
+        8: "RATTITUDE",
+    }
     subs = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND"}
     name = mains.get(main_mode, f"MODE{main_mode}")
     if main_mode == PX4_MAIN_AUTO:
@@ -72,7 +80,9 @@ class BridgeConfig(BaseModel):
     setpoint_rate_hz: float = Field(20.0, ge=5.0, le=200.0, description="PX4 needs > 2 Hz")
     prestream_s: float = Field(1.0, ge=0.3, le=10.0, description="stream before OFFBOARD")
     takeoff_altitude_m: float = Field(10.0, gt=0.5, le=120.0, description="above start, m")
-    takeoff_climb_mps: float = Field(1.5, gt=0.1, le=3.0, description="climb speed (PX4 MPC_TKO_SPEED)")
+    takeoff_climb_mps: float = Field(
+        1.5, gt=0.1, le=3.0, description="climb speed (PX4 MPC_TKO_SPEED)"
+    )
     takeoff_timeout_s: float = Field(40.0, gt=0.0)
     auto_takeoff: bool = Field(True, description="arm and take off on start")
     auto_follow: bool = Field(True, description="follow cmd/safe once at altitude")
@@ -80,7 +90,9 @@ class BridgeConfig(BaseModel):
         0.3, gt=0.0, le=5.0, description="a safe command older than this is never forwarded"
     )
     hold_after_s: float = Field(1.0, ge=0.0, le=30.0, description="brake this long, then HOLD")
-    resume_after_s: float = Field(0.5, ge=0.0, le=30.0, description="fresh commands before resuming")
+    resume_after_s: float = Field(
+        0.5, ge=0.0, le=30.0, description="fresh commands before resuming"
+    )
     ack_timeout_s: float = Field(1.5, gt=0.0, le=10.0, description="per COMMAND_LONG attempt")
     mode_switch_timeout_s: float = Field(5.0, gt=0.0, le=60.0)
     arm_timeout_s: float = Field(
@@ -202,8 +214,12 @@ class OffboardStateMachine:
         self._last_arm_attempt_mono_s = -math.inf
         self.arm_refusals: list[str] = []
         self.counters: dict[str, int] = {
-            "setpoints.filter": 0, "setpoints.brake": 0, "setpoints.climb": 0,
-            "cmd.stale_blocked": 0, "cmd.replay_blocked": 0, "cmd.future_blocked": 0,
+            "setpoints.filter": 0,
+            "setpoints.brake": 0,
+            "setpoints.climb": 0,
+            "cmd.stale_blocked": 0,
+            "cmd.replay_blocked": 0,
+            "cmd.future_blocked": 0,
         }
 
     # ---- inputs from the shell --------------------------------------------------------------
@@ -233,16 +249,21 @@ class OffboardStateMachine:
         return now_mono_s - self._phase_mono_s
 
     def _command(self, request: CommandRequest, now_mono_s: float) -> list[CommandRequest]:
-        """Send ``request`` unless one is already waiting for its ACK (then retry on timeout)."""
+        """Send ``request``, then again every ``ack_timeout_s`` while its effect is not seen
+        (an ACCEPTED ACK alone proves nothing: PX4 accepts OFFBOARD and stays in AUTO)."""
         p = self._pending
-        if p is not None and p.request == request and p.result is None:
-            if now_mono_s - p.sent_mono_s < self.config.ack_timeout_s:
-                return []
+        if (
+            p is not None
+            and p.request == request
+            and now_mono_s - p.sent_mono_s < self.config.ack_timeout_s
+        ):
+            return []
         self._pending = _Pending(request, now_mono_s)
         return [request]
 
-    def gate(self, cmd: SafeVelocity | None, arrival_mono_s: float, now_mono_s: float,
-             now_unix_s: float) -> SafeVelocity | None:
+    def gate(
+        self, cmd: SafeVelocity | None, arrival_mono_s: float, now_mono_s: float, now_unix_s: float
+    ) -> SafeVelocity | None:
         """The command gate: the safe command if it may reach the autopilot now, else None."""
         if cmd is None:
             return None
@@ -263,8 +284,14 @@ class OffboardStateMachine:
 
     # ---- the tick ---------------------------------------------------------------------------
 
-    def tick(self, now_mono_s: float, now_unix_s: float, ap: AutopilotView,
-             cmd: SafeVelocity | None, cmd_arrival_mono_s: float) -> TickOutput:
+    def tick(
+        self,
+        now_mono_s: float,
+        now_unix_s: float,
+        ap: AutopilotView,
+        cmd: SafeVelocity | None,
+        cmd_arrival_mono_s: float,
+    ) -> TickOutput:
         c = self.config
         commands: list[CommandRequest] = []
         setpoint, source = ZERO, SetpointSource.BRAKE
@@ -311,8 +338,9 @@ class OffboardStateMachine:
             alt = ap.altitude_m if ap.altitude_m is not None else 0.0
             error = target - alt
             if error < 0.3:
-                self._enter(Phase.FOLLOW if c.auto_follow else Phase.HOLD, now_mono_s,
-                            f"at {alt:.1f} m")
+                self._enter(
+                    Phase.FOLLOW if c.auto_follow else Phase.HOLD, now_mono_s, f"at {alt:.1f} m"
+                )
                 self._stale_since_mono_s = None
             elif self._in_phase_s(now_mono_s) > c.takeoff_timeout_s:
                 self._enter(Phase.FAILED, now_mono_s, f"take-off stuck at {alt:.1f} m")
@@ -353,9 +381,8 @@ class OffboardStateMachine:
                 self._enter(Phase.FAILED, now_mono_s, "landing timed out")
             elif not ap.in_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND):
                 commands += self._command(LAND, now_mono_s)
-        elif ph is Phase.FAILED:
-            if ap.armed and not ap.in_mode(PX4_MAIN_AUTO):
-                commands += self._command(HOLD, now_mono_s)
+        elif ph is Phase.FAILED and ap.armed and not ap.in_mode(PX4_MAIN_AUTO):
+            commands += self._command(HOLD, now_mono_s)
 
         # Track how long fresh commands have been arriving (for resuming after HOLD).
         if fresh is not None:

@@ -251,6 +251,11 @@ class ServiceRuntime:
         with self._counter_lock:
             self._counters[name] += n
 
+    def set_gauges(self, values: dict[str, int]) -> None:
+        """Set counters to absolute values (figures owned by a core, mirrored into status)."""
+        with self._counter_lock:
+            self._counters.update({k: int(v) for k, v in values.items()})
+
     def counters(self) -> dict[str, int]:
         with self._counter_lock:
             return dict(self._counters)

@@ -1,0 +1,376 @@
+"""``safefollow service mavlink-bridge``: the only link to the autopilot.
+
+Thin shell around :mod:`services.mavlink_bridge.core`: a pymavlink connection (UDP by default,
+a serial device for hardware), a reader thread that turns MAVLink into an
+:class:`~services.mavlink_bridge.core.AutopilotView` and ``telemetry``, our own 1 Hz
+HEARTBEAT as an onboard computer, and a fixed-rate loop that streams the state machine's
+setpoint. Nothing in here knows about the simulator: it speaks PX4's onboard API as documented.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported: MAVLink 2 framing
+
+import math
+import threading
+import time
+from collections.abc import Sequence
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pymavlink import mavutil
+
+from schemas import OperatorRequest, SafeCommand, ServiceState, StateSource, VehicleState
+from schemas.keys import check_chunk
+from services.mavlink_bridge.core import (
+    HOLD,
+    LANDED_IN_AIR,
+    LANDED_LANDING,
+    LANDED_ON_GROUND,
+    LANDED_TAKEOFF,
+    AutopilotView,
+    BridgeConfig,
+    OffboardStateMachine,
+    Phase,
+    SafeVelocity,
+    decode_px4_custom_mode,
+)
+from services.runtime import RuntimeSettings, ServiceRuntime, load_config
+from services.runtime.args import runtime_overrides, service_parser
+from services.runtime.stats import LatencyStats
+
+mavlink = mavutil.mavlink
+
+# Velocity-only setpoint: ignore position (bits 0-2), acceleration (6-8), yaw (10), yaw rate (11).
+TYPE_MASK_VELOCITY_ONLY = 0x0DC7
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+STATUSTEXT_KEEP = 20
+
+_LANDED_NAMES = {
+    LANDED_ON_GROUND: "on_ground",
+    LANDED_IN_AIR: "in_air",
+    LANDED_TAKEOFF: "takeoff",
+    LANDED_LANDING: "landing",
+}
+
+
+class BridgeServiceConfig(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    follower: str = "follower"
+    autopilot: str = Field(
+        "udpin:0.0.0.0:14540",
+        description="pymavlink connection: udpin:HOST:PORT (PX4 SITL onboard link sends to "
+        "14540), udpout:HOST:PORT, or a serial device path with ',BAUD'",
+    )
+    autopilot_system_id: int = Field(0, ge=0, le=255, description="0: the first PX4 heard")
+    system_id: int = Field(1, ge=1, le=255, description="ours; PX4 companions share the sysid")
+    component_id: int = Field(191, ge=1, le=255, description="MAV_COMP_ID_ONBOARD_COMPUTER")
+    bridge: BridgeConfig = BridgeConfig()
+    runtime: RuntimeSettings = RuntimeSettings()
+
+    @field_validator("follower")
+    @classmethod
+    def _name(cls, value: str) -> str:
+        return check_chunk(value, "follower")
+
+
+def open_connection(cfg: BridgeServiceConfig) -> Any:
+    device, baud = cfg.autopilot, 57600
+    if not device.startswith(("udp", "tcp")) and "," in device:
+        device, _, baud_text = device.partition(",")
+        baud = int(baud_text)
+    return mavutil.mavlink_connection(
+        device,
+        baud=baud,
+        source_system=cfg.system_id,
+        source_component=cfg.component_id,
+        dialect="common",
+        robust_parsing=True,
+    )
+
+
+class BootClock:
+    """Maps the autopilot's ``time_boot_ms`` to Unix time.
+
+    The offset is the smallest (receive time - boot time) seen: the link's latency floor, so
+    a stamp says when the autopilot measured, not when we heard it. Reset when PX4 reboots.
+    """
+
+    def __init__(self) -> None:
+        self._offset_s: float | None = None
+        self._last_boot_s = -1.0
+
+    def to_unix(self, time_boot_ms: int, received_unix_s: float) -> float:
+        boot_s = time_boot_ms / 1000.0
+        if boot_s + 1.0 < self._last_boot_s:  # the autopilot rebooted
+            self._offset_s = None
+        self._last_boot_s = boot_s
+        offset = received_unix_s - boot_s
+        if self._offset_s is None or offset < self._offset_s:
+            self._offset_s = offset
+        return boot_s + self._offset_s
+
+
+class MavlinkBridge:
+    """Owns the MAVLink connection; the zenoh side is handed in as the runtime."""
+
+    def __init__(self, cfg: BridgeServiceConfig, rt: ServiceRuntime) -> None:
+        self.cfg = cfg
+        self.rt = rt
+        self.sm = OffboardStateMachine(cfg.bridge)
+        self.view = AutopilotView()
+        self._view_lock = threading.Lock()
+        self.conn = open_connection(cfg)
+        self._send_lock = threading.Lock()
+        self._t0_mono = time.monotonic()
+        self._boot_clock = BootClock()
+        self._attitude = (0.0, 0.0, 0.0)
+        self._telemetry_seq = 0
+        self._target_sysid = cfg.autopilot_system_id
+        self.latency = LatencyStats()
+        self._max_gap_s = 0.0
+        self._last_setpoint_mono: float | None = None
+        keys = rt.keys
+        self._telemetry = rt.publisher(keys.telemetry(cfg.follower), VehicleState)
+        self._cmd = rt.mailbox(keys.cmd_safe(cfg.follower), SafeCommand)
+        rt.subscribe(keys.operator(cfg.follower), OperatorRequest, self._on_operator)
+
+    # ---- zenoh inputs -----------------------------------------------------------------------
+
+    def _on_operator(self, req: OperatorRequest, _key: str) -> None:
+        if req.follower != self.cfg.follower:
+            return
+        self.rt.log.info("operator request %s from %r", req.action, req.requested_by)
+        if req.action == "land":
+            self.sm.request_land()
+        elif req.action == "follow":
+            self.sm.request_follow()
+        # "hold" needs no call: not sending fresh commands does it; kept for symmetry.
+
+    # ---- MAVLink output ---------------------------------------------------------------------
+
+    def _boot_ms(self) -> int:
+        return int((time.monotonic() - self._t0_mono) * 1000) & 0xFFFFFFFF
+
+    def send_heartbeat(self) -> None:
+        with self._send_lock:
+            self.conn.mav.heartbeat_send(
+                mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                mavlink.MAV_AUTOPILOT_INVALID,
+                0,
+                0,
+                mavlink.MAV_STATE_ACTIVE,
+            )
+
+    def send_setpoint(self, velocity_ned_mps: tuple[float, float, float]) -> None:
+        vx, vy, vz = (float(v) for v in velocity_ned_mps)
+        with self._send_lock:
+            self.conn.mav.set_position_target_local_ned_send(
+                self._boot_ms(),
+                self._target_sysid or 1,
+                1,
+                mavlink.MAV_FRAME_LOCAL_NED,
+                TYPE_MASK_VELOCITY_ONLY,
+                0,
+                0,
+                0,
+                vx,
+                vy,
+                vz,
+                0,
+                0,
+                0,
+                0,
+                0,
+            )
+
+    def send_command(self, command: int, params: Sequence[float]) -> None:
+        with self._send_lock:
+            self.conn.mav.command_long_send(self._target_sysid or 1, 1, command, 0, *params)
+
+    # ---- MAVLink input ----------------------------------------------------------------------
+
+    def read_loop(self) -> None:
+        while not self.rt.stopping:
+            try:
+                msg = self.conn.recv_match(blocking=True, timeout=0.05)
+            except Exception as exc:  # a broken datagram must not end the bridge
+                self.rt.count("mavlink.rx_error")
+                self.rt.log.warning("MAVLink receive error: %r", exc)
+                continue
+            if msg is None:
+                continue
+            try:
+                self._handle(msg)
+            except Exception as exc:
+                self.rt.count("mavlink.handler_error")
+                self.rt.log.warning("bad %s message: %r", msg.get_type(), exc)
+
+    def _handle(self, msg: Any) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            self.rt.count("mavlink.bad_data")
+            return
+        sysid = msg.get_srcSystem()
+        if kind == "HEARTBEAT":
+            if msg.autopilot != mavlink.MAV_AUTOPILOT_PX4 or msg.type == mavlink.MAV_TYPE_GCS:
+                return
+            if self._target_sysid == 0:
+                self._target_sysid = sysid
+                self.rt.log.info("autopilot found: system %d", sysid)
+        if self._target_sysid == 0 or sysid != self._target_sysid or msg.get_srcComponent() != 1:
+            return  # only our autopilot's flight controller speaks for the vehicle
+        self.rt.count(f"mavlink.rx.{kind}")
+        now_mono = time.monotonic()
+        if kind == "HEARTBEAT":
+            main, sub = decode_px4_custom_mode(msg.custom_mode)
+            with self._view_lock:
+                self.view.heartbeat_mono_s = now_mono
+                self.view.armed = bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+                self.view.main_mode, self.view.sub_mode = main, sub
+        elif kind == "EXTENDED_SYS_STATE":
+            with self._view_lock:
+                self.view.landed_state = int(msg.landed_state)
+        elif kind == "ATTITUDE":
+            values = (msg.roll, msg.pitch, msg.yaw)
+            if all(math.isfinite(v) for v in values):
+                self._attitude = values
+        elif kind == "LOCAL_POSITION_NED":
+            self._on_local_position(msg)
+        elif kind == "COMMAND_ACK":
+            self.sm.on_ack(int(msg.command), int(msg.result))
+            if msg.result not in (mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_IN_PROGRESS):
+                self.rt.log.warning("command %d refused: result %d", msg.command, msg.result)
+        elif kind == "STATUSTEXT":
+            text = str(msg.text).rstrip("\x00")
+            self.rt.log.info("autopilot says: %s", text)
+            self.sm.on_statustext(text)
+            with self._view_lock:
+                self.view.statustexts.append(text)
+                del self.view.statustexts[:-STATUSTEXT_KEEP]
+
+    def _on_local_position(self, msg: Any) -> None:
+        position = (msg.x, msg.y, msg.z)
+        velocity = (msg.vx, msg.vy, msg.vz)
+        if not all(math.isfinite(v) for v in (*position, *velocity)):
+            self.rt.count("mavlink.nonfinite_position")
+            return
+        with self._view_lock:
+            self.view.altitude_m = -float(msg.z)
+            armed, mode = self.view.armed, self.view.mode_name
+            landed = _LANDED_NAMES.get(self.view.landed_state, "unknown")
+        self._telemetry_seq += 1
+        stamp = self._boot_clock.to_unix(int(msg.time_boot_ms), time.time())
+        self._telemetry.put(
+            VehicleState(
+                stamp=stamp,
+                seq=self._telemetry_seq,
+                vehicle=self.cfg.follower,
+                source=StateSource.AUTOPILOT,
+                position_ned_m=position,
+                velocity_ned_mps=velocity,
+                attitude_rpy_rad=self._attitude,
+                armed=armed,
+                mode=mode,
+                landed_state=landed,
+            )
+        )
+
+    # ---- the loop ---------------------------------------------------------------------------
+
+    def snapshot_view(self) -> AutopilotView:
+        with self._view_lock:
+            v = self.view
+            return AutopilotView(
+                v.heartbeat_mono_s,
+                v.armed,
+                v.main_mode,
+                v.sub_mode,
+                v.landed_state,
+                v.altitude_m,
+                list(v.statustexts),
+            )
+
+    def tick(self, now_mono: float) -> None:
+        cmd_msg, arrival = self._cmd.get_with_arrival()
+        cmd = None
+        if cmd_msg is not None:
+            cmd = SafeVelocity(
+                cmd_msg.seq,
+                cmd_msg.stamp,
+                cmd_msg.valid_for_s,
+                cmd_msg.velocity_ned_mps,
+                cmd_msg.input_stamp,
+            )
+        out = self.sm.tick(now_mono, time.time(), self.snapshot_view(), cmd, arrival)
+        for request in out.commands:
+            self.rt.log.info("command: %s", request.reason)
+            self.send_command(request.command, request.params)
+        if self.sm.phase is not Phase.CONNECTING:
+            self.send_setpoint(out.setpoint_ned_mps)
+            sent_unix = time.time()
+            if self._last_setpoint_mono is not None:
+                self._max_gap_s = max(self._max_gap_s, now_mono - self._last_setpoint_mono)
+            self._last_setpoint_mono = now_mono
+            if out.forwarded is not None:
+                self.latency.add(sent_unix - out.forwarded.input_stamp_s)
+        state = {
+            Phase.FAILED: ServiceState.FAILED,
+            Phase.HOLD: ServiceState.DEGRADED,
+            Phase.CONNECTING: ServiceState.STARTING,
+        }.get(out.phase, ServiceState.OK)
+        self.rt.set_state(state, f"phase={out.phase.value} {out.detail}".strip())
+
+    def publish_counters(self) -> None:
+        gauges = {f"bridge.{name}": value for name, value in self.sm.counters.items()}
+        gauges.update(
+            {f"e2e_latency_{name}_us": v for name, v in self.latency.summary_us().items()}
+        )
+        gauges["setpoint_max_gap_ms"] = int(self._max_gap_s * 1000)
+        self.rt.set_gauges(gauges)
+
+    def close(self) -> None:
+        try:
+            self.conn.close()
+        except Exception as exc:
+            self.rt.log.debug("closing MAVLink: %r", exc)
+
+
+def main(argv: Sequence[str]) -> int:
+    parser = service_parser("safefollow service mavlink-bridge", "the only link to the autopilot")
+    parser.add_argument("--follower", help="follower vehicle name")
+    parser.add_argument("--autopilot", help="connection, e.g. udpin:0.0.0.0:14540")
+    args = parser.parse_args(list(argv))
+    overrides = runtime_overrides(args)
+    if args.follower:
+        overrides["follower"] = args.follower
+    if args.autopilot:
+        overrides["autopilot"] = args.autopilot
+    cfg = load_config(
+        BridgeServiceConfig, args.config, section="mavlink_bridge", overrides=overrides
+    )
+    with ServiceRuntime("mavlink-bridge", cfg.runtime, scope=cfg.follower) as rt:
+        bridge = MavlinkBridge(cfg, rt)
+        reader = threading.Thread(target=bridge.read_loop, name="mavlink-rx", daemon=True)
+        reader.start()
+        last_heartbeat = -math.inf
+        try:
+            for tick in rt.every(cfg.bridge.setpoint_rate_hz):
+                if tick.now_mono_s - last_heartbeat >= 1.0:
+                    bridge.send_heartbeat()
+                    bridge.publish_counters()
+                    last_heartbeat = tick.now_mono_s
+                bridge.tick(tick.now_mono_s)
+        finally:
+            # Leave the vehicle in a safe state: PX4 holds position on its own (offboard loss
+            # failsafe), but asking for HOLD now avoids the 1 s of dead stream first.
+            if bridge.view.armed and bridge.sm.phase not in {Phase.LANDING, Phase.LANDED}:
+                bridge.send_command(HOLD.command, HOLD.params)
+            bridge.publish_counters()
+            rt.stop_event.set()
+            reader.join(timeout=1.0)
+            bridge.close()
+    return 0

@@ -1,0 +1,125 @@
+"""Run one emulated PX4 + vehicle model at real time over UDP MAVLink, without zenoh.
+
+    python -m services.sim.px4_standalone --local-port 14580 --remote-port 14540 [--sysid 1]
+
+SIGTERM / SIGINT stop it cleanly (exit 0 within 1 s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+from types import FrameType
+
+from services.sim.autopilot import AutopilotConfig, OffboardLossAction, Px4AutopilotCore
+from services.sim.mavlink_endpoint import MavlinkUdpEndpoint
+from services.sim.vehicle import MulticopterModel
+
+log = logging.getLogger("services.sim.px4_standalone")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description="PX4 SITL-like MAVLink autopilot emulation")
+    p.add_argument("--local-host", default="0.0.0.0")
+    p.add_argument("--local-port", type=int, default=14580)
+    p.add_argument("--remote-host", default="127.0.0.1")
+    p.add_argument("--remote-port", type=int, default=14540)
+    p.add_argument("--sysid", type=int, default=1)
+    p.add_argument("--estimator-ready-delay", type=float, default=2.0, metavar="S")
+    p.add_argument(
+        "--offboard-loss-timeout", type=float, default=1.0, metavar="S", help="COM_OF_LOSS_T"
+    )
+    p.add_argument(
+        "--offboard-loss-action",
+        type=int,
+        default=0,
+        choices=[int(a) for a in OffboardLossAction],
+        help="COM_OBL_RC_ACT",
+    )
+    p.add_argument(
+        "--failsafe-delay",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="delay between offboard loss and the failsafe action",
+    )
+    p.add_argument("--physics-rate", type=float, default=250.0, metavar="HZ")
+    p.add_argument(
+        "--initial-ned", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("N", "E", "D")
+    )
+    p.add_argument("--initial-yaw", type=float, default=0.0, metavar="RAD")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--log-level", default="INFO")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    config = AutopilotConfig(
+        system_id=args.sysid,
+        estimator_ready_delay_s=args.estimator_ready_delay,
+        offboard_loss_timeout_s=args.offboard_loss_timeout,
+        offboard_loss_action=OffboardLossAction(args.offboard_loss_action),
+        failsafe_action_delay_s=args.failsafe_delay,
+    )
+    vehicle = MulticopterModel(
+        initial_position_ned_m=tuple(args.initial_ned),
+        initial_yaw_rad=args.initial_yaw,
+        seed=args.seed,
+    )
+    core = Px4AutopilotCore(vehicle, config, boot_time_s=time.monotonic())
+    endpoint = MavlinkUdpEndpoint(
+        core,
+        local_host=args.local_host,
+        local_port=args.local_port,
+        remote_host=args.remote_host,
+        remote_port=args.remote_port,
+        physics_rate_hz=args.physics_rate,
+    )
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        endpoint.start()
+    except OSError as e:
+        log.error("cannot bind %s:%d: %s", args.local_host, args.local_port, e)
+        return 2
+    try:
+        while not stop.wait(5.0):
+            st = endpoint.stats()
+            log.debug(
+                "ticks=%d dropped=%d max_late=%.4fs tx=%d rx=%d",
+                st.ticks,
+                st.ticks_dropped,
+                st.max_tick_lateness_s,
+                st.tx_messages,
+                st.rx_datagrams,
+            )
+    finally:
+        endpoint.stop(timeout_s=0.8)
+    st = endpoint.stats()
+    log.info(
+        "stopped: ticks=%d dropped=%d tx=%d rx=%d",
+        st.ticks,
+        st.ticks_dropped,
+        st.tx_messages,
+        st.rx_datagrams,
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
