@@ -144,9 +144,11 @@ class RampTrajectory:
         dt = t - r.t0_s
         if dt >= r.length_s:
             # Holding r.v1 after the ramp (until the next one starts).
-            p_end = self._p_at_ramp[i] + r.v0_ned_mps * r.length_s + 0.5 * (
-                r.v1_ned_mps - r.v0_ned_mps
-            ) * r.length_s
+            p_end = (
+                self._p_at_ramp[i]
+                + r.v0_ned_mps * r.length_s
+                + 0.5 * (r.v1_ned_mps - r.v0_ned_mps) * r.length_s
+            )
             pos = p_end + r.v1_ned_mps * (dt - r.length_s)
             return TargetSample(float(t_s), pos, r.v1_ned_mps.copy(), np.zeros(3))
         dv = r.v1_ned_mps - r.v0_ned_mps
@@ -180,7 +182,9 @@ def _forward(*, cruise_speed_mps: float = 4.0, stop_time_s: float = 4.5) -> Ramp
     return RampTrajectory("forward", TARGET_START_NED_M, _ramps_through(keys), 12.0)
 
 
-def _backward(*, speed_mps: float = 2.5, hover_s: float = 2.0, run_s: float = 7.0) -> RampTrajectory:
+def _backward(
+    *, speed_mps: float = 2.5, hover_s: float = 2.0, run_s: float = 7.0
+) -> RampTrajectory:
     # Hover, then fly at the follower's start (-north), straight through it, then stop.
     v = (-speed_mps, 0.0, 0.0)
     keys = [(hover_s, 1.0, v), (hover_s + run_s, 1.0, (0.0, 0.0, 0.0))]
@@ -253,21 +257,6 @@ class GridTrajectory:
         return TargetSample(float(t_s), pos, vel, acc)
 
 
-def _integrate_accel(
-    start_ned_m: np.ndarray, dt_s: float, accel: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Exact integration of a piecewise-linear acceleration from rest."""
-    n = len(accel)
-    vel = np.zeros((n, 3))
-    pos = np.zeros((n, 3))
-    pos[0] = start_ned_m
-    for k in range(n - 1):
-        a0, a1 = accel[k], accel[k + 1]
-        vel[k + 1] = vel[k] + 0.5 * (a0 + a1) * dt_s
-        pos[k + 1] = pos[k] + vel[k] * dt_s + (2.0 * a0 + a1) * dt_s**2 / 6.0
-    return pos, vel
-
-
 def _clip_norm(x: np.ndarray, limit: float) -> np.ndarray:
     n = float(np.linalg.norm(x))
     return x if n <= limit else x * (limit / n)
@@ -308,6 +297,9 @@ def _erratic(
     stop_from = n - round(4.0 / dt_s)
 
     acc = np.zeros((n, 3))
+    vel = np.zeros((n, 3))
+    pos = np.zeros((n, 3))
+    pos[0] = start
     p, v, a = start.copy(), np.zeros(3), np.zeros(3)
     v_target = np.zeros(3)
     next_change_s = 0.0
@@ -349,20 +341,19 @@ def _erratic(
         v_next = v + 0.5 * (a + a_next) * dt_s
         p = p + v * dt_s + (2.0 * a + a_next) * dt_s**2 / 6.0
         v, a = v_next, a_next
-        acc[k + 1] = a
-    pos, vel = _integrate_accel(start, dt_s, acc)
+        pos[k + 1], vel[k + 1], acc[k + 1] = p, v, a
     bounds = TrajectoryBounds(max_speed_mps, max_accel_mps2, max_jerk_mps3)
     traj = GridTrajectory("erratic", dt_s, pos, vel, acc, bounds)
     _check_grid_bounds(traj, vel, acc, dt_s)
     alt = -pos[:, 2]
     if alt.min() < lo_alt or alt.max() > hi_alt:
-        raise RuntimeError(f"erratic(seed={seed}) left the altitude band: {alt.min():.2f}-{alt.max():.2f} m")
+        raise RuntimeError(
+            f"erratic(seed={seed}) left the altitude band: {alt.min():.2f}-{alt.max():.2f} m"
+        )
     return traj
 
 
-def _check_grid_bounds(
-    traj: GridTrajectory, vel: np.ndarray, acc: np.ndarray, dt_s: float
-) -> None:
+def _check_grid_bounds(traj: GridTrajectory, vel: np.ndarray, acc: np.ndarray, dt_s: float) -> None:
     # The speed bound is enforced by construction only approximately: verify it here, so a
     # trajectory that states its bounds always respects them.
     b = traj.bounds
@@ -405,6 +396,7 @@ class SampledTrajectory:
 
     def sample(self, t_s: float) -> TargetSample:
         t = min(max(float(t_s), 0.0), self.duration_s)
+
         def interp(x: np.ndarray) -> np.ndarray:
             return np.array([np.interp(t, self._t, x[:, i]) for i in range(3)])
 

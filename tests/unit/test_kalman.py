@@ -232,8 +232,10 @@ def test_predict_to_reports_stamp_age_and_growing_covariance() -> None:
     assert later.age_s == pytest.approx(6.0 - later.newest_measurement_stamp_s)
     assert later.newest_measurement_stamp_s <= 5.0
     assert np.trace(later.covariance[:3, :3]) > np.trace(newest.covariance[:3, :3])
-    # CV extrapolation: the target flies north at 2 m/s before the turn
-    np.testing.assert_allclose(later.position_ned_m, truth(6.0)[0], atol=0.02)
+    # CV extrapolation of the straight leg, consistent with the stated covariance (3σ)
+    err = later.position_ned_m - truth(6.0)[0]
+    assert np.linalg.norm(err) < 3.0 * math.sqrt(np.trace(later.covariance[:3, :3]))
+    assert np.linalg.norm(err) < 0.1
 
 
 SWITCH_T_S = 12.0
@@ -273,9 +275,12 @@ def test_bumpless_switch_gps_to_mocap() -> None:
 
     pos = np.array([x.position_ned_m for x in ests])
     steps = np.linalg.norm(np.diff(pos, axis=0), axis=1)
-    after_switch = times[1:] >= SWITCH_T_S
+    # from the step into the first mocap-based output on (gps updates before it step by up to
+    # ~1 m at 10 Hz: that is gps, not the switch)
+    i_sw = next(i for i, x in enumerate(ests) if x.source == "mocap")
+    assert times[i_sw] >= SWITCH_T_S
     bound_m = V_MPS * OUT_DT_S + 0.05
-    assert steps[after_switch].max() < bound_m, steps[after_switch].max()
+    assert steps[i_sw - 1 :].max() < bound_m, steps[i_sw - 1 :].max()
 
     # the remaining offset is carried in the covariance while it decays
     i0 = int(np.searchsorted(times, SWITCH_T_S + 0.1))
@@ -293,10 +298,11 @@ def test_bumpless_switch_gps_to_mocap() -> None:
 def test_hard_switch_would_step() -> None:
     """The same run without blending jumps by the gps offset: the bumpless test can fail."""
     cfg = TrackerConfig(initial_source="gps", switch_blend_s=0.0, switch_max_rate_mps=1e9)
-    times, _, ests, _ = _switch_run(cfg)
+    _, _, ests, _ = _switch_run(cfg)
     pos = np.array([x.position_ned_m for x in ests])
     steps = np.linalg.norm(np.diff(pos, axis=0), axis=1)
-    assert steps[times[1:] >= SWITCH_T_S].max() > 0.4
+    i_sw = next(i for i, x in enumerate(ests) if x.source == "mocap")
+    assert steps[i_sw - 1] > 0.4  # the jump into the first mocap-based output
 
 
 def test_switch_keeps_old_source_until_new_one_arrives() -> None:

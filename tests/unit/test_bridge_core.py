@@ -1,0 +1,175 @@
+"""The bridge's offboard state machine and command gate, in lock-step with a scripted autopilot
+view (what PX4 would report)."""
+
+from __future__ import annotations
+
+from services.mavlink_bridge.core import (
+    LANDED_IN_AIR,
+    LANDED_ON_GROUND,
+    MAV_CMD_COMPONENT_ARM_DISARM,
+    MAV_CMD_DO_SET_MODE,
+    MAV_CMD_NAV_LAND,
+    PX4_MAIN_AUTO,
+    PX4_MAIN_OFFBOARD,
+    PX4_SUB_AUTO_LAND,
+    PX4_SUB_AUTO_LOITER,
+    AutopilotView,
+    BridgeConfig,
+    OffboardStateMachine,
+    Phase,
+    SafeVelocity,
+    SetpointSource,
+    decode_px4_custom_mode,
+)
+
+DT = 0.05
+T0_UNIX = 1_700_000_000.0
+
+
+class Loop:
+    """Steps the state machine at 20 Hz against a view the test edits like PX4 would."""
+
+    def __init__(self, **cfg: object) -> None:
+        self.sm = OffboardStateMachine(BridgeConfig(**cfg))
+        self.ap = AutopilotView(heartbeat_mono_s=0.0, main_mode=PX4_MAIN_AUTO, sub_mode=3,
+                                landed_state=LANDED_ON_GROUND, altitude_m=0.0)
+        self.t = 0.0
+        self.cmd: SafeVelocity | None = None
+        self.cmd_arrival = 0.0
+        self.sent: list[tuple[float, int, tuple]] = []
+        self.outputs = []
+
+    def step(self, n: int = 1) -> None:
+        for _ in range(n):
+            self.t += DT
+            self.ap.heartbeat_mono_s = self.t
+            out = self.sm.tick(self.t, T0_UNIX + self.t, self.ap, self.cmd, self.cmd_arrival)
+            self.outputs.append(out)
+            for c in out.commands:
+                self.sent.append((self.t, c.command, c.params))
+                self._autopilot_reacts(c.command, c.params)
+            if self.ap.armed and out.setpoint_ned_mps[2] < 0 and self.ap.main_mode == 6:
+                self.ap.altitude_m = (self.ap.altitude_m or 0) - out.setpoint_ned_mps[2] * DT
+                self.ap.landed_state = LANDED_IN_AIR
+
+    def _autopilot_reacts(self, command: int, params: tuple) -> None:
+        if command == MAV_CMD_DO_SET_MODE:
+            self.ap.main_mode, self.ap.sub_mode = int(params[1]), int(params[2])
+        elif command == MAV_CMD_COMPONENT_ARM_DISARM:
+            self.ap.armed = params[0] == 1
+        elif command == MAV_CMD_NAV_LAND:
+            self.ap.main_mode, self.ap.sub_mode = PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND
+
+    def fresh_cmd(self, seq: int, v=(1.0, 0.0, 0.0), age_s: float = 0.02) -> None:
+        self.cmd = SafeVelocity(seq, T0_UNIX + self.t - age_s, 0.5, v, T0_UNIX + self.t - 0.1)
+        self.cmd_arrival = self.t
+
+    def run_until(self, phase: Phase, max_s: float = 60.0) -> None:
+        while self.sm.phase is not phase:
+            assert self.t < max_s, f"stuck in {self.sm.phase} ({self.sm.detail})"
+            self.step()
+
+
+def test_that_the_custom_mode_is_decoded_as_px4_packs_it() -> None:
+    assert decode_px4_custom_mode((3 << 24) | (4 << 16)) == (4, 3)
+    assert decode_px4_custom_mode(6 << 16) == (6, 0)
+
+
+def test_that_the_bridge_streams_before_offboard_then_arms_takes_off_and_follows() -> None:
+    loop = Loop(takeoff_altitude_m=3.0)
+    loop.run_until(Phase.OFFBOARD_REQUEST)
+    prestream = [o for o in loop.outputs if o.phase is Phase.PRESTREAM]
+    assert len(prestream) * DT >= 0.9  # about a second of setpoints before asking for OFFBOARD
+    assert all(o.setpoint_ned_mps == (0.0, 0.0, 0.0) for o in prestream)
+    loop.run_until(Phase.FOLLOW)
+    order = [c for _, c, _ in loop.sent]
+    assert order.index(MAV_CMD_DO_SET_MODE) < order.index(MAV_CMD_COMPONENT_ARM_DISARM)
+    assert loop.ap.altitude_m is not None and loop.ap.altitude_m >= 2.7
+    loop.fresh_cmd(1, (2.0, 0.5, 0.0))
+    loop.step()
+    assert loop.outputs[-1].setpoint_source is SetpointSource.FILTER
+    assert loop.outputs[-1].setpoint_ned_mps == (2.0, 0.5, 0.0)
+
+
+def test_that_a_stale_command_is_never_forwarded_and_the_bridge_brakes_then_holds() -> None:
+    loop = Loop(takeoff_altitude_m=2.0, hold_after_s=1.0)
+    loop.run_until(Phase.FOLLOW)
+    loop.fresh_cmd(5, age_s=0.5)  # inputs older than the 0.3 s deadline
+    loop.step()
+    out = loop.outputs[-1]
+    assert out.setpoint_source is SetpointSource.BRAKE and out.setpoint_ned_mps == (0, 0, 0)
+    assert loop.sm.counters["cmd.stale_blocked"] >= 1
+    loop.run_until(Phase.HOLD, max_s=loop.t + 2.0)
+    loop.step(3)
+    assert loop.ap.main_mode == PX4_MAIN_AUTO and loop.ap.sub_mode == PX4_SUB_AUTO_LOITER
+    assert all(o.setpoint_source is not SetpointSource.FILTER for o in loop.outputs[-25:])
+
+
+def test_that_following_resumes_after_fresh_commands_return() -> None:
+    loop = Loop(takeoff_altitude_m=2.0, hold_after_s=0.5, resume_after_s=0.5)
+    loop.run_until(Phase.FOLLOW)
+    loop.step(20)  # no command at all: brake, then HOLD
+    assert loop.sm.phase is Phase.HOLD
+    for seq in range(1, 40):
+        loop.fresh_cmd(seq)
+        loop.step()
+        if loop.sm.phase is Phase.FOLLOW:
+            break
+    assert loop.sm.phase is Phase.FOLLOW and loop.ap.main_mode == PX4_MAIN_OFFBOARD
+
+
+def test_that_a_replayed_older_command_is_refused() -> None:
+    loop = Loop(takeoff_altitude_m=2.0)
+    loop.run_until(Phase.FOLLOW)
+    loop.fresh_cmd(10)
+    loop.step()
+    loop.fresh_cmd(9, v=(5.0, 0.0, 0.0))
+    loop.step()
+    assert loop.outputs[-1].setpoint_ned_mps == (0.0, 0.0, 0.0)
+    assert loop.sm.counters["cmd.replay_blocked"] >= 1
+
+
+def test_that_arming_is_retried_until_the_autopilot_accepts() -> None:
+    loop = Loop(takeoff_altitude_m=2.0, arm_retry_s=0.5)
+    loop.run_until(Phase.ARMING)
+    refusals = 0
+    while loop.sm.phase is Phase.ARMING and loop.t < 30:
+        loop.step()
+        if loop.ap.armed and loop.t < 5.0:  # the "estimator" is not ready for 5 s
+            loop.ap.armed = False
+            refusals += 1
+            loop.sm.on_statustext("Arming denied: estimator not ready")
+    assert refusals >= 3 and loop.sm.phase is Phase.TAKEOFF
+    assert "estimator" in loop.sm.arm_refusals[0]
+
+
+def test_that_arming_gives_up_with_the_autopilots_reasons_after_its_timeout() -> None:
+    loop = Loop(arm_timeout_s=3.0)
+    loop.run_until(Phase.ARMING)
+    while loop.t < 10 and loop.sm.phase is Phase.ARMING:
+        loop.step()
+        loop.ap.armed = False
+        loop.sm.on_statustext("Arming denied: Resolve system health failures first")
+    assert loop.sm.phase is Phase.FAILED
+    assert "Resolve system health" in loop.sm.detail
+
+
+def test_that_land_is_requested_and_the_bridge_waits_for_touchdown() -> None:
+    loop = Loop(takeoff_altitude_m=2.0)
+    loop.run_until(Phase.FOLLOW)
+    loop.sm.request_land()
+    loop.step()
+    assert loop.sm.phase is Phase.LANDING
+    assert any(c == MAV_CMD_NAV_LAND for _, c, _ in loop.sent)
+    loop.ap.landed_state, loop.ap.armed = LANDED_ON_GROUND, False
+    loop.step()
+    assert loop.sm.phase is Phase.LANDED
+
+
+def test_that_offboard_is_not_assumed_from_an_accepted_ack() -> None:
+    loop = Loop(mode_switch_timeout_s=2.0)
+    loop.run_until(Phase.OFFBOARD_REQUEST)
+    loop._autopilot_reacts = lambda *a: None  # PX4 acks ACCEPTED but stays in AUTO
+    loop.run_until(Phase.FAILED, max_s=loop.t + 3.0)
+    assert "OFFBOARD not entered" in loop.sm.detail
+    assert sum(1 for _, c, _ in loop.sent if c == MAV_CMD_DO_SET_MODE) >= 2  # it retried
