@@ -34,8 +34,10 @@ def _free_udp_port() -> int:
 
 
 @contextlib.contextmanager
-def px4_process(remote_port: int, *extra: str) -> Iterator[subprocess.Popen[bytes]]:
-    local_port = _free_udp_port()
+def px4_process(
+    remote_port: int, *extra: str, local_port: int | None = None
+) -> Iterator[subprocess.Popen[bytes]]:
+    local_port = local_port or _free_udp_port()
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -176,15 +178,14 @@ def test_pymavlink_offboard_guide_flow() -> None:
 
 def test_garbage_does_not_kill_endpoint() -> None:
     port = _free_udp_port()
-    with px4_process(port) as proc:
+    px4_port = _free_udp_port()
+    with px4_process(port, local_port=px4_port) as proc:
         c = Client(port)
         try:
             c.wait(lambda: "HEARTBEAT" in c.latest, 10.0)
-            target = c.conn.last_address
-            raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            # from the client's own socket: PX4 follows the source address of what it gets
             for payload in (b"\xfd\x09garbage", b"\x00" * 300, os.urandom(64), b"\xfe\x05abc"):
-                raw.sendto(payload, target)
-            raw.close()
+                c.conn.port.sendto(payload, ("127.0.0.1", px4_port))
             # truncated/odd-but-valid messages
             c.conn.mav.command_long_send(1, 1, 31337, 0, 0, 0, 0, 0, 0, 0, 0)
             c.latest.pop("HEARTBEAT", None)
@@ -236,7 +237,10 @@ def test_mavsdk_offboard_and_loss() -> None:
                 except Exception:
                     assert time.monotonic() < end, "arming never accepted"
                     await asyncio.sleep(0.5)
-            assert await telemetry.armed()
+            end = time.monotonic() + 3.0
+            while not await telemetry.armed():  # heartbeat-driven: up to 1 s behind
+                assert time.monotonic() < end, "telemetry never reported armed"
+                await asyncio.sleep(0.1)
             await offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, -1.0, 0.0))
             await offboard.start()
             await asyncio.sleep(3.0)

@@ -1,0 +1,113 @@
+"""``safefollow service safety-filter``: the CBF-QP on every tick, the only source of cmd/safe.
+
+Thin shell around :class:`services.safety_filter.node.FilterNode`: mailboxes for the latest
+track, follower telemetry and nominal command, a fixed-rate loop (default 50 Hz), one warm
+solver object for the life of the process.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+from pydantic import BaseModel, ConfigDict, field_validator
+
+from schemas import (
+    FilterStatus,
+    SafeCommand,
+    ServiceState,
+    TrackState,
+    VehicleState,
+    VelocityCommand,
+)
+from schemas.keys import check_chunk
+from services.runtime import RuntimeSettings, ServiceRuntime, load_config
+from services.runtime.args import runtime_overrides, service_parser
+from services.runtime.stats import LatencyStats
+from services.safety_filter.node import FilterNode, FilterNodeConfig
+
+
+class SafetyFilterServiceConfig(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    follower: str = "follower"
+    target: str = "target"
+    filter: FilterNodeConfig = FilterNodeConfig()
+    runtime: RuntimeSettings = RuntimeSettings()
+
+    @field_validator("follower", "target")
+    @classmethod
+    def _name(cls, value: str) -> str:
+        return check_chunk(value, "vehicle")
+
+
+def main(argv: Sequence[str]) -> int:
+    parser = service_parser("safefollow service safety-filter", "CBF-QP safety filter")
+    parser.add_argument("--follower")
+    parser.add_argument("--target")
+    parser.add_argument("--mode", choices=["paper", "aware", "robust"])
+    parser.add_argument("--alpha", type=float, help="CBF class-K gain alpha (1/s)")
+    parser.add_argument("--d-min", type=float, help="minimum distance (m)")
+    parser.add_argument("--rate", type=float, help="tick rate (Hz)")
+    args = parser.parse_args(list(argv))
+    overrides = runtime_overrides(args)
+    for attr in ("follower", "target"):
+        if getattr(args, attr):
+            overrides[attr] = getattr(args, attr)
+    filt = {
+        k: v
+        for k, v in (
+            ("mode", args.mode),
+            ("alpha_per_s", args.alpha),
+            ("d_min_m", args.d_min),
+            ("rate_hz", args.rate),
+        )
+        if v is not None
+    }
+    if filt:
+        overrides["filter"] = filt
+    cfg = load_config(
+        SafetyFilterServiceConfig, args.config, section="safety_filter", overrides=overrides
+    )
+    node = FilterNode(cfg.filter)
+    with ServiceRuntime("safety-filter", cfg.runtime, scope=cfg.follower) as rt:
+        keys = rt.keys
+        track_box = rt.mailbox(keys.track(cfg.follower, cfg.target), TrackState)
+        state_box = rt.mailbox(keys.telemetry(cfg.follower), VehicleState)
+        desired_box = rt.mailbox(keys.cmd_desired(cfg.follower), VelocityCommand)
+        out = rt.publisher(keys.cmd_safe(cfg.follower), SafeCommand)
+        solve_us = LatencyStats()
+        rt.set_state(ServiceState.OK, f"mode={cfg.filter.mode} alpha={cfg.filter.alpha_per_s}")
+        for seq, _tick in enumerate(rt.every(cfg.filter.rate_hz), start=1):
+            now = time.time()
+            result = node.step(now, track_box.get(), state_box.get(), desired_box.get())
+            out.put(
+                SafeCommand(
+                    stamp=now,
+                    seq=seq,
+                    follower=cfg.follower,
+                    velocity_ned_mps=result.velocity_ned_mps,
+                    desired_velocity_ned_mps=result.desired_velocity_ned_mps,
+                    filter_mode=cfg.filter.mode,
+                    status=result.status,
+                    h_m=result.h_m,
+                    active_constraints=result.active_constraints[:256],
+                    solver_status=result.solver_status[:64],
+                    solve_time_us=result.solve_time_us,
+                    input_ages_s=result.input_ages_s,
+                    input_stamp=result.input_stamp,
+                    valid_for_s=cfg.filter.valid_for_s,
+                )
+            )
+            rt.count(f"status.{result.status.value}")
+            if result.solve_time_us > 0:
+                solve_us.add(result.solve_time_us * 1e-6)
+            if result.status is FilterStatus.BRAKE_STALE_INPUT:
+                rt.set_state(
+                    ServiceState.DEGRADED, "braking: stale " + ",".join(result.stale_inputs)
+                )
+            else:
+                rt.set_state(ServiceState.OK, f"mode={cfg.filter.mode}")
+            if seq % 50 == 0:
+                rt.set_gauges({f"qp_solve_{k}_us": v for k, v in solve_us.summary_us().items()})
+    return 0
