@@ -188,6 +188,8 @@ class SafeCommand(Message):
     valid_for_s: NonNegFloat = Field(
         default=0.5, description="the bridge must not use it after stamp + valid_for_s"
     )
+    track_seq: Seq | None = Field(default=None, description="seq of the TrackState used")
+    state_seq: Seq | None = Field(default=None, description="seq of the follower state used")
 
 
 class ServiceState(StrEnum):

@@ -71,6 +71,8 @@ class NodeOutput:
     input_ages_s: dict[str, float]
     input_stamp: float
     stale_inputs: tuple[str, ...]
+    track_seq: int | None = None
+    state_seq: int | None = None
 
 
 ZERO = (0.0, 0.0, 0.0)
@@ -141,6 +143,8 @@ class FilterNode:
             input_ages_s=ages,
             input_stamp=input_stamp,
             stale_inputs=tuple(stale),
+            track_seq=track.seq,
+            state_seq=follower.seq,
         )
 
     def _brake(

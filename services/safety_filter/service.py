@@ -97,6 +97,8 @@ def main(argv: Sequence[str]) -> int:
                     input_ages_s=result.input_ages_s,
                     input_stamp=result.input_stamp,
                     valid_for_s=cfg.filter.valid_for_s,
+                    track_seq=result.track_seq,
+                    state_seq=result.state_seq,
                 )
             )
             rt.count(f"status.{result.status.value}")

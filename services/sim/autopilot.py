@@ -214,6 +214,7 @@ class AutopilotConfig:
         default_factory=lambda: dict(_DEFAULT_STREAM_RATES_HZ)
     )
     max_physics_dt_s: float = 0.01  # longer steps are subdivided
+    max_catchup_s: float = 0.5  # longer gaps are treated as a pause, not simulated
 
     def __post_init__(self) -> None:
         if not 1 <= self.system_id <= 255:
@@ -444,6 +445,13 @@ class Px4AutopilotCore:
         dt_total = now_s - self._t_s
         if dt_total < 0:
             return
+        if dt_total > self.config.max_catchup_s:
+            # e.g. a core built with boot_time_s=0 driven by a monotonic clock, or a stalled
+            # host: do not simulate the gap, treat it as a pause
+            log.warning("time jump of %.3f s: not simulated", dt_total)
+            self.counters["time_jumps"] += 1
+            self._t_s = now_s - self.config.max_catchup_s
+            dt_total = self.config.max_catchup_s
         n_sub = max(1, math.ceil(dt_total / self.config.max_physics_dt_s - 1e-9))
         dt = dt_total / n_sub
         for i in range(n_sub):

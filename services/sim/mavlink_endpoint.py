@@ -158,8 +158,6 @@ class MavlinkUdpEndpoint:
         assert self._sock is not None
         sock = self._sock
         next_tick = self._clock()
-        with self._lock:
-            self.core.step(next_tick) if next_tick >= self.core.t_s else None
         while not self._stop.is_set():
             now = self._clock()
             timeout = max(0.0, next_tick - now)

@@ -2,8 +2,9 @@
 
 Every scenario is physically possible: velocity is continuous everywhere, acceleration and jerk
 are bounded, and each trajectory states the bounds it respects (``bounds``); the unit tests
-check them numerically. Before ``t = 0`` the target rests at its start; after ``duration_s``
-it holds its final state (every built-in scenario ends at rest).
+check them numerically. Before ``t = 0`` the target holds its start state and after
+``duration_s`` its final state (every built-in scenario starts and ends at rest; a recording
+that starts or ends mid-flight holds that state).
 
 Geometry: altitude 10 m (z = -10); the follower starts at (0, 0, -10) and the target 5 m north
 of it at (5, 0, -10).
@@ -30,6 +31,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
+from scipy.interpolate import CubicSpline
 
 logger = logging.getLogger(__name__)
 
@@ -369,38 +371,30 @@ def _check_grid_bounds(traj: GridTrajectory, vel: np.ndarray, acc: np.ndarray, d
 # --------------------------------------------------------------------- replay
 
 
-class SampledTrajectory:
-    """Independently interpolated position, velocity and acceleration series (replay)."""
+class SplineTrajectory:
+    """A cubic spline through (smoothed) positions: velocity and acceleration are its exact
+    derivatives, so velocity is continuous, acceleration continuous and jerk bounded.
+    """
 
-    def __init__(
-        self,
-        name: str,
-        t_s: np.ndarray,
-        position_ned_m: np.ndarray,
-        velocity_ned_mps: np.ndarray,
-        acceleration_ned_mps2: np.ndarray,
-    ) -> None:
+    def __init__(self, name: str, t_s: np.ndarray, position_ned_m: np.ndarray) -> None:
         self.name = name
-        self._t = t_s
-        self._p = position_ned_m
-        self._v = velocity_ned_mps
-        self._a = acceleration_ned_mps2
+        self._t0 = float(t_s[0])
+        self._spline = CubicSpline(t_s - self._t0, position_ned_m, axis=0)
         self.duration_s = float(t_s[-1] - t_s[0])
-        dt = np.diff(t_s)
-        jerk = np.linalg.norm(np.diff(acceleration_ned_mps2, axis=0), axis=1) / dt
+        # Bounds from a dense evaluation (jerk is piecewise constant, so its knots suffice).
+        dense = np.linspace(0.0, self.duration_s, max(2, round(self.duration_s / 0.001)) + 1)
+        speed = np.linalg.norm(self._spline(dense, 1), axis=1).max()
+        accel = np.linalg.norm(self._spline(dense, 2), axis=1).max()
+        jerk = np.linalg.norm(self._spline.c[0] * 6.0, axis=-1).max()
+        margin = 1.001  # the dense grid can miss a maximum by a hair
         self.bounds = TrajectoryBounds(
-            speed_mps=float(np.linalg.norm(velocity_ned_mps, axis=1).max()),
-            accel_mps2=float(np.linalg.norm(acceleration_ned_mps2, axis=1).max()),
-            jerk_mps3=float(jerk.max(initial=0.0)),
+            float(speed) * margin, float(accel) * margin, float(jerk) * margin
         )
 
     def sample(self, t_s: float) -> TargetSample:
+        # Outside the recording: its first / last state, held.
         t = min(max(float(t_s), 0.0), self.duration_s)
-
-        def interp(x: np.ndarray) -> np.ndarray:
-            return np.array([np.interp(t, self._t, x[:, i]) for i in range(3)])
-
-        return TargetSample(float(t_s), interp(self._p), interp(self._v), interp(self._a))
+        return TargetSample(float(t_s), self._spline(t), self._spline(t, 1), self._spline(t, 2))
 
 
 REPLAY_HEADER = ("t_s", "north_m", "east_m", "down_m")
@@ -449,7 +443,7 @@ def _smooth(x: np.ndarray, window: int) -> np.ndarray:
 
 def _replay_from_arrays(
     t_s: np.ndarray, pos_ned_m: np.ndarray, *, smoothing_s: float = 0.3, name: str = "replay"
-) -> SampledTrajectory:
+) -> SplineTrajectory:
     # Resample on a uniform grid so the smoothing window is a fixed time span.
     t = t_s - t_s[0]
     dt = max(min(float(np.median(np.diff(t))), 0.05), 0.005)
@@ -457,10 +451,7 @@ def _replay_from_arrays(
     grid[-1] = min(grid[-1], t[-1])
     pos = np.stack([np.interp(grid, t, pos_ned_m[:, i]) for i in range(3)], 1)
     window = max(1, round(smoothing_s / dt)) | 1  # odd, centred
-    pos_s = _smooth(pos, window)
-    vel = _smooth(np.gradient(pos_s, grid, axis=0), window)
-    acc = _smooth(np.gradient(vel, grid, axis=0), window)
-    return SampledTrajectory(name, grid, pos_s, vel, acc)
+    return SplineTrajectory(name, grid, _smooth(pos, window))
 
 
 def _builtin_recording(seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -474,7 +465,7 @@ def _builtin_recording(seed: int) -> tuple[np.ndarray, np.ndarray]:
 
 def _replay(
     *, seed: int = 0, path: str | Path | None = None, smoothing_s: float = 0.3
-) -> SampledTrajectory:
+) -> SplineTrajectory:
     if path is None:
         t, pos = _builtin_recording(seed)
     else:

@@ -168,10 +168,8 @@ class _State:
     initialised: bool
 
     def copy(self) -> _State:
-        return _State(
-            self.x.copy(), self.P.copy(), self.t_s, self.newest_meas_s, self.rejects,
-            self.initialised,
-        )  # fmt: skip
+        # shallow: the filter replaces x and P, never writes into them
+        return _State(self.x, self.P, self.t_s, self.newest_meas_s, self.rejects, self.initialised)
 
 
 @dataclass(slots=True)
@@ -273,15 +271,18 @@ class VehicleTracker:
     ) -> UpdateOutcome:
         z = np.array(position, dtype=float)
         R = np.array(cov, dtype=float)
+        # a sum is finite only if every element is (overflow counts as invalid too)
         if (
             z.shape != (3,) or R.shape != (3, 3) or not math.isfinite(stamp_s)
-            or not np.all(np.isfinite(z)) or not np.all(np.isfinite(R))
-            or np.any(np.diag(R) < 0.0)
+            or not math.isfinite(float(z.sum() + R.sum()))
+            or R[0, 0] < 0.0 or R[1, 1] < 0.0 or R[2, 2] < 0.0
         ):  # fmt: skip
             return UpdateOutcome.INVALID
         R = 0.5 * (R + R.T)
         floor = self.config.min_measurement_std_m**2
-        R[np.diag_indices(3)] = np.maximum(np.diag(R), floor)
+        for k in range(3):
+            if R[k, k] < floor:
+                R[k, k] = floor
 
         if self._cur.initialised and stamp_s < self._base.t_s:
             return UpdateOutcome.TOO_OLD
@@ -395,7 +396,7 @@ class VehicleTracker:
             return UpdateOutcome.SWITCHED
         y = e.z - st.x[:3]
         S = st.P[:3, :3] + e.R
-        S_inv = np.linalg.inv(S)
+        S_inv = _inv3(S)
         d2 = float(y @ S_inv @ y)
         if d2 > cfg.gate_chi2:
             st.rejects += 1
@@ -483,6 +484,21 @@ def _predict(x: np.ndarray, P: np.ndarray, dt: float, q: float) -> tuple[np.ndar
     Pn[3:, :3] = Pn[:3, 3:].T
     Pn[3:, 3:] = Pvv + (q * adt) * _I3
     return xn, Pn
+
+
+def _inv3(S: np.ndarray) -> np.ndarray:
+    """Inverse of a 3x3 (symmetric positive definite) matrix; far cheaper than np.linalg.inv."""
+    (a, b, c), (d, e, f), (g, h, i) = S.tolist()
+    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * A + b * B + c * C
+    if not det > 0.0:
+        return np.linalg.pinv(S)
+    inv = [
+        [A, c * h - b * i, b * f - c * e],
+        [B, a * i - c * g, c * d - a * f],
+        [C, b * g - a * h, a * e - b * d],
+    ]
+    return np.array(inv) / det
 
 
 def _reanchor(st: _State, e: _Entry, velocity_var: float | None) -> None:

@@ -61,14 +61,17 @@ def test_velocity_is_the_derivative_of_position(name: str) -> None:
 @pytest.mark.parametrize("name", SCENARIOS)
 def test_starts_at_rest_and_holds_final_state(name: str) -> None:
     traj = make_trajectory(name)
+    start = traj.sample(0.0)
     before = traj.sample(-3.0)
-    assert np.allclose(before.velocity_ned_mps, 0.0) and np.allclose(
-        before.acceleration_ned_mps2, 0.0
-    )
+    assert np.allclose(before.position_ned_m, start.position_ned_m)
+    assert np.allclose(before.velocity_ned_mps, start.velocity_ned_mps)
+    # The built-in recording is noisy and smoothed: its first state is only nearly at rest.
+    assert np.linalg.norm(start.velocity_ned_mps) < (0.5 if name == "replay" else 1e-12)
     end = traj.sample(traj.duration_s)
     after = traj.sample(traj.duration_s + 10.0)
     assert np.allclose(after.position_ned_m, end.position_ned_m)
     assert np.allclose(after.velocity_ned_mps, end.velocity_ned_mps)
+    assert np.linalg.norm(end.velocity_ned_mps) < (0.2 if name == "replay" else 1e-3)
 
 
 @pytest.mark.parametrize("name", ["forward", "backward", "turns"])
@@ -120,12 +123,14 @@ def test_backward_flies_at_the_follower_start() -> None:
     traj = make_trajectory("backward")
     follower = initial_follower_position_ned_m("backward")
     assert np.linalg.norm(traj.sample(1.5).velocity_ned_mps) < 1e-9  # hovers first
-    for t in np.arange(3.0, 6.5, 0.5):
+    for t in np.arange(3.0, 4.3, 0.25):  # reaches the follower's start at 4.5 s
         s = traj.sample(float(t))
         to_follower = follower - s.position_ned_m
         # Heading straight at the follower's start at ~2.5 m/s.
-        cos = s.velocity_ned_mps @ to_follower / (
-            np.linalg.norm(s.velocity_ned_mps) * np.linalg.norm(to_follower)
+        cos = (
+            s.velocity_ned_mps
+            @ to_follower
+            / (np.linalg.norm(s.velocity_ned_mps) * np.linalg.norm(to_follower))
         )
         assert cos > 0.999
         assert np.linalg.norm(s.velocity_ned_mps) == pytest.approx(2.5)
@@ -135,7 +140,7 @@ def test_backward_flies_at_the_follower_start() -> None:
 def test_turns_has_several_sharp_turns_some_back_toward_the_follower() -> None:
     traj = make_trajectory("turns")
     follower = initial_follower_position_ned_m("turns")
-    ts, p, v, _ = _series(traj, 0.05)
+    _, p, v, _ = _series(traj, 0.05)
     moving = np.linalg.norm(v[:, :2], axis=1) > 2.9
     heading = np.unwrap(np.arctan2(v[moving, 1], v[moving, 0]))
     # Count heading changes between straight legs.

@@ -1,0 +1,1 @@
+"""`safefollow run` and `safefollow up`: launch the stack, fly, record, measure, report."""
