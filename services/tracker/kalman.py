@@ -308,18 +308,21 @@ class VehicleTracker:
                 self._stamps = [self._stamps[k] for k in keep]
                 i = len(self._entries)
             prior = self._state_before(i)
-            out_prior = self._predict_output(prior, stamp_s, use_blend=True)[0]
             self._segments.append((stamp_s, source))
-            offset0 = out_prior - z
-            duration = max(
-                self.config.switch_blend_s,
-                1.5 * float(np.linalg.norm(offset0)) / self.config.switch_max_rate_mps,
-            )
-            self._blend = _Blend(stamp_s, offset0, duration)
-            log.info(
-                "%s: switched to %s at %.3f, offset %.3f m over %.2f s",
-                self.vehicle, source, stamp_s, float(np.linalg.norm(offset0)), duration,
-            )  # fmt: skip
+            if not prior.initialised:  # nothing before it to blend from: plain start
+                entry.switch = False
+            else:
+                out_prior = self._predict_output(prior, stamp_s, use_blend=True)[0]
+                offset0 = out_prior - z
+                dist_m = float(np.linalg.norm(offset0))
+                duration = max(
+                    self.config.switch_blend_s, 1.5 * dist_m / self.config.switch_max_rate_mps
+                )
+                self._blend = _Blend(stamp_s, offset0, duration)
+                log.info(
+                    "%s: switched to %s at %.3f, offset %.3f m over %.2f s",
+                    self.vehicle, source, stamp_s, dist_m, duration,
+                )  # fmt: skip
 
         self._entries.insert(i, entry)
         self._stamps.insert(i, stamp_s)

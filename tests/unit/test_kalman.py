@@ -3,11 +3,11 @@
 Stated bounds (target at 2 m/s: straight, a quarter turn of radius 8 m, straight; 50 Hz
 queries at "now" from 3 s on; 25 s; default sensing models and TrackerConfig):
 
-| source | RMS error bound | max error bound | measured (seeds 0–9) |
-| mocap  | 0.02 m  | 0.15 m | RMS 2.6–7 mm, max 7–82 mm |
-| uips   | 0.10 m  | 0.50 m | RMS 49–59 mm, max 0.15–0.30 m |
-| gps    | 3.0 m   | —      | RMS 0.95–2.5 m (bias-limited: σ_bias 3-D 1.41 m) |
-| gps, bias off | 1.0 m | — | RMS 0.74–0.89 m |
+| source | RMS error bound | max error bound | measured, seeds 0-9 (RMS; max) |
+| mocap  | 0.02 m  | 0.15 m | 2.6-6.3 mm; 6-72 mm |
+| uips   | 0.10 m  | 0.50 m | 48-67 mm; 0.11-0.33 m |
+| gps    | 3.0 m   | -      | 0.94-2.39 m; 2.2-3.7 m (bias-limited: 3-D bias std 1.41 m) |
+| gps, bias off | 1.0 m | - | 0.71-0.88 m; 1.5-2.8 m |
 """
 
 from __future__ import annotations
@@ -320,6 +320,15 @@ def test_switch_keeps_old_source_until_new_one_arrives() -> None:
     # a late gps sample from before the switch still counts
     assert tr.update(2.02, np.array([2.02, 0, 0]), cov, "gps") is UpdateOutcome.ACCEPTED
     assert tr.active_source == "uips"
+
+
+def test_switch_before_any_data_is_immediate() -> None:
+    tr = VehicleTracker(TrackerConfig(initial_source="gps"))
+    tr.switch_source("mocap", 0.0)
+    assert tr.active_source == "mocap" and tr.pending_source is None
+    cov = np.eye(3) * 1e-6
+    assert tr.update(0.1, np.zeros(3), cov, "gps") is UpdateOutcome.IGNORED_SOURCE
+    assert tr.update(0.1, np.zeros(3), cov, "mocap") is UpdateOutcome.INITIALISED
 
 
 def test_gating_rejects_an_outlier_and_resets_after_a_real_jump() -> None:
