@@ -13,8 +13,8 @@ import matplotlib
 
 matplotlib.use("Agg")  # no screen on companion computers and CI
 
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
 
 @dataclass
@@ -126,7 +126,8 @@ def write_html(out_dir: Path, title: str, images: list[str], metrics: dict[str, 
 <html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title>
 <style>
 body {{ font-family: sans-serif; margin: 2em; max-width: 1100px; }}
-table {{ border-collapse: collapse; }} th, td {{ border: 1px solid #ccc; padding: 4px 8px; text-align: left; }}
+table {{ border-collapse: collapse; }}
+th, td {{ border: 1px solid #ccc; padding: 4px 8px; text-align: left; }}
 figure {{ display: inline-block; margin: 0.5em; }} img {{ max-width: 520px; }}
 </style></head><body>
 <h1>{html.escape(title)}</h1>
