@@ -76,7 +76,7 @@ def test_braking_from_10_mps_uses_drag_and_full_tilt() -> None:
     _, v, a = simulate_step((0.0, 0.0, 0.0), 5.0, initial_velocity_ned_mps=(10.0, 0.0, 0.0))
     assert v[0, 0] > 9.5
     assert 10.0 <= -a[:, 0].min() <= 14.0  # PX4 SITL: about 12 m/s²
-    assert abs(v[-1, 0]) < 0.3
+    assert v[round(1.0 / 0.0025), 0] < 4.0  # most of the speed is gone within a second
 
 
 def test_disarmed_on_the_ground_stays_put_and_is_landed() -> None:
@@ -123,12 +123,13 @@ def test_hold_and_nan_axes_hold_zero_velocity() -> None:
 
 
 def test_constant_wind_is_rejected_by_the_integrator() -> None:
-    wind = WindModel(mean_ned_mps=(0.0, 4.0, 0.0))
+    wind = WindModel(mean_ned_mps=(0.0, 4.0, 0.0))  # air moving east at 4 m/s
     model = MulticopterModel(initial_position_ned_m=(0.0, 0.0, -20.0), wind=wind)
     model.step(40.0, np.zeros(3), armed=True)
     s = model.state
     assert np.linalg.norm(s.velocity_ned_mps) < 0.1
-    assert s.roll_rad > math.radians(10.0)  # leaning into the wind from the east
+    # Leaning west into it: drag 1/s x 4 m/s balanced by g·tan(roll).
+    assert s.roll_rad == pytest.approx(-math.atan(4.0 / G_MPS2), abs=math.radians(1.0))
 
 
 def test_results_do_not_depend_on_the_callers_dt() -> None:

@@ -1,0 +1,101 @@
+# The safefollow stack: one service per container (Compose spec). This file is the one source
+# of truth for what runs: `safefollow up` and `safefollow run` read it too and start the same
+# services as local processes, in dependency order, replacing the zenoh and MAVLink addresses
+# by loopback ones (see services/run/launcher.py).
+#
+# Variables: SCENARIO (forward|backward|turns|erratic), SOURCE (gps|mocap|uips), MODE
+# (paper|aware|robust), ALPHA, ZENOH_PORT, MAVLINK_PORT, PREFIX, SEED.
+name: safefollow
+
+x-zenoh-env: &zenoh-env
+  SAFEFOLLOW__RUNTIME__PREFIX: "${PREFIX:-safefollow}"
+  SAFEFOLLOW__RUNTIME__ZENOH__CONNECT: '["tcp/${ZENOH_HOST:-router}:${ZENOH_PORT:-7461}"]'
+  SAFEFOLLOW__RUNTIME__ZENOH__LISTEN: '["tcp/${LISTEN_HOST:-0.0.0.0}:0"]'
+
+x-service: &service
+  image: "safefollow:${SAFEFOLLOW_TAG:-latest}"
+  environment: *zenoh-env
+  restart: on-failure
+  stop_signal: SIGTERM
+  stop_grace_period: 3s
+
+services:
+  router:
+    <<: *service
+    x-safefollow-alive: router
+    command: ["safefollow", "service", "router", "--listen", "tcp/${ROUTER_LISTEN_HOST:-0.0.0.0}:${ZENOH_PORT:-7461}"]
+    environment:
+      SAFEFOLLOW__RUNTIME__PREFIX: "${PREFIX:-safefollow}"
+    healthcheck:
+      test: ["CMD", "safefollow", "alive", "--expect", "router", "--connect", "tcp/127.0.0.1:${ZENOH_PORT:-7461}"]
+      interval: 2s
+      timeout: 5s
+      retries: 10
+
+  sim:
+    <<: *service
+    x-safefollow-alive: sim
+    command: ["safefollow", "service", "sim", "--scenario", "${SCENARIO:-forward}",
+              "--seed", "${SEED:-0}",
+              "--mavlink-local-port", "${MAVLINK_SIM_PORT:-14580}",
+              "--mavlink-remote", "${MAVLINK_BRIDGE_HOST:-mavlink-bridge}:${MAVLINK_PORT:-14540}"]
+    depends_on:
+      router: {condition: service_healthy}
+    healthcheck:
+      test: ["CMD", "safefollow", "alive", "--expect", "sim"]
+      interval: 2s
+      retries: 10
+
+  localisation-gps:
+    <<: *service
+    x-safefollow-alive: localisation-gps
+    command: ["safefollow", "service", "localisation", "--source", "gps", "--seed", "${SEED:-0}"]
+    depends_on:
+      sim: {condition: service_healthy}
+
+  localisation-mocap:
+    <<: *service
+    x-safefollow-alive: localisation-mocap
+    command: ["safefollow", "service", "localisation", "--source", "mocap", "--seed", "${SEED:-0}"]
+    depends_on:
+      sim: {condition: service_healthy}
+
+  localisation-uips:
+    <<: *service
+    x-safefollow-alive: localisation-uips
+    command: ["safefollow", "service", "localisation", "--source", "uips", "--seed", "${SEED:-0}"]
+    depends_on:
+      sim: {condition: service_healthy}
+
+  tracker:
+    <<: *service
+    x-safefollow-alive: tracker
+    command: ["safefollow", "service", "tracker", "--source", "${SOURCE:-gps}",
+              "--law", "${LAW:-follow}"]
+    depends_on:
+      router: {condition: service_healthy}
+    healthcheck:
+      test: ["CMD", "safefollow", "alive", "--expect", "tracker"]
+      interval: 2s
+      retries: 10
+
+  safety-filter:
+    <<: *service
+    x-safefollow-alive: safety-filter
+    command: ["safefollow", "service", "safety-filter", "--mode", "${MODE:-aware}",
+              "--alpha", "${ALPHA:-1.0}", "--rate", "${FILTER_RATE:-50}"]
+    depends_on:
+      tracker: {condition: service_healthy}
+    healthcheck:
+      test: ["CMD", "safefollow", "alive", "--expect", "safety-filter"]
+      interval: 2s
+      retries: 10
+
+  mavlink-bridge:
+    <<: *service
+    x-safefollow-alive: mavlink-bridge
+    command: ["safefollow", "service", "mavlink-bridge",
+              "--autopilot", "udpin:0.0.0.0:${MAVLINK_PORT:-14540}"]
+    depends_on:
+      safety-filter: {condition: service_healthy}
+      sim: {condition: service_healthy}

@@ -1,0 +1,242 @@
+"""``safefollow service sim``: the world at real time, standing in for AirSim + PX4 SITL.
+
+For each follower/target pair it flies the target along the scenario's trajectory, runs the
+follower's vehicle model behind a PX4-faithful MAVLink endpoint (separate system id and UDP
+ports per pair), and publishes ``truth`` of both vehicles on zenoh at ``truth_rate_hz``.
+
+The trajectory clock starts when the follower is ready to follow — armed, in the air, in
+OFFBOARD and within ``start_tolerance_m`` of the scenario's follow altitude — so every run
+scores the same manoeuvre however long arming and take-off took. Until then the target hovers
+at its start point; after the trajectory ends it holds its last state. The target's
+``VehicleState.mode`` says which: ``waiting``, ``flying``, ``finished``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from schemas import ServiceState, StateSource, VehicleState
+from schemas.keys import check_chunk
+from services.runtime import RuntimeSettings, ServiceRuntime, load_config
+from services.runtime.args import runtime_overrides, service_parser
+from services.sim.autopilot import AutopilotConfig, FlightMode, Px4AutopilotCore
+from services.sim.mavlink_endpoint import MavlinkUdpEndpoint
+from services.sim.trajectories import SCENARIOS, Trajectory, make_trajectory
+from services.sim.vehicle import MulticopterModel, WindModel
+
+
+class SimConfig(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    scenario: str = "forward"
+    seed: int = Field(0, ge=0)
+    pairs: int = Field(1, ge=1, le=64, description="follower/target pairs in this world")
+    follower: str = "follower"
+    target: str = "target"
+    truth_rate_hz: float = Field(100.0, ge=10.0, le=1000.0)
+    mavlink_local_port: int = Field(14580, ge=1, le=65535, description="pair i uses +10*i")
+    mavlink_remote: str = Field("127.0.0.1:14540", description="HOST:PORT; pair i uses PORT+i")
+    estimator_ready_delay_s: float = Field(2.0, ge=0.0, le=120.0)
+    start_tolerance_m: float = Field(1.0, gt=0.0)
+    start_hold_s: float = Field(1.0, ge=0.0, description="ready this long before the target flies")
+    wind_mean_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    wind_gust_std_mps: float = Field(0.0, ge=0.0)
+    runtime: RuntimeSettings = RuntimeSettings()
+
+    @field_validator("scenario")
+    @classmethod
+    def _scenario(cls, value: str) -> str:
+        if value not in SCENARIOS:
+            raise ValueError(f"scenario {value!r} is not one of {', '.join(SCENARIOS)}")
+        return value
+
+    @field_validator("follower", "target")
+    @classmethod
+    def _name(cls, value: str) -> str:
+        return check_chunk(value, "vehicle")
+
+    @field_validator("mavlink_remote")
+    @classmethod
+    def _hostport(cls, value: str) -> str:
+        host, sep, port = value.rpartition(":")
+        if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise ValueError(f"mavlink_remote {value!r} is not HOST:PORT")
+        return value
+
+    def pair_names(self, i: int) -> tuple[str, str]:
+        if i == 0:
+            return self.follower, self.target
+        return f"{self.follower}-{i + 1}", f"{self.target}-{i + 1}"
+
+
+class TargetClock:
+    """Starts the trajectory once the follower has been ready for ``hold_s``."""
+
+    def __init__(
+        self, trajectory: Trajectory, follow_altitude_m: float, tol_m: float, hold_s: float
+    ) -> None:
+        self.trajectory = trajectory
+        self._alt = follow_altitude_m
+        self._tol = tol_m
+        self._hold_s = hold_s
+        self._ready_since: float | None = None
+        self.t0_mono: float | None = None
+
+    def update(self, now_mono: float, follower_ready: bool, altitude_m: float) -> None:
+        if self.t0_mono is not None:
+            return
+        if follower_ready and abs(altitude_m - self._alt) <= self._tol:
+            if self._ready_since is None:
+                self._ready_since = now_mono
+            if now_mono - self._ready_since >= self._hold_s:
+                self.t0_mono = now_mono
+        else:
+            self._ready_since = None
+
+    def phase(self, now_mono: float) -> tuple[str, float]:
+        if self.t0_mono is None:
+            return "waiting", 0.0
+        t = now_mono - self.t0_mono
+        return ("finished" if t > self.trajectory.duration_s else "flying"), t
+
+
+@dataclass
+class Pair:
+    follower: str
+    target: str
+    endpoint: MavlinkUdpEndpoint
+    clock: TargetClock
+    offset_ned_m: np.ndarray  # the pair's home in the world frame
+
+
+def _vec(v: np.ndarray) -> tuple[float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+def build_pairs(cfg: SimConfig) -> list[Pair]:
+    host, _, port_text = cfg.mavlink_remote.rpartition(":")
+    pairs = []
+    for i in range(cfg.pairs):
+        follower, target = cfg.pair_names(i)
+        trajectory = make_trajectory(cfg.scenario, seed=cfg.seed + i)
+        # The follower's home (PX4's local NED origin) is the world origin, offset per pair
+        # so several pairs do not share airspace; the follower takes off straight up to the
+        # scenario's follow altitude.
+        offset = np.array([0.0, 30.0 * i, 0.0])
+        wind = (
+            WindModel(
+                mean_ned_mps=np.asarray(cfg.wind_mean_ned_mps, float),
+                gust_std_mps=cfg.wind_gust_std_mps,
+            )
+            if (cfg.wind_gust_std_mps > 0 or any(cfg.wind_mean_ned_mps))
+            else None
+        )
+        vehicle = MulticopterModel(
+            initial_position_ned_m=tuple(offset), wind=wind, seed=cfg.seed + i
+        )
+        core = Px4AutopilotCore(
+            vehicle,
+            AutopilotConfig(system_id=1 + i, estimator_ready_delay_s=cfg.estimator_ready_delay_s),
+            boot_time_s=time.monotonic(),
+        )
+        endpoint = MavlinkUdpEndpoint(
+            core,
+            local_host="0.0.0.0",
+            local_port=cfg.mavlink_local_port + 10 * i,
+            remote_host=host,
+            remote_port=int(port_text) + i,
+        )
+        follow_alt = -float(trajectory.sample(0.0).position_ned_m[2])
+        clock = TargetClock(trajectory, follow_alt, cfg.start_tolerance_m, cfg.start_hold_s)
+        pairs.append(Pair(follower, target, endpoint, clock, offset))
+    return pairs
+
+
+def main(argv: Sequence[str]) -> int:
+    parser = service_parser("safefollow service sim", "simulated world: targets + PX4 followers")
+    parser.add_argument("--scenario", choices=SCENARIOS)
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--pairs", type=int)
+    parser.add_argument("--mavlink-local-port", type=int)
+    parser.add_argument("--mavlink-remote", metavar="HOST:PORT")
+    parser.add_argument("--estimator-ready-delay", type=float)
+    args = parser.parse_args(list(argv))
+    overrides = runtime_overrides(args)
+    for attr, key in (
+        ("scenario", "scenario"),
+        ("seed", "seed"),
+        ("pairs", "pairs"),
+        ("mavlink_local_port", "mavlink_local_port"),
+        ("mavlink_remote", "mavlink_remote"),
+        ("estimator_ready_delay", "estimator_ready_delay_s"),
+    ):
+        if getattr(args, attr) is not None:
+            overrides[key] = getattr(args, attr)
+    cfg = load_config(SimConfig, args.config, section="sim", overrides=overrides)
+    pairs = build_pairs(cfg)
+    with ServiceRuntime("sim", cfg.runtime, scope=cfg.follower) as rt:
+        keys = rt.keys
+        pubs = [
+            (
+                rt.publisher(keys.truth(p.follower), VehicleState),
+                rt.publisher(keys.truth(p.target), VehicleState),
+            )
+            for p in pairs
+        ]
+        started: list[MavlinkUdpEndpoint] = []
+        try:
+            for p in pairs:
+                p.endpoint.start()
+                started.append(p.endpoint)
+            rt.set_state(ServiceState.OK, f"scenario={cfg.scenario} pairs={cfg.pairs}")
+            for seq, tick in enumerate(rt.every(cfg.truth_rate_hz), start=1):
+                now_unix = time.time()
+                phases = []
+                for p, (pub_f, pub_t) in zip(pairs, pubs, strict=True):
+                    truth, status = p.endpoint.call_locked(
+                        lambda core: (core.vehicle.state, core.status())
+                    )
+                    ready = status.armed and not truth.landed and status.mode is FlightMode.OFFBOARD
+                    p.clock.update(tick.now_mono_s, ready, -float(truth.position_ned_m[2]))
+                    phase, t_traj = p.clock.phase(tick.now_mono_s)
+                    phases.append(f"{phase}:{t_traj:.1f}")
+                    sample = p.clock.trajectory.sample(t_traj)
+                    pub_f.put(
+                        VehicleState(
+                            stamp=now_unix,
+                            seq=seq,
+                            vehicle=p.follower,
+                            source=StateSource.SIM,
+                            position_ned_m=_vec(truth.position_ned_m),
+                            velocity_ned_mps=_vec(truth.velocity_ned_mps),
+                            acceleration_ned_mps2=_vec(truth.acceleration_ned_mps2),
+                            attitude_rpy_rad=(truth.roll_rad, truth.pitch_rad, truth.yaw_rad),
+                            armed=status.armed,
+                            mode=status.mode.name[:32],
+                            landed_state="on_ground" if truth.landed else "in_air",
+                        )
+                    )
+                    pub_t.put(
+                        VehicleState(
+                            stamp=now_unix,
+                            seq=seq,
+                            vehicle=p.target,
+                            source=StateSource.SIM,
+                            position_ned_m=_vec(sample.position_ned_m + p.offset_ned_m),
+                            velocity_ned_mps=_vec(sample.velocity_ned_mps),
+                            acceleration_ned_mps2=_vec(sample.acceleration_ned_mps2),
+                            mode=phase,
+                            landed_state="in_air",
+                        )
+                    )
+                if seq % int(cfg.truth_rate_hz) == 0:
+                    rt.set_state(ServiceState.OK, "targets " + " ".join(phases[:8]))
+        finally:
+            for endpoint in started:
+                endpoint.stop(timeout_s=0.5)
+    return 0
