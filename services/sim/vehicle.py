@@ -14,14 +14,20 @@ Controller (after ``PositionControl::_velocityControl`` / ``_accelerationControl
 * horizontal tracking anti-windup (gain ``2/P``), vertical conditional integration, ``|∫z| ≤ g``.
 
 Vehicle: the thrust direction follows the commanded one through a first-order attitude loop
-(time constant ``attitude_time_constant_s``) with a tilt-rate limit (``MC_PITCHRATE_MAX``),
-collective thrust follows through a first-order motor lag (``SIH_T_TAU``), all after a small
-transport delay (``control_delay_s``: estimator + uORB + actuator latency). Linear drag acts on
-airspeed (``drag_per_s``·(v - wind)). Ground at z = 0 (NED: z cannot exceed 0).
+(``attitude_time_constant_s``) with a tilt-rate limit (``MC_PITCHRATE_MAX``); collective thrust
+follows through the SIH motor lag (``SIH_T_TAU``); commands reach the vehicle after
+``control_delay_s`` and the controller acts on a velocity ``estimator_delay_s`` old (lumped
+latency of EKF, uORB, loop rates and the rate/rotor loops). Linear drag acts on airspeed
+(``drag_per_s``·(v - wind)). Ground at z = 0 (NED: z cannot exceed 0).
 
 Calibration (``python -m services.sim.vehicle`` prints it) against PX4 v1.15.4 SITL + SIH,
-0 → 2 m/s north step from hover. The only tuned values are ``attitude_time_constant_s`` =
-0.10 s and ``control_delay_s`` = 0.06 s; all MPC_/MC_/SIH values are PX4 defaults.
+0 → 2 m/s north step from hover. Tuned: ``attitude_time_constant_s`` = 0.05 s,
+``control_delay_s`` = 0.085 s, ``estimator_delay_s`` = 0.10 s; every MPC_/MC_/SIH value is the
+PX4 default (drag 1/s, D = 0.2 kept). Model vs SITL: 10 % at 0.194 s (0.18-0.22), 50 % at
+0.499 s (0.48-0.52), peak 3.17 m/s² at 0.265 s (3.1-3.3 at ~0.27), 90 % at 7.6 s (4.6-4.7:
+not reachable with these gains and drag; the slow pole's share of the step is k/(P+k) ≈ 36 %,
+which puts 90 % near 8 s), braking from 9.8 m/s peaks at 13.2 m/s² (~12), a 15 m/s command
+peaks at 8.2 m/s² at 45° tilt (6-7) and is drag-limited to 9.8 m/s (SIH likewise).
 
 Known simplifications: the EKF is perfect for control (the controller sees true velocity;
 ``estimate()`` adds the reported bias only); no rotor dynamics beyond a first-order lag, no
@@ -192,7 +198,6 @@ class MulticopterModel:
         self._vel_prev = np.zeros(3)
         self._euler_prev = (0.0, 0.0, self._yaw)
         self._euler_rates = (0.0, 0.0, 0.0)
-        self._hover_ok = airborne
         n_est = round(p.estimator_delay_s / SUBSTEP_S)
         self._vel_history: deque[np.ndarray] = deque([np.zeros(3)] * (n_est + 1), maxlen=n_est + 1)
         n_delay = round(p.control_delay_s / SUBSTEP_S)
