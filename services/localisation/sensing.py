@@ -236,7 +236,7 @@ def default_config(source: SourceName) -> SensingConfig:
             loss_bad=0.7,
             burst_mean_good_s=3.0,
             burst_mean_bad_s=0.3,
-            range_max_m=30.0,
+            range_max_m=80.0,  # a beacon grid covering the flight area
         )
     raise ValueError(f"unknown source {source!r}; expected one of {SOURCES}")
 
