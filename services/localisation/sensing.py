@@ -433,6 +433,13 @@ class SensingModel:
         return c.latency_mean_s
 
     # -- the sample ----------------------------------------------------------------------------
+    def skip_to(self, t_s: float) -> None:
+        """Move the sample clock past ``t_s`` without measuring (no truth for those slots,
+        e.g. before the vehicle exists). The skipped slots are not counted as samples."""
+        while self._next_t_s <= t_s:
+            self._k += 1
+            self._next_t_s = self._grid_time(self._k)
+
     def measure(self, t_true_s: float, true_position_ned_m: np.ndarray) -> Measurement | None:
         """Sample the truth at ``t_true_s`` (normally ``next_sample_time_s()``).
 

@@ -552,9 +552,11 @@ def _main() -> None:
     p = Px4MulticopterParams()
     f = step_response_figures(p)
     logger.info(
-        "calibrated: attitude_time_constant_s=%.3f control_delay_s=%.3f drag_per_s=%.2f",
+        "calibrated: attitude_time_constant_s=%.3f control_delay_s=%.3f estimator_delay_s=%.3f"
+        " drag_per_s=%.2f",
         p.attitude_time_constant_s,
         p.control_delay_s,
+        p.estimator_delay_s,
         p.drag_per_s,
     )
     logger.info("0 -> 2 m/s north step from hover      model     PX4 SITL (SIH)")

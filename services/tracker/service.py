@@ -1,0 +1,244 @@
+"""``safefollow service tracker``: where the target is *now*, and the nominal following command.
+
+Takes every ``pose/<source>`` of the target (each at its own stamp: late and out-of-order
+samples are handled by the Kalman core), predicts to the present at a steady rate, publishes
+``track/<target>`` and, from the track and the follower's telemetry, ``cmd/desired``.
+
+Runtime source switching (DESIGN.md ``config/<follower>/localisation``):
+
+- a zenoh *put* of a :class:`SourceSelection` on the key requests a switch;
+- a zenoh *query* on the key replies with the current selection; a query that carries a
+  ``SourceSelection`` payload is a switch request that replies with the outcome (this is what
+  ``safefollow source set`` uses, so it can print a refusal);
+- a switch to a source that has published nothing for ``source_live_s`` is refused with a
+  clear message. If the active source goes silent later the track ages and the safety filter
+  brakes: hiding that is not the tracker's job.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Sequence
+
+import numpy as np
+import zenoh
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from schemas import (
+    PayloadError,
+    PoseEstimate,
+    ServiceState,
+    SourceSelection,
+    TrackState,
+    VehicleState,
+    VelocityCommand,
+    decode,
+    encode,
+    encoding_for,
+)
+from schemas.keys import check_chunk
+from services.runtime import RuntimeSettings, ServiceRuntime, load_config
+from services.runtime.args import runtime_overrides, service_parser
+from services.tracker.kalman import TrackerConfig, TrackEstimate, VehicleTracker
+from services.tracker.nominal import NominalConfig, nominal_command
+
+
+class TrackerServiceConfig(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    follower: str = "follower"
+    target: str = "target"
+    source: str = Field("gps", description="localisation source used at start")
+    rate_hz: float = Field(50.0, ge=1.0, le=1000.0)
+    source_live_s: float = Field(1.0, gt=0.0, description="a source is live if heard this recently")
+    state_deadline_s: float = Field(
+        0.3, gt=0.0, description="oldest follower state for cmd/desired"
+    )
+    kalman: TrackerConfig = TrackerConfig()
+    nominal: NominalConfig = NominalConfig()
+    runtime: RuntimeSettings = RuntimeSettings()
+
+    @field_validator("follower", "target", "source")
+    @classmethod
+    def _name(cls, value: str) -> str:
+        return check_chunk(value, "name")
+
+
+def _t3(v: np.ndarray) -> tuple[float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+def track_message(cfg: TrackerServiceConfig, est: TrackEstimate, seq: int) -> TrackState:
+    cov = np.asarray(est.covariance, float)
+    cov = 0.5 * (cov + cov.T)  # exact symmetry for the schema's check
+    return TrackState(
+        stamp=est.stamp_s,
+        seq=seq,
+        follower=cfg.follower,
+        target=cfg.target,
+        source=est.source,
+        position_ned_m=_t3(est.position_ned_m),
+        velocity_ned_mps=_t3(est.velocity_ned_mps),
+        covariance=tuple(float(x) for x in cov.reshape(36)),
+        newest_measurement_stamp=est.newest_measurement_stamp_s,
+        measurement_age_s=max(0.0, est.age_s),
+        oldest_input_stamp=est.newest_measurement_stamp_s,
+    )
+
+
+class SourceSwitch:
+    """Which source is active, which are live, and the switch decisions (thread-safe)."""
+
+    def __init__(
+        self, tracker: VehicleTracker, initial: str, live_s: float, tracker_lock: threading.Lock
+    ) -> None:
+        self._tracker = tracker
+        self._tracker_lock = tracker_lock
+        self._lock = threading.Lock()
+        self.active = initial
+        self._heard_mono: dict[str, float] = {}
+        self._live_s = live_s
+        self.last_change_stamp = time.time()
+        self.requested_by = "config"
+
+    def heard(self, source: str) -> None:
+        with self._lock:
+            self._heard_mono[source] = time.monotonic()
+
+    def live_sources(self) -> list[str]:
+        now = time.monotonic()
+        with self._lock:
+            return sorted(s for s, t in self._heard_mono.items() if now - t <= self._live_s)
+
+    def request(self, source: str, requested_by: str) -> tuple[bool, str]:
+        live = self.live_sources()
+        with self._lock:
+            if source == self.active:
+                return True, f"already using {source}"
+            if source not in live:
+                return False, (
+                    f"refused: source {source!r} is not publishing "
+                    f"(live: {', '.join(live) or 'none'})"
+                )
+            with self._tracker_lock:
+                self._tracker.switch_source(source, time.time())
+            self.active = source
+            self.last_change_stamp = time.time()
+            self.requested_by = requested_by
+            return True, f"switched to {source}"
+
+    def selection(self, follower: str) -> SourceSelection:
+        with self._lock:
+            return SourceSelection(
+                stamp=self.last_change_stamp,
+                follower=follower,
+                source=self.active,
+                requested_by=self.requested_by[:128],
+            )
+
+
+def main(argv: Sequence[str]) -> int:
+    parser = service_parser("safefollow service tracker", "target tracker and nominal law")
+    parser.add_argument("--follower")
+    parser.add_argument("--target")
+    parser.add_argument("--source", help="initial localisation source")
+    parser.add_argument("--law", choices=["paper", "follow"], help="nominal following law")
+    parser.add_argument("--rate", type=float, help="output rate (Hz)")
+    args = parser.parse_args(list(argv))
+    overrides = runtime_overrides(args)
+    for attr in ("follower", "target", "source"):
+        if getattr(args, attr):
+            overrides[attr] = getattr(args, attr)
+    if args.rate:
+        overrides["rate_hz"] = args.rate
+    if args.law:
+        overrides["nominal"] = {"law": args.law}
+    cfg = load_config(TrackerServiceConfig, args.config, section="tracker", overrides=overrides)
+    kalman_cfg = cfg.kalman.model_copy(update={"initial_source": cfg.source})
+    tracker = VehicleTracker(kalman_cfg, vehicle=cfg.target)
+    lock = threading.Lock()  # the Kalman core is not thread-safe: callbacks only queue
+    switch = SourceSwitch(tracker, cfg.source, cfg.source_live_s, lock)
+
+    with ServiceRuntime("tracker", cfg.runtime, scope=cfg.follower) as rt:
+        keys = rt.keys
+        poses = rt.inbox(keys.pose(cfg.target, "*"), PoseEstimate, maxlen=4096)
+        follower_box = rt.mailbox(keys.telemetry(cfg.follower), VehicleState)
+        track_pub = rt.publisher(keys.track(cfg.follower, cfg.target), TrackState)
+        desired_pub = rt.publisher(keys.cmd_desired(cfg.follower), VelocityCommand)
+        config_key = keys.config_localisation(cfg.follower)
+
+        def on_selection(sel: SourceSelection, _key: str) -> None:
+            if sel.follower != cfg.follower:
+                return
+            ok, detail = switch.request(sel.source, sel.requested_by or "put")
+            rt.log.info("source selection %s: %s", sel.source, detail)
+            rt.count("source.switch_ok" if ok else "source.switch_refused")
+            rt.detail = detail
+
+        def on_query(query: zenoh.Query) -> None:
+            payload = query.payload
+            if payload is not None:
+                try:
+                    sel = decode(payload.to_bytes(), SourceSelection)
+                except PayloadError as exc:
+                    query.reply_err(f"bad SourceSelection: {exc}".encode())
+                    return
+                ok, detail = switch.request(sel.source, sel.requested_by or "query")
+                rt.count("source.switch_ok" if ok else "source.switch_refused")
+                rt.log.info("source selection %s: %s", sel.source, detail)
+                if not ok:
+                    query.reply_err(detail.encode())
+                    return
+            current = switch.selection(cfg.follower)
+            query.reply(config_key, encode(current), encoding=encoding_for(SourceSelection))
+
+        rt.subscribe(config_key, SourceSelection, on_selection)
+        rt.queryable(config_key, on_query)
+        rt.set_state(ServiceState.OK, f"source={cfg.source} law={cfg.nominal.law}")
+
+        for seq, _tick in enumerate(rt.every(cfg.rate_hz), start=1):
+            for pose in poses.drain():
+                switch.heard(pose.source)
+                with lock:
+                    outcome = tracker.update(
+                        pose.stamp,
+                        np.asarray(pose.position_ned_m),
+                        np.asarray(pose.covariance_ned_m2).reshape(3, 3),
+                        pose.source,
+                    )
+                rt.count(f"update.{outcome.name.lower()}")
+            now = time.time()
+            with lock:
+                est = tracker.predict_to(now)
+            if est is None:
+                continue
+            track = track_message(cfg, est, seq)
+            track_pub.put(track)
+            follower = follower_box.get()
+            if follower is None or now - follower.stamp > cfg.state_deadline_s:
+                continue  # no nominal command without a fresh follower state
+            nominal = nominal_command(
+                cfg.nominal,
+                np.asarray(follower.position_ned_m),
+                np.asarray(follower.velocity_ned_mps),
+                est.position_ned_m,
+                est.velocity_ned_mps,
+            )
+            if not nominal.valid:
+                rt.count("nominal.invalid")
+                continue
+            desired_pub.put(
+                VelocityCommand(
+                    stamp=now,
+                    seq=seq,
+                    follower=cfg.follower,
+                    velocity_ned_mps=_t3(nominal.velocity_ned_mps),
+                    law=cfg.nominal.law,
+                    input_stamp=min(track.oldest_input_stamp, follower.stamp),
+                )
+            )
+            if seq % int(cfg.rate_hz) == 0:
+                rt.set_gauges({"track.age_ms": int(est.age_s * 1000)})
+                rt.detail = f"source={switch.active} age={est.age_s * 1000:.0f}ms"
+    return 0
