@@ -15,6 +15,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Sequence
+from dataclasses import asdict
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -119,7 +120,7 @@ class Adapter:
                     position = self.truth[vehicle].at(t_sample)
                     if position is None:
                         # No truth for that instant (not started, or too old): skip the slot.
-                        newest = self.truth[vehicle].newest_s()
+                        newest = self.truth[vehicle].newest_s
                         if newest is not None and t_sample > newest:
                             break  # truth has not caught up yet; try again shortly
                         model.skip_to(t_sample)
@@ -165,20 +166,19 @@ def main(argv: Sequence[str]) -> int:
         last_status = time.monotonic()
         while not rt.stopping:
             now = time.time()
-            due, next_event = adapter.step(now)
-            for m in due:
-                pubs[m.vehicle].put(to_pose(m, time.time()))
-                rt.count(f"published.{m.vehicle}")
+            try:
+                due, next_event = adapter.step(now)
+                for m in due:
+                    pubs[m.vehicle].put(to_pose(m, time.time()))
+                    rt.count(f"published.{m.vehicle}")
+            except Exception as exc:  # one bad sample must not end the source
+                rt.count("step_error")
+                rt.log.error("sensing step failed: %r", exc)
+                due, next_event = [], now + MAX_SLEEP_S
             if time.monotonic() - last_status > 1.0:
                 last_status = time.monotonic()
                 for v, model in adapter.models.items():
                     stats = model.stats
-                    rt.set_gauges(
-                        {
-                            f"{v}.{k}": int(x)
-                            for k, x in vars(stats).items()
-                            if isinstance(x, int | float)
-                        }
-                    )
+                    rt.set_gauges({f"{v}.{k}": int(x) for k, x in asdict(stats).items()})
             rt.wait(min(MAX_SLEEP_S, max(0.0, next_event - time.time())))
     return 0
