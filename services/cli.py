@@ -34,6 +34,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "services.lockstep.demo:main",
         "tiny lock-step loop (single integrator) of the paper's three scenarios",
     ),
+    "run": ("services.run.flight:run_main", "fly a scenario with every service as a process"),
+    "up": ("services.run.flight:up_main", "start the stack (deploy/compose.yaml) as processes"),
+    "sweep": ("services.lockstep.sweep:main", "lock-step evaluation: alpha, latency, montecarlo"),
+    "source": ("services.tools_cli:source_main", "get or set a follower's localisation source"),
     "echo": ("services.tools_cli:echo_main", "print decoded messages under a key expression"),
     "alive": ("services.tools_cli:alive_main", "list live service instances (liveliness)"),
 }

@@ -10,7 +10,8 @@ from collections.abc import Sequence
 
 import zenoh
 
-from schemas.codec import PayloadError, decode_any
+from schemas import SourceSelection, encode
+from schemas.codec import PayloadError, decode, decode_any
 from services.runtime import RuntimeSettings, load_config
 from services.runtime.args import runtime_overrides, service_parser
 from services.runtime.service import build_zenoh_config
@@ -88,3 +89,50 @@ def alive_main(argv: Sequence[str]) -> int:
     if not found:
         print("no live services", file=sys.stderr)
     return 0
+
+
+def source_main(argv: Sequence[str]) -> int:
+    parser = service_parser(
+        "safefollow source", "get or set the localisation source a follower's tracker uses"
+    )
+    parser.add_argument("action", choices=["get", "set"])
+    parser.add_argument("follower")
+    parser.add_argument("source", nargs="?")
+    parser.add_argument("--timeout", type=float, default=3.0)
+    args = parser.parse_args(list(argv))
+    if args.action == "set" and not args.source:
+        parser.error("'set' needs a source name")
+    settings = _settings(args)
+    keys = settings.keys()
+    key = keys.config_localisation(args.follower)
+    payload = None
+    if args.action == "set":
+        payload = encode(
+            SourceSelection(
+                stamp=time.time(),
+                follower=args.follower,
+                source=args.source,
+                requested_by="safefollow source set",
+            )
+        )
+    with zenoh.open(build_zenoh_config(settings.zenoh)) as session:
+        deadline = time.monotonic() + args.timeout
+        while time.monotonic() < deadline:
+            replies = list(session.get(key, payload=payload, timeout=min(1.0, args.timeout)))
+            for reply in replies:
+                if reply.ok is not None:
+                    try:
+                        sel = decode(reply.ok.payload.to_bytes(), SourceSelection)
+                    except PayloadError as exc:
+                        print(f"safefollow source: bad reply: {exc}", file=sys.stderr)
+                        return 1
+                    print(f"{sel.follower}\t{sel.source}")
+                    return 0
+                print(
+                    f"safefollow source: {reply.err.payload.to_bytes().decode(errors='replace')}",
+                    file=sys.stderr,
+                )
+                return 1
+            time.sleep(0.2)  # no tracker answered yet: it may still be joining
+    print(f"safefollow source: no tracker answered on {key}", file=sys.stderr)
+    return 1

@@ -1,0 +1,465 @@
+"""``safefollow run`` and ``safefollow up``.
+
+``run`` launches the stack from ``deploy/compose.yaml`` as local processes (its own zenoh router
+and MAVLink ports, so runs do not collide), records every message under the prefix to MCAP,
+waits while the bridge arms, takes off and follows and the target flies its trajectory, asks
+the bridge to land, tears down, then computes ``metrics.json`` from the recording (truth, never
+a service's claim) and writes the report (PNGs + HTML).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import socket
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from schemas import (
+    OperatorRequest,
+    SafeCommand,
+    ServiceStatus,
+    TrackState,
+    VehicleState,
+    encode,
+    encoding_for,
+)
+from schemas.codec import PayloadError, decode
+from schemas.keys import Keys
+from services.run.launcher import DEFAULT_COMPOSE, Launcher, load_stack
+from services.run.metrics import (
+    barrier_row_violation,
+    distance_metrics,
+    distance_series,
+    percentiles,
+    summarise,
+)
+from services.run.recorder import McapRecorder, read_recording
+from services.run.report import RunSeries, make_plots, write_html
+from services.runtime.args import _Parser
+from services.runtime.config import ZenohSettings
+from services.runtime.service import build_zenoh_config
+
+SCENARIOS = ("forward", "backward", "turns", "erratic", "replay")
+SOURCES = ("gps", "mocap", "uips")
+# How long after the trajectory ends the follower keeps being scored (it settles behind it).
+SETTLE_S = 2.0
+LAND_DEADLINE_S = 40.0
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class LiveView:
+    """What the run watches while flying (filled from zenoh callbacks)."""
+
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    target_mode: str = "waiting"
+    target_position: tuple[float, float, float] | None = None
+    follower_position: tuple[float, float, float] | None = None
+    bridge_detail: str = ""
+    min_distance: float = float("inf")
+    first_flying_unix: float | None = None
+    finished_unix: float | None = None
+    statuses: dict[str, ServiceStatus] = field(default_factory=dict)
+
+    def distance(self) -> float | None:
+        if self.target_position is None or self.follower_position is None:
+            return None
+        return float(np.linalg.norm(np.subtract(self.target_position, self.follower_position)))
+
+
+def _subscribe_view(
+    session: zenoh.Session, keys: Keys, follower: str, target: str, view: LiveView
+) -> list[Any]:
+    def on_truth(sample: zenoh.Sample) -> None:
+        try:
+            st = decode(sample.payload.to_bytes(), VehicleState)
+        except PayloadError:
+            return
+        with view.lock:
+            if st.vehicle == target:
+                view.target_position = st.position_ned_m
+                view.target_mode = st.mode or ""
+                if st.mode == "flying" and view.first_flying_unix is None:
+                    view.first_flying_unix = st.stamp
+                if st.mode == "finished" and view.finished_unix is None:
+                    view.finished_unix = st.stamp
+            elif st.vehicle == follower:
+                view.follower_position = st.position_ned_m
+            d = view.distance()
+            if d is not None and view.first_flying_unix is not None:
+                view.min_distance = min(view.min_distance, d)
+
+    def on_status(sample: zenoh.Sample) -> None:
+        try:
+            st = decode(sample.payload.to_bytes(), ServiceStatus)
+        except PayloadError:
+            return
+        with view.lock:
+            view.statuses[st.service] = st
+            if st.service == "mavlink-bridge":
+                view.bridge_detail = st.detail
+
+    return [
+        session.declare_subscriber(keys.truth("*"), on_truth),
+        session.declare_subscriber(keys.status("*", "*"), on_status),
+    ]
+
+
+def _bridge_phase(view: LiveView) -> str:
+    detail = view.bridge_detail
+    return detail.split()[0].removeprefix("phase=") if detail.startswith("phase=") else "?"
+
+
+def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
+    """Launch, fly, record, tear down. Returns run facts for the metrics."""
+    zenoh_port = free_port()
+    bridge_port = free_port(socket.SOCK_DGRAM)
+    sim_port = free_port(socket.SOCK_DGRAM)
+    prefix = args.prefix
+    env = {
+        "SCENARIO": args.scenario,
+        "SOURCE": args.source,
+        "MODE": args.mode,
+        "ALPHA": str(args.alpha),
+        "SEED": str(args.seed),
+        "LAW": args.law,
+        "ZENOH_PORT": str(zenoh_port),
+        "MAVLINK_PORT": str(bridge_port),
+        "MAVLINK_SIM_PORT": str(sim_port),
+        "PREFIX": prefix,
+        "FILTER_RATE": str(args.filter_rate),
+    }
+    specs = load_stack(Path(args.compose), env)
+    only = {
+        "router",
+        "sim",
+        f"localisation-{args.source}",
+        "tracker",
+        "safety-filter",
+        "mavlink-bridge",
+    }
+    log_file = (out_dir / "services.log").open("w")
+    sink = sys.stderr if args.verbose else log_file
+    launcher = Launcher(
+        specs,
+        zenoh_endpoint=f"tcp/127.0.0.1:{zenoh_port}",
+        prefix=prefix,
+        log_sink=sink,
+        log_dir=out_dir / "logs",
+        only=only,
+    )
+    keys = Keys(prefix)
+    view = LiveView()
+    facts: dict[str, Any] = {
+        "ports": {"zenoh": zenoh_port, "mavlink_bridge": bridge_port, "mavlink_sim": sim_port}
+    }
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    session = zenoh.open(
+        build_zenoh_config(ZenohSettings(connect=(f"tcp/127.0.0.1:{zenoh_port}",)))
+    )
+    recorder = None
+    subs: list[Any] = []
+    t_start = time.monotonic()
+    try:
+        launcher.start()
+        recorder = McapRecorder(out_dir / "recording.mcap", session, keys.everything())
+        subs = _subscribe_view(session, keys, "follower", "target", view)
+        deadline = t_start + args.timeout
+        last_print = 0.0
+        while not stop.is_set():
+            now = time.monotonic()
+            with view.lock:
+                finished_at = view.finished_unix
+                phase, mode, d, dmin = (
+                    _bridge_phase(view),
+                    view.target_mode,
+                    view.distance(),
+                    view.min_distance,
+                )
+            if now - last_print >= 1.0 and not args.quiet:
+                last_print = now
+                dist = f"{d:5.2f} m" if d is not None else "  -   "
+                mins = f"{dmin:5.2f} m" if np.isfinite(dmin) else "  -  "
+                print(
+                    f"\r[{now - t_start:5.1f} s] bridge={phase:<10} target={mode:<9} "
+                    f"distance={dist} min={mins}",
+                    end="",
+                    file=sys.stderr,
+                    flush=True,
+                )
+            if finished_at is not None and time.time() > finished_at + SETTLE_S:
+                break
+            if phase == "failed":
+                facts["error"] = f"bridge failed: {view.bridge_detail}"
+                break
+            if now > deadline:
+                facts["error"] = f"timed out after {args.timeout} s (bridge {phase}, target {mode})"
+                break
+            stop.wait(0.1)
+        facts["follow_end_unix"] = time.time()
+        if args.land and "error" not in facts:
+            session.put(
+                keys.operator("follower"),
+                encode(
+                    OperatorRequest(
+                        stamp=time.time(),
+                        follower="follower",
+                        action="land",
+                        requested_by="safefollow run",
+                    )
+                ),
+                encoding=encoding_for(OperatorRequest),
+            )
+            land_deadline = time.monotonic() + LAND_DEADLINE_S
+            while time.monotonic() < land_deadline and not stop.is_set():
+                with view.lock:
+                    if _bridge_phase(view) == "landed":
+                        break
+                stop.wait(0.2)
+            with view.lock:
+                facts["landed"] = _bridge_phase(view) == "landed"
+        with view.lock:
+            facts["statuses"] = {k: v.model_dump(mode="json") for k, v in view.statuses.items()}
+            facts["first_flying_unix"] = view.first_flying_unix
+            facts["finished_unix"] = view.finished_unix
+    finally:
+        if not args.quiet:
+            print(file=sys.stderr)
+        for sub in subs:
+            sub.undeclare()
+        if recorder is not None:
+            recorder.close()
+            facts["recorded"] = dict(recorder.counts)
+        facts["exit_codes"] = launcher.stop()
+        facts["launcher_events"] = launcher.events
+        session.close()
+        log_file.close()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    facts["wall_s"] = time.monotonic() - t_start
+    return facts
+
+
+def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> dict[str, Any]:
+    """metrics.json and the report from the recording."""
+    keys = Keys(args.prefix)
+    truth: dict[str, list[VehicleState]] = {"follower": [], "target": []}
+    tracks: dict[int, TrackState] = {}
+    telemetry: dict[int, VehicleState] = {}
+    commands: list[SafeCommand] = []
+    for rec in read_recording(out_dir / "recording.mcap"):
+        m = rec.message
+        if isinstance(m, VehicleState) and rec.key == keys.truth(m.vehicle):
+            truth.setdefault(m.vehicle, []).append(m)
+        elif isinstance(m, VehicleState) and rec.key == keys.telemetry("follower"):
+            telemetry[m.seq] = m
+        elif isinstance(m, TrackState):
+            tracks[m.seq] = m
+        elif isinstance(m, SafeCommand):
+            commands.append(m)
+    t0 = facts.get("first_flying_unix")
+    t1 = facts.get("follow_end_unix", float("inf"))
+    if t0 is None:
+        t0 = truth["target"][0].stamp if truth["target"] else 0.0
+
+    def arrays(states: list[VehicleState]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        sel = [s for s in states if t0 <= s.stamp <= t1]
+        if not sel:
+            return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
+        return (
+            np.array([s.stamp for s in sel]) - t0,
+            np.array([s.position_ned_m for s in sel]),
+            np.array([s.velocity_ned_mps for s in sel]),
+        )
+
+    tf, pf, vf = arrays(truth["follower"])
+    tt, pt, vt = arrays(truth["target"])
+    series = distance_series(tf, pf, tt, pt) if tf.size and tt.size else None
+    dm = (
+        distance_metrics(series, args.d_min)
+        if series is not None
+        else distance_metrics(
+            distance_series(np.zeros(0), np.zeros((0, 3)), np.zeros(1), np.zeros((1, 3))),
+            args.d_min,
+        )
+    )
+
+    scored = [c for c in commands if t0 <= c.stamp <= t1]
+    active = [c.status.value != "unchanged" for c in scored]
+    solve = [c.solve_time_us for c in scored if c.solve_time_us > 0]
+    # The CBF row checked from the recorded inputs, derived independently of the filter.
+    checked = violated = 0
+    worst = -float("inf")
+    for c in scored:
+        if c.status.value not in ("unchanged", "filtered"):
+            continue
+        tr, st = tracks.get(c.track_seq or -1), telemetry.get(c.state_seq or -1)
+        if tr is None or st is None:
+            continue
+        v = barrier_row_violation(
+            np.array(st.position_ned_m),
+            np.array(tr.position_ned_m),
+            np.array(tr.velocity_ned_mps),
+            np.array(c.velocity_ned_mps),
+            args.alpha,
+            args.d_min,
+            "paper" if args.mode == "paper" else "aware",
+        )
+        checked += 1
+        worst = max(worst, v)
+        violated += v > 1e-4
+    gaps = np.diff([c.stamp for c in commands]) if len(commands) > 1 else np.zeros(0)
+    bridge = facts.get("statuses", {}).get("mavlink-bridge", {}).get("counters", {})
+
+    def ms(name: str) -> float | None:
+        v = bridge.get(f"e2e_latency_{name}_us")
+        return None if v is None else v / 1000.0
+
+    statuses: dict[str, int] = {}
+    for c in scored:
+        statuses[c.status.value] = statuses.get(c.status.value, 0) + 1
+    metrics = {
+        **dm,
+        "response_time_s": (ms("p50") or float("nan")) / 1000.0,
+        "filter_active_fraction": float(np.mean(active)) if active else float("nan"),
+        "qp_solve_us": {k: v for k, v in percentiles(solve).items() if k in ("p50", "p99")},
+        "e2e_latency_ms": {"p50": ms("p50"), "p99": ms("p99"), "max": ms("max")},
+        "commands": {
+            "published": len(scored),
+            "by_status": statuses,
+            "barrier_rows_checked": checked,
+            "barrier_row_violations": int(violated),
+            "worst_row_violation_mps": worst if checked else None,
+            "safe_command_max_gap_ms": float(gaps.max() * 1000) if gaps.size else None,
+            "setpoint_max_gap_ms": bridge.get("setpoint_max_gap_ms"),
+            "stale_blocked_at_bridge": bridge.get("bridge.cmd.stale_blocked"),
+        },
+        "run": {
+            k: facts.get(k)
+            for k in ("wall_s", "landed", "error", "recorded", "exit_codes", "ports")
+        },
+        "config": {
+            "scenario": args.scenario,
+            "source": args.source,
+            "mode": args.mode,
+            "alpha_per_s": args.alpha,
+            "d_min_m": args.d_min,
+            "law": args.law,
+            "seed": args.seed,
+            "filter_rate_hz": args.filter_rate,
+            "prefix": args.prefix,
+        },
+    }
+    metrics = summarise(metrics)
+    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    if series is not None:
+        t_cmd = np.array([c.stamp - t0 for c in scored])
+        run_series = RunSeries(
+            tf,
+            pf,
+            vf,
+            tt,
+            pt,
+            vt,
+            series.t_s,
+            series.distance_m,
+            t_cmd,
+            np.array(active, dtype=float),
+        )
+        title = f"{args.scenario} / {args.source} / {args.mode}"
+        images = make_plots(run_series, args.d_min, out_dir, title)
+        write_html(out_dir, f"safefollow run: {title}", images, metrics)
+    return metrics
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="safefollow run", description=__doc__.splitlines()[0] if __doc__ else "")
+    p.add_argument("--scenario", choices=SCENARIOS, default="forward")
+    p.add_argument("--source", choices=SOURCES, default="mocap")
+    p.add_argument("--mode", choices=["paper", "aware", "robust"], default="aware")
+    p.add_argument("--alpha", type=float, default=1.0)
+    p.add_argument("--d-min", type=float, default=3.0, help="(must match the filter's)")
+    p.add_argument("--law", choices=["paper", "follow"], default="follow")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--filter-rate", type=float, default=50.0)
+    p.add_argument("--out", default="out/run", help="output directory")
+    p.add_argument("--prefix", default="safefollow")
+    p.add_argument("--compose", default=str(DEFAULT_COMPOSE))
+    p.add_argument("--timeout", type=float, default=120.0, help="give up after (s)")
+    p.add_argument("--no-land", dest="land", action="store_false", help="skip landing")
+    p.add_argument("--verbose", action="store_true", help="service logs to stderr")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    return p
+
+
+def run_main(argv: Sequence[str]) -> int:
+    args = build_parser().parse_args(list(argv))
+    if args.alpha <= 0 or args.d_min <= 0:
+        build_parser().error("--alpha and --d-min must be > 0")
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    facts = fly(args, out_dir)
+    metrics = analyse(out_dir, args, facts)
+    fmt = lambda v: f"{v:.3f}" if isinstance(v, float) else str(v)  # noqa: E731
+    print(
+        f"scenario={args.scenario} source={args.source} mode={args.mode} "
+        f"min_distance={fmt(metrics['min_distance'])} "
+        f"mean_distance={fmt(metrics['mean_distance'])} "
+        f"violation_time_s={fmt(metrics['violation_time_s'])} "
+        f"e2e_p50_ms={fmt(metrics['e2e_latency_ms']['p50'])} out={out_dir}"
+    )
+    if facts.get("error"):
+        print(f"safefollow run: {facts['error']}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def up_main(argv: Sequence[str]) -> int:
+    p = _Parser(prog="safefollow up", description="start the stack as local processes")
+    p.add_argument("--scenario", choices=SCENARIOS, default="forward")
+    p.add_argument("--source", choices=SOURCES, default="gps")
+    p.add_argument("--mode", choices=["paper", "aware", "robust"], default="aware")
+    p.add_argument("--compose", default=str(DEFAULT_COMPOSE))
+    p.add_argument("--zenoh-port", type=int, default=7461)
+    p.add_argument("--prefix", default="safefollow")
+    p.add_argument("--only", help="comma-separated services to start")
+    args = p.parse_args(list(argv))
+    env = {
+        "SCENARIO": args.scenario,
+        "SOURCE": args.source,
+        "MODE": args.mode,
+        "ZENOH_PORT": str(args.zenoh_port),
+        "PREFIX": args.prefix,
+    }
+    specs = load_stack(Path(args.compose), env)
+    only = set(args.only.split(",")) if args.only else None
+    launcher = Launcher(
+        specs, zenoh_endpoint=f"tcp/127.0.0.1:{args.zenoh_port}", prefix=args.prefix, only=only
+    )
+    stop = threading.Event()
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, lambda *_: stop.set())
+    try:
+        launcher.start()
+        launcher.event("all services alive; Ctrl-C stops them")
+        stop.wait()
+    finally:
+        codes = launcher.stop()
+        launcher.event(f"stopped: {codes}")
+    return 0
