@@ -41,7 +41,7 @@ import os
 import sys
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
@@ -271,7 +271,7 @@ def run_scenario(
     setpoint = np.zeros(3)
     t_vehicle_s = 0.0
 
-    n_rec = int(math.floor((t_end + 1e-9) * tm.record_rate_hz)) + 1
+    n_rec = math.floor((t_end + 1e-9) * tm.record_rate_hz) + 1
     rec_t = np.empty(n_rec)
     rec_pf = np.empty((n_rec, 3))
     rec_vf = np.empty((n_rec, 3))
@@ -288,7 +288,9 @@ def run_scenario(
     f_row: list[float] = []
     b_t: list[float] = []
     b_sp: list[tuple[float, float, float]] = []
-    b_resp: list[float] = []
+    b_resp: list[float] = []  # per localisation sample: true -> first command at vehicle
+    b_age: list[float] = []  # per setpoint sent: age of the localisation sample behind it
+    last_resp_stamp = -math.inf
     b_e2e: list[float] = []
     b_forwarded = 0
     nominal_invalid = 0
@@ -446,7 +448,10 @@ def run_scenario(
                 b_e2e.append(now - forwarded.input_stamp_s)
                 loc_stamp = safe_track_stamp.get(forwarded.seq)
                 if loc_stamp is not None:
-                    b_resp.append(now - loc_stamp)
+                    b_age.append(now - loc_stamp)
+                    if loc_stamp > last_resp_stamp:  # first command resting on this sample
+                        last_resp_stamp = loc_stamp
+                        b_resp.append(now - loc_stamp)
             if now >= t0:
                 b_t.append(now - t0)
                 b_sp.append(_v3(setpoint))
@@ -476,6 +481,7 @@ def run_scenario(
         {
             "response_time_s": float(resp.mean()) if resp.size else math.nan,
             "response_time_p99_s": float(np.percentile(resp, 99)) if resp.size else math.nan,
+            "command_age_mean_s": float(np.mean(b_age)) if b_age else math.nan,
             "e2e_latency_ms": {
                 k: v for k, v in percentiles(b_e2e, 1e3).items() if k in ("p50", "p99")
             },
@@ -530,3 +536,501 @@ def run_scenario(
         setpoint_ned_mps=np.asarray(b_sp).reshape(-1, 3),
         response_time_s=resp,
     )
+
+
+# --------------------------------------------------------------------------- running many
+
+
+@dataclass(frozen=True)
+class Job:
+    """One run of a sweep: a label and the keyword arguments of :func:`run_scenario`."""
+
+    label: str
+    scenario: str
+    kwargs: dict[str, Any]
+    keep_trace: bool = False
+
+
+@dataclass
+class JobResult:
+    label: str
+    config: dict[str, Any]
+    metrics: dict[str, Any] | None
+    error: str | None = None
+    trace: tuple[np.ndarray, np.ndarray] | None = None
+
+
+def _run_job(job: Job) -> JobResult:
+    try:
+        r = run_scenario(job.scenario, **job.kwargs)
+    except RuntimeError as exc:
+        # The trajectory refused to build: it could not keep its own stated bounds.
+        cfg = {"scenario": job.scenario, **{k: v for k, v in job.kwargs.items()}}
+        return JobResult(
+            job.label,
+            cfg,
+            {"target_out_of_bounds": True, "target_bounds_broken": ["trajectory_refused"]},
+            error=f"trajectory: {exc}",
+        )
+    except Exception as exc:  # one broken run must not end the sweep; it is reported
+        log.exception("run %s failed", job.label)
+        cfg = {"scenario": job.scenario, **{k: v for k, v in job.kwargs.items()}}
+        return JobResult(job.label, cfg, None, error=f"{type(exc).__name__}: {exc}")
+    trace = None
+    if job.keep_trace:
+        step = max(1, len(r.t_s) // 1500)
+        trace = (r.t_s[::step], r.distance_m[::step])
+    return JobResult(job.label, r.config, r.metrics, None, trace)
+
+
+def run_jobs(jobs: Sequence[Job], workers: int = 1, progress: bool = True) -> list[JobResult]:
+    """Run jobs (in ``workers`` processes if > 1); results in job order, deterministic."""
+    from tqdm import tqdm
+
+    results: list[JobResult | None] = [None] * len(jobs)
+    bar = tqdm(total=len(jobs), desc="sweep", unit="run", file=sys.stderr, disable=not progress)
+    try:
+        if workers <= 1 or len(jobs) <= 1:
+            for k, job in enumerate(jobs):
+                results[k] = _run_job(job)
+                bar.update(1)
+        else:
+            with ProcessPoolExecutor(workers, mp_context=get_context("forkserver")) as pool:
+                futures = {pool.submit(_run_job, job): k for k, job in enumerate(jobs)}
+                for fut in as_completed(futures):
+                    results[futures[fut]] = fut.result()
+                    bar.update(1)
+    finally:
+        bar.close()
+    return [r for r in results if r is not None]
+
+
+# --------------------------------------------------------------------------- the sweeps
+
+
+def _csv_floats(text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        msg = f"expected comma-separated numbers, got {text!r}"
+        raise argparse.ArgumentTypeError(msg) from None
+
+
+def _csv_choices(choices: Sequence[str]) -> Callable[[str], list[str]]:
+    def parse(text: str) -> list[str]:
+        items = [x.strip() for x in text.split(",") if x.strip()]
+        bad = [x for x in items if x not in choices]
+        if bad or not items:
+            raise argparse.ArgumentTypeError(f"choose from {','.join(choices)}; got {text!r}")
+        return items
+
+    return parse
+
+
+def _write_run_metrics(out_dir: Path, results: Sequence[JobResult]) -> None:
+    for r in results:
+        d = out_dir / "runs" / r.label
+        d.mkdir(parents=True, exist_ok=True)
+        payload = {"label": r.label, "error": r.error, "config": r.config, "metrics": r.metrics}
+        (d / "metrics.json").write_text(json.dumps(summarise(payload), indent=2, default=str))
+
+
+def _speed_line(results: Sequence[JobResult], wall_s: float, workers: int) -> str:
+    ok = [r.metrics for r in results if r.metrics and "sim_s" in r.metrics]
+    sim_s = sum(m["sim_s"] for m in ok)
+    per_run = [m["sim_per_wall"] for m in ok]
+    mean_ratio = float(np.mean(per_run)) if per_run else math.nan
+    return (
+        f"simulated {sim_s:.0f} s in {wall_s:.1f} s wall with {workers} worker(s): "
+        f"{sim_s / max(wall_s, 1e-9):.1f} sim-s per wall-s overall, "
+        f"{mean_ratio:.1f} per run (single core)"
+    )
+
+
+def _metric(r: JobResult, key: str) -> float:
+    if r.metrics is None or r.error is not None:
+        return math.nan
+    v = r.metrics.get(key)
+    return float(v) if isinstance(v, int | float) else math.nan
+
+
+def _common_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    kw: dict[str, Any] = {"d_min_m": args.d_min, "law": args.law}
+    if args.duration is not None:
+        kw["duration_s"] = args.duration
+    return kw
+
+
+def _finish(
+    args: argparse.Namespace,
+    kind: str,
+    results: Sequence[JobResult],
+    wall_s: float,
+    payload: dict[str, Any],
+    title: str,
+    sections: Sequence[tuple[str, Sequence[str], Sequence[Sequence[str]]]],
+    notes: list[str],
+    images: list[str],
+) -> int:
+    from services.lockstep import tables
+
+    out: Path = args.out
+    speed = _speed_line(results, wall_s, args.workers)
+    notes = [*notes, f"Speed: {speed}."]
+    errors = [r for r in results if r.error is not None and r.metrics is None]
+    payload = {
+        "kind": kind,
+        "argv": list(args.argv),
+        "speed": speed,
+        "wall_s": wall_s,
+        "errors": [{"label": r.label, "error": r.error} for r in errors],
+        **payload,
+        "runs": [
+            {"label": r.label, "error": r.error, "config": r.config, "metrics": r.metrics}
+            for r in results
+        ],
+    }
+    (out / f"{kind}.json").write_text(json.dumps(summarise(payload), indent=2, default=str))
+    _write_run_metrics(out, results)
+    md, page = tables.write_report(out, kind, title, sections, notes, images)
+    print(md.read_text())
+    print(speed)
+    print(f"wrote {out / (kind + '.json')}, {md}, {page}")
+    for r in errors:
+        log.error("run %s failed: %s", r.label, r.error)
+    return 1 if errors else 0
+
+
+def sweep_alpha(args: argparse.Namespace) -> int:
+    from services.lockstep import tables
+
+    jobs = [
+        Job(
+            f"alpha{alpha:g}-{mode}",
+            args.scenario,
+            {
+                **_common_kwargs(args),
+                "source": args.source,
+                "mode": mode,
+                "alpha": alpha,
+                "seed": args.seed,
+            },
+            keep_trace=True,
+        )
+        for mode in args.modes
+        for alpha in args.alphas
+    ]
+    wall0 = time.perf_counter()
+    results = run_jobs(jobs, args.workers, progress=not args.no_progress)
+    wall_s = time.perf_counter() - wall0
+    by = {r.label: r for r in results}
+    headers = ["α (1/s)", "Table I λ_mean (m)"]
+    for mode in args.modes:
+        headers += [f"{mode}: λ_mean", f"{mode}: λ_min", f"{mode}: t(λ<d) s"]
+    rows = []
+    ours: dict[str, list[float]] = {m: [] for m in args.modes}
+    for alpha in args.alphas:
+        row = [fmt_alpha(alpha), tables.fmt(PAPER_TABLE_I_M.get(alpha))]
+        for mode in args.modes:
+            r = by[f"alpha{alpha:g}-{mode}"]
+            mean = _metric(r, "mean_distance")
+            ours[mode].append(mean)
+            row += [
+                tables.fmt(mean),
+                tables.fmt(_metric(r, "min_distance")),
+                tables.fmt(_metric(r, "violation_time_s")),
+            ]
+        rows.append(row)
+    out: Path = args.out
+    images = [
+        tables.plot_alpha(args.alphas, ours, PAPER_TABLE_I_M, args.d_min, out / "alpha.png"),
+        tables.plot_distance_traces(
+            {r.label: r.trace for r in results if r.trace is not None},
+            args.d_min,
+            f"λ(t), {args.scenario}, source {args.source}",
+            out / "alpha_traces.png",
+        ),
+    ]
+    notes = [
+        f"Scenario {args.scenario}, source {args.source}, d_min {args.d_min} m, seed "
+        f"{args.seed}, nominal law '{args.law}'"
+        + (" (the paper's u_des = v_max·r, v_max = 1/s)" if args.law == "paper" else "")
+        + ". Follower: PX4-like velocity loop (lag, acceleration limits), not a single "
+        "integrator. λ_mean is time-weighted over the whole trajectory.",
+    ]
+    payload = {
+        "paper_table_i_m": {str(k): v for k, v in PAPER_TABLE_I_M.items()},
+        "table": {"headers": headers, "rows": rows},
+    }
+    return _finish(
+        args,
+        "alpha",
+        results,
+        wall_s,
+        payload,
+        "Mean distance vs α (paper Table I)",
+        [("Table I", headers, rows)],
+        notes,
+        images,
+    )
+
+
+def fmt_alpha(alpha: float) -> str:
+    return f"{alpha:g}"
+
+
+def sweep_latency(args: argparse.Namespace) -> int:
+    from services.lockstep import tables
+
+    jobs = [
+        Job(
+            f"{source}-{mode}",
+            args.scenario,
+            {
+                **_common_kwargs(args),
+                "source": source,
+                "mode": mode,
+                "alpha": args.alpha,
+                "seed": args.seed,
+            },
+            keep_trace=True,
+        )
+        for mode in args.modes
+        for source in args.sources
+    ]
+    wall0 = time.perf_counter()
+    results = run_jobs(jobs, args.workers, progress=not args.no_progress)
+    wall_s = time.perf_counter() - wall0
+    by = {r.label: r for r in results}
+    headers = ["source", "latency (ms)", "Table II response (s)", "Table II λ_mean (m)"]
+    for mode in args.modes:
+        headers += [f"{mode}: response (s)", f"{mode}: λ_mean", f"{mode}: λ_min"]
+    rows = []
+    ours: dict[str, list[tuple[float, float]]] = {m: [] for m in args.modes}
+    for source in args.sources:
+        paper = PAPER_TABLE_II.get(source, (math.nan, math.nan, math.nan))
+        lat_ms = default_config(source).latency_mean_s * 1e3  # type: ignore[arg-type]
+        row = [source, tables.fmt(lat_ms, 0), tables.fmt(paper[1], 4), tables.fmt(paper[2])]
+        for mode in args.modes:
+            r = by[f"{source}-{mode}"]
+            resp, mean = _metric(r, "response_time_s"), _metric(r, "mean_distance")
+            ours[mode].append((resp, mean))
+            row += [tables.fmt(resp, 4), tables.fmt(mean), tables.fmt(_metric(r, "min_distance"))]
+        rows.append(row)
+    out: Path = args.out
+    images = [
+        tables.plot_latency(args.sources, ours, PAPER_TABLE_II, out / "latency.png"),
+        tables.plot_distance_traces(
+            {r.label: r.trace for r in results if r.trace is not None},
+            args.d_min,
+            f"λ(t), {args.scenario}, α {args.alpha}",
+            out / "latency_traces.png",
+        ),
+    ]
+    notes = [
+        f"Scenario {args.scenario}, α {args.alpha}, d_min {args.d_min} m, seed {args.seed}, "
+        f"nominal law '{args.law}'. Response time: mean over localisation samples of the time "
+        "from the sample being true to the first safe command computed from it reaching the "
+        "vehicle (sensor latency + wait for the 50 Hz tracker and filter ticks + wait for the "
+        "20 Hz setpoint stream).",
+    ]
+    payload = {
+        "paper_table_ii": {k: list(v) for k, v in PAPER_TABLE_II.items()},
+        "table": {"headers": headers, "rows": rows},
+    }
+    return _finish(
+        args,
+        "latency",
+        results,
+        wall_s,
+        payload,
+        "Response time and mean distance per localisation source (paper Table II)",
+        [("Table II", headers, rows)],
+        notes,
+        images,
+    )
+
+
+def summarise_montecarlo(results: Sequence[JobResult], d_min_m: float) -> dict[str, dict[str, Any]]:
+    """Per ``mode/source`` group: rates and distributions over the scored runs.
+
+    Runs whose target broke its stated bounds are counted apart and not scored.
+    """
+    groups: dict[str, list[JobResult]] = {}
+    for r in results:
+        key = f"{r.config.get('mode')}/{r.config.get('source')}"
+        groups.setdefault(key, []).append(r)
+    summary: dict[str, dict[str, Any]] = {}
+    for key, rs in groups.items():
+        oob = [r for r in rs if r.metrics is not None and r.metrics.get("target_out_of_bounds")]
+        failed = [r for r in rs if r.metrics is None]
+        scored = [r for r in rs if r not in oob and r not in failed]
+        mins = np.array([_metric(r, "min_distance") for r in scored])
+        means = np.array([_metric(r, "mean_distance") for r in scored])
+        close = np.array([_metric(r, "tracking_closeness_m") for r in scored])
+        viol = np.array([_metric(r, "violation_time_s") for r in scored])
+        resp = np.array([_metric(r, "response_time_s") for r in scored])
+        n = len(scored)
+        summary[key] = {
+            "runs": len(rs),
+            "scored": n,
+            "target_out_of_bounds": len(oob),
+            "target_out_of_bounds_labels": [r.label for r in oob],
+            "failed": len(failed),
+            "violation_rate": float(np.mean(mins < d_min_m)) if n else math.nan,
+            "min_distance_min": float(mins.min()) if n else math.nan,
+            "min_distance_p5": float(np.percentile(mins, 5)) if n else math.nan,
+            "min_distance_p50": float(np.percentile(mins, 50)) if n else math.nan,
+            "mean_distance": float(means.mean()) if n else math.nan,
+            "tracking_closeness_m": float(close.mean()) if n else math.nan,
+            "violation_time_s_mean": float(viol.mean()) if n else math.nan,
+            "response_time_s": float(np.nanmean(resp)) if n else math.nan,
+            "min_distances": mins.tolist(),
+        }
+    return summary
+
+
+def sweep_montecarlo(args: argparse.Namespace) -> int:
+    from services.lockstep import tables
+
+    jobs = [
+        Job(
+            f"seed{seed}-{source}-{mode}",
+            args.scenario,
+            {
+                **_common_kwargs(args),
+                "source": source,
+                "mode": mode,
+                "alpha": args.alpha,
+                "seed": seed,
+            },
+        )
+        for seed in range(args.seed, args.seed + args.runs)
+        for source in args.sources
+        for mode in args.modes
+    ]
+    wall0 = time.perf_counter()
+    results = run_jobs(jobs, args.workers, progress=not args.no_progress)
+    wall_s = time.perf_counter() - wall0
+    summary = summarise_montecarlo(results, args.d_min)
+    headers = [
+        "mode/source",
+        "scored",
+        "target out of bounds",
+        "violation rate",
+        "λ_min min (m)",
+        "λ_min p5",
+        "λ_min p50",
+        "λ_mean (m)",
+        "λ_mean − d_follow (m)",
+        "t(λ<d) mean (s)",
+        "response (s)",
+    ]
+    rows = [
+        [
+            key,
+            str(s["scored"]),
+            str(s["target_out_of_bounds"]),
+            tables.fmt(s["violation_rate"]),
+            tables.fmt(s["min_distance_min"]),
+            tables.fmt(s["min_distance_p5"]),
+            tables.fmt(s["min_distance_p50"]),
+            tables.fmt(s["mean_distance"]),
+            tables.fmt(s["tracking_closeness_m"]),
+            tables.fmt(s["violation_time_s_mean"]),
+            tables.fmt(s["response_time_s"], 4),
+        ]
+        for key, s in summary.items()
+    ]
+    out: Path = args.out
+    images = [
+        tables.plot_min_distance_histogram(
+            {k: s["min_distances"] for k, s in summary.items()},
+            args.d_min,
+            out / "montecarlo_min_distance.png",
+        )
+    ]
+    d_follow = NominalConfig().d_follow_m
+    notes = [
+        f"Scenario {args.scenario}, {args.runs} seeds from {args.seed}, α {args.alpha}, "
+        f"d_min {args.d_min} m, nominal law '{args.law}' (d_follow {d_follow} m). Violation "
+        "rate: share of scored runs with any λ < d_min. Runs whose target broke its stated "
+        "speed/acceleration/jerk bounds are listed as 'target out of bounds' and not scored.",
+    ]
+    payload = {"summary": summary, "table": {"headers": headers, "rows": rows}}
+    return _finish(
+        args,
+        "montecarlo",
+        results,
+        wall_s,
+        payload,
+        "Monte Carlo over erratic targets",
+        [("Per mode and source", headers, rows)],
+        notes,
+        images,
+    )
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="safefollow sweep", description="lock-step sweeps of the follower pipeline"
+    )
+    sub = p.add_subparsers(dest="kind", required=True, metavar="KIND")
+    modes = _csv_choices(MODES)
+    sources = _csv_choices(SOURCES)
+
+    def common(sp: argparse.ArgumentParser, scenario: str, law: str) -> None:
+        sp.add_argument("--out", type=Path, default=None, help="output dir (out/sweep-<kind>)")
+        sp.add_argument("--modes", type=modes, default=list(MODES), help="paper,aware,robust")
+        sp.add_argument("--scenario", choices=trajectories.SCENARIOS, default=scenario)
+        sp.add_argument("--law", choices=("paper", "follow"), default=law, help="nominal law")
+        sp.add_argument("--d-min", type=float, default=3.0, help="d_min (m)")
+        sp.add_argument("--seed", type=int, default=0)
+        sp.add_argument("--duration", type=float, default=None, help="cut scenario (s)")
+        sp.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+        sp.add_argument("--no-progress", action="store_true", help="no progress bar")
+        sp.add_argument("-v", "--verbose", action="store_true")
+
+    a = sub.add_parser("alpha", help="mean distance vs α beside the paper's Table I")
+    common(a, "forward", "paper")
+    a.add_argument("--alphas", type=_csv_floats, default=sorted(PAPER_TABLE_I_M))
+    a.add_argument("--source", choices=SOURCES, default="mocap")
+    lat = sub.add_parser("latency", help="per source: response time, mean distance (Table II)")
+    common(lat, "forward", "paper")
+    lat.add_argument("--sources", type=sources, default=list(SOURCES))
+    lat.add_argument("--alpha", type=float, default=1.0)
+    mc = sub.add_parser("montecarlo", help="erratic targets over seeds × sources × modes")
+    common(mc, "erratic", "follow")
+    mc.add_argument("--runs", type=int, required=True, help="seeds")
+    mc.add_argument("--sources", type=sources, default=["gps", "mocap", "uips"])
+    mc.add_argument("--alpha", type=float, default=1.0)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = _parser().parse_args(argv)
+    args.argv = argv
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+    if getattr(args, "runs", 1) < 1 or args.workers < 1:
+        log.error("--runs and --workers must be >= 1")
+        return 2
+    if args.out is None:
+        args.out = Path("out") / f"sweep-{args.kind}"
+    args.out.mkdir(parents=True, exist_ok=True)
+    kinds: dict[str, Callable[[argparse.Namespace], int]] = {
+        "alpha": sweep_alpha,
+        "latency": sweep_latency,
+        "montecarlo": sweep_montecarlo,
+    }
+    return kinds[args.kind](args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -313,7 +313,11 @@ class MavlinkBridge:
             self.send_setpoint(out.setpoint_ned_mps)
             sent_unix = time.time()
             if self._last_setpoint_mono is not None:
-                self._max_gap_s = max(self._max_gap_s, now_mono - self._last_setpoint_mono)
+                gap_s = now_mono - self._last_setpoint_mono
+                if gap_s > 2.5 / self.cfg.bridge.setpoint_rate_hz:
+                    self.rt.count("setpoint.late")
+                    self.rt.log.warning("setpoint gap %.0f ms in %s", gap_s * 1000, out.phase)
+                self._max_gap_s = max(self._max_gap_s, gap_s)
             self._last_setpoint_mono = now_mono
             if out.forwarded is not None:
                 self.latency.add(sent_unix - out.forwarded.input_stamp_s)

@@ -254,7 +254,8 @@ class ServiceRuntime:
     def set_gauges(self, values: dict[str, int]) -> None:
         """Set counters to absolute values (figures owned by a core, mirrored into status)."""
         with self._counter_lock:
-            self._counters.update({k: int(v) for k, v in values.items()})
+            for k, v in values.items():  # not Counter.update(): that would add
+                self._counters[k] = int(v)
 
     def counters(self) -> dict[str, int]:
         with self._counter_lock:

@@ -81,16 +81,23 @@ import piqp
 
 _log = logging.getLogger(__name__)
 
-FilterMode = Literal["paper", "aware"]
+FilterMode = Literal["paper", "aware", "robust"]
 LimitShape = Literal["norm", "box", "none"]
 RowKind = Literal["barrier", "limit"]
 
-_MODES: tuple[str, ...] = ("paper", "aware")
+_MODES: tuple[str, ...] = ("paper", "aware", "robust")
 _LIMIT_SHAPES: tuple[str, ...] = ("norm", "box", "none")
 # Direction used as n when the vehicles coincide: "other vehicle directly below" -> climb.
 _COINCIDENT_N_NED = np.array([0.0, 0.0, 1.0])
 # u_des counts as satisfying a row up to this slack (m/s); far below the 1e-6 check.
 _UNCHANGED_TOL = 1e-12
+
+
+def _check_non_negative(name: str, value: float) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    if not math.isfinite(value) or value < 0.0:
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
 
 
 def _check_positive(name: str, value: float) -> None:
@@ -117,6 +124,20 @@ class FilterConfig:
     coincident_tol_m: float = 1e-3
     active_tol: float = 1e-6
     barrier_tol: float = 1e-6
+    # --- robust mode (docs/robust-cbf.md); ignored by paper/aware ---------------------------
+    a_target_max_mps2: float = 3.5  # bound on |target acceleration| (erratic: 3 m/s²)
+    max_age_s: float = 0.5  # the guarantee assumes track age ≤ this; older: node brakes
+    k_sigma_pos: float = 3.0  # k-sigma of the position covariance projected on n
+    k_sigma_vel: float = 0.5  # k-sigma of the velocity covariance projected on n
+    v_follower_err_mps: float = 0.6  # bound on the autopilot's velocity-estimate error
+    follower_gain_per_s: float = 1.8  # PX4 MPC_XY_VEL_P_ACC: a ≈ K(u − v_f) + δ
+    follower_accel_err_mps2: float = 2.0  # |δ|: integrator, drag, D-term, axis mismatch
+    a_brake_mps2: float = 3.0  # relative braking the barrier plans with
+    dead_time_s: float = 0.3  # tick + hold (≤ 50 ms) + PX4 loop latency + attitude lag
+    robust_alpha_per_s: float = 5.0  # class-K gain of the robust barrier
+    # --- extra safety rows, every mode ------------------------------------------------------
+    altitude_floor_m: float | None = None  # keep altitude −z ≥ floor (NED)
+    geofence_ned_m: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in _MODES:
@@ -134,8 +155,33 @@ class FilterConfig:
             "coincident_tol_m",
             "active_tol",
             "barrier_tol",
+            "a_target_max_mps2",
+            "max_age_s",
+            "follower_gain_per_s",
+            "a_brake_mps2",
+            "robust_alpha_per_s",
+            "dead_time_s",
         ):
             _check_positive(name, getattr(self, name))
+        for name in ("k_sigma_pos", "k_sigma_vel", "v_follower_err_mps",
+                     "follower_accel_err_mps2"):
+            _check_non_negative(name, getattr(self, name))
+        if self.altitude_floor_m is not None:
+            fl = self.altitude_floor_m
+            if isinstance(fl, bool) or not isinstance(fl, int | float) or not math.isfinite(fl):
+                raise ValueError(f"altitude_floor_m must be a finite number or None, got {fl!r}")
+        if self.geofence_ned_m is not None:
+            try:
+                lo, hi = (np.array(x, dtype=float).reshape(3) for x in self.geofence_ned_m)
+            except (TypeError, ValueError):
+                raise ValueError(
+                    f"geofence_ned_m must be ((min x, y, z), (max x, y, z)), "
+                    f"got {self.geofence_ned_m!r}"
+                ) from None
+            if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
+                raise ValueError(
+                    f"geofence_ned_m needs finite min < max, got {self.geofence_ned_m!r}"
+                )
         rs = self.retreat_speed_mps
         rs_ok = isinstance(rs, int | float) and not isinstance(rs, bool)
         if not rs_ok or not math.isfinite(rs) or rs < 0:
@@ -153,6 +199,8 @@ class Obstacle:
     velocity_ned_mps: np.ndarray
     name: str = "obstacle"
     d_min_m: float | None = None  # None: use FilterConfig.d_min_m
+    covariance: np.ndarray | None = None  # robust: 6x6 of [position, velocity]; None = exact
+    age_s: float = 0.0  # robust: age of the newest measurement behind the estimate (s)
 
 
 @dataclass(frozen=True, eq=False)
@@ -164,6 +212,12 @@ class FilterInputs:
     target_velocity_ned_mps: np.ndarray
     u_des_ned_mps: np.ndarray
     obstacles: Sequence[Obstacle] = ()
+    # robust mode (ignored by paper/aware): the follower's reported velocity (required), the
+    # target estimate's 6x6 covariance of [position, velocity] (None: treated as exact) and
+    # the age of the newest measurement behind it, at the tick (s).
+    follower_velocity_ned_mps: np.ndarray | None = None
+    target_covariance: np.ndarray | None = None
+    target_age_s: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -259,6 +313,148 @@ def _vec3(x: object) -> np.ndarray | None:
     return v
 
 
+def _cov6(x: object) -> np.ndarray:
+    """A finite, symmetric 6x6 covariance (zeros for None); ValueError otherwise."""
+    if x is None:
+        return np.zeros((6, 6))
+    try:
+        c = np.array(x, dtype=float).reshape(6, 6)
+    except (TypeError, ValueError):
+        raise ValueError("covariance must be 6x6") from None
+    if not np.all(np.isfinite(c)):
+        raise ValueError("covariance must be finite")
+    return 0.5 * (c + c.T)
+
+
+def _age(x: object) -> float:
+    if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x) or x < 0.0:
+        raise ValueError(f"age must be a finite number >= 0, got {x!r}")
+    return float(x)
+
+
+@dataclass(frozen=True)
+class RobustTerms:
+    """The pieces of one robust barrier (docs/robust-cbf.md), for diagnostics and tests."""
+
+    margin_m: float  # m = k_p σ_p,n + ½ A age²: distance the estimate may be off by
+    closing_mps: float  # c̄ = n·(v_f − v_t) + e_f + k_v σ_v,n + A·age (worst-case closing)
+    stopping_m: float  # φ(c̄) = T_d c̄₊ + c̄₊²/(2 a_b)
+    h_m: float  # h_r = λ − d_min − m − φ(c̄)
+    b_brake_mps: float  # n·u ≤ n·v_f + (γ h_r − c̄)/(K φ') − (δ + A)/K
+    b_aware_mps: float  # n·u ≤ n·v_t + α (λ − d_min): robust is never looser than aware
+
+
+def _stopping(config: FilterConfig, closing_mps: float) -> tuple[float, float]:
+    """φ(c) = T_d c₊ + c₊²/(2 a_b) and φ'(c) (right derivative: T_d at c ≤ 0)."""
+    cp = max(closing_mps, 0.0)
+    phi = config.dead_time_s * cp + cp * cp / (2.0 * config.a_brake_mps2)
+    return phi, config.dead_time_s + cp / config.a_brake_mps2
+
+
+def _robust_b(
+    config: FilterConfig, n: np.ndarray, v_f: np.ndarray, h_m: float, closing_mps: float,
+    accel_err_mps2: float,
+) -> float:
+    """Right side of ``n·u ≤ b`` from ḣ ≥ −γh on n·a_f = K n·(u − v_f) + δ (see module doc)."""
+    _, dphi = _stopping(config, closing_mps)
+    k = config.follower_gain_per_s  # dphi ≥ T_d > 0 (validated)
+    return float(n @ v_f) + (
+        (config.robust_alpha_per_s * h_m - closing_mps) / dphi - accel_err_mps2
+    ) / k
+
+
+def robust_terms(
+    config: FilterConfig,
+    follower_ned_m: np.ndarray,
+    follower_velocity_ned_mps: np.ndarray,
+    other_ned_m: np.ndarray,
+    other_velocity_ned_mps: np.ndarray,
+    covariance: np.ndarray,
+    age_s: float,
+    d_min_m: float,
+) -> tuple[np.ndarray, RobustTerms, bool]:
+    """Direction n, the robust barrier's terms and whether the vehicles coincide."""
+    r = other_ned_m - follower_ned_m
+    lam = float(np.linalg.norm(r))
+    coincident = lam < config.coincident_tol_m
+    n = _COINCIDENT_N_NED.copy() if coincident else r / lam
+    a_t = config.a_target_max_mps2
+    sig_p = math.sqrt(max(0.0, float(n @ covariance[:3, :3] @ n)))
+    sig_v = math.sqrt(max(0.0, float(n @ covariance[3:, 3:] @ n)))
+    margin = config.k_sigma_pos * sig_p + 0.5 * a_t * age_s * age_s
+    closing = (
+        float(n @ (follower_velocity_ned_mps - other_velocity_ned_mps))
+        + config.v_follower_err_mps
+        + config.k_sigma_vel * sig_v
+        + a_t * age_s
+    )
+    phi, _ = _stopping(config, closing)
+    h = lam - d_min_m - margin - phi
+    # δ: the loop's own error plus K·e_f (PX4 acts on the true velocity, we only see v̂_f).
+    accel_err = config.follower_accel_err_mps2 + a_t
+    b_brake = _robust_b(config, n, follower_velocity_ned_mps, h, closing, accel_err)
+    b_aware = float(n @ other_velocity_ned_mps) + config.alpha_per_s * (lam - d_min_m)
+    return n, RobustTerms(margin, closing, phi, h, b_brake, b_aware), coincident
+
+
+def _robust_barrier_row(
+    config: FilterConfig,
+    name: str,
+    follower_ned_m: np.ndarray,
+    follower_velocity_ned_mps: np.ndarray,
+    other_ned_m: np.ndarray,
+    other_velocity_ned_mps: np.ndarray,
+    covariance: np.ndarray,
+    age_s: float,
+    d_min_m: float,
+) -> tuple[ConstraintRow, float, bool]:
+    n, t, coincident = robust_terms(
+        config, follower_ned_m, follower_velocity_ned_mps, other_ned_m, other_velocity_ned_mps,
+        covariance, age_s, d_min_m,
+    )
+    b = min(t.b_brake_mps, t.b_aware_mps)
+    h = float(np.linalg.norm(other_ned_m - follower_ned_m)) - d_min_m
+    return ConstraintRow(name=f"cbf:{name}", a=n, b=b, kind="barrier"), h, coincident
+
+
+def _wall_row(
+    config: FilterConfig, name: str, a: np.ndarray, gap_m: float, v_f: np.ndarray | None
+) -> ConstraintRow:
+    """Barrier for a fixed plane: ``gap_m`` = distance left along unit ``a`` (≥ 0 safe).
+
+    paper/aware: a·u ≤ α·gap. robust: the braking barrier of a static obstacle (no target
+    acceleration, no estimate covariance), i.e. the same form with A = 0, σ = 0, age = 0.
+    """
+    if config.mode != "robust" or v_f is None:
+        return ConstraintRow(name, a, config.alpha_per_s * gap_m, "barrier")
+    closing = float(a @ v_f) + config.v_follower_err_mps
+    phi, _ = _stopping(config, closing)
+    h = gap_m - phi
+    b_brake = _robust_b(config, a, v_f, h, closing, config.follower_accel_err_mps2)
+    return ConstraintRow(name, a, min(b_brake, config.alpha_per_s * gap_m), "barrier")
+
+
+def safety_plane_rows(
+    config: FilterConfig, follower_ned_m: np.ndarray, follower_velocity_ned_mps: np.ndarray | None
+) -> list[ConstraintRow]:
+    """Altitude floor and geofence rows (kind "barrier": they are safety, not input shape)."""
+    rows: list[ConstraintRow] = []
+    pf, vf = follower_ned_m, follower_velocity_ned_mps
+    if config.altitude_floor_m is not None:
+        # Altitude −z ≥ floor ⇔ gap = −z − floor ≥ 0; moving down (+z) closes it.
+        gap = -float(pf[2]) - config.altitude_floor_m
+        rows.append(_wall_row(config, "floor", np.array([0.0, 0.0, 1.0]), gap, vf))
+    if config.geofence_ned_m is not None:
+        lo = np.asarray(config.geofence_ned_m[0], dtype=float)
+        hi = np.asarray(config.geofence_ned_m[1], dtype=float)
+        for i, axis in enumerate("xyz"):
+            e = np.zeros(3)
+            e[i] = 1.0
+            rows.append(_wall_row(config, f"fence:{axis}_max", e, float(hi[i] - pf[i]), vf))
+            rows.append(_wall_row(config, f"fence:{axis}_min", -e, float(pf[i] - lo[i]), vf))
+    return rows
+
+
 def _barrier_rows_detail(
     config: FilterConfig, inputs: FilterInputs
 ) -> tuple[list[ConstraintRow], float, bool]:
@@ -267,16 +463,39 @@ def _barrier_rows_detail(
     vt = _vec3(inputs.target_velocity_ned_mps)
     if pf is None or pt is None or vt is None:
         raise ValueError("follower/target position and target velocity must be finite 3-vectors")
-    row, h_target, coincident = _barrier_row(config, "target", pf, pt, vt, config.d_min_m)
+    raw_vf = getattr(inputs, "follower_velocity_ned_mps", None)
+    vf = None if raw_vf is None else _vec3(raw_vf)
+    if raw_vf is not None and vf is None:
+        raise ValueError("follower velocity must be a finite 3-vector")
+    robust = config.mode == "robust"
+    if robust and vf is None:
+        raise ValueError("robust mode needs the follower velocity")
+    if robust:
+        assert vf is not None
+        row, h_target, coincident = _robust_barrier_row(
+            config, "target", pf, vf, pt, vt,
+            _cov6(getattr(inputs, "target_covariance", None)),
+            _age(getattr(inputs, "target_age_s", 0.0)), config.d_min_m,
+        )
+    else:
+        row, h_target, coincident = _barrier_row(config, "target", pf, pt, vt, config.d_min_m)
     rows = [row]
     for obs in inputs.obstacles:
         po, vo = _vec3(obs.position_ned_m), _vec3(obs.velocity_ned_mps)
         if po is None or vo is None:
             raise ValueError(f"obstacle {obs.name!r} position/velocity must be finite 3-vectors")
         d_min = config.d_min_m if obs.d_min_m is None else obs.d_min_m
-        row, _, c = _barrier_row(config, obs.name, pf, po, vo, d_min)
+        if robust:
+            assert vf is not None
+            row, _, c = _robust_barrier_row(
+                config, obs.name, pf, vf, po, vo,
+                _cov6(getattr(obs, "covariance", None)), _age(getattr(obs, "age_s", 0.0)), d_min,
+            )
+        else:
+            row, _, c = _barrier_row(config, obs.name, pf, po, vo, d_min)
         rows.append(row)
         coincident = coincident or c
+    rows.extend(safety_plane_rows(config, pf, vf))
     return rows, h_target, coincident
 
 
@@ -559,6 +778,8 @@ class SafetyFilter:
             barriers.append(row)
             if name == "target":
                 h_m = h
+        vf = _vec3(getattr(inputs, "follower_velocity_ned_mps", None))
+        barriers.extend(safety_plane_rows(self._config, pf, vf))
         return self._retreat(barriers, h_m, status, 0.0, 0)
 
     def _result(

@@ -18,7 +18,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from schemas.models import FilterStatus, TrackState, VehicleState, VelocityCommand
 from services.safety_filter.cbf import FilterConfig, FilterInputs, FilterResult, SafetyFilter
@@ -44,11 +44,68 @@ class FilterNodeConfig(BaseModel):
     valid_for_s: float = Field(
         0.3, gt=0.0, le=5.0, description="how long the bridge may use a published command"
     )
+    # robust mode (docs/robust-cbf.md); paper/aware ignore these
+    a_target_max_mps2: float = Field(
+        3.5, gt=0.0, le=50.0, description="assumed bound on |target acceleration| (m/s²)"
+    )
+    max_age_s: float = Field(
+        0.5,
+        gt=0.0,
+        le=5.0,
+        description="robust: oldest track the guarantee covers; older tracks brake (s)",
+    )
+    k_sigma_pos: float = Field(
+        3.0, ge=0.0, le=10.0, description="k-sigma of the track position covariance along n"
+    )
+    k_sigma_vel: float = Field(
+        0.5, ge=0.0, le=10.0, description="k-sigma of the track velocity covariance along n"
+    )
+    v_follower_err_mps: float = Field(
+        0.6, ge=0.0, le=5.0, description="bound on the autopilot's velocity-estimate error"
+    )
+    follower_gain_per_s: float = Field(
+        1.8, gt=0.0, le=20.0, description="velocity-loop gain K: a ≈ K(u − v_f) (MPC_XY_VEL_P_ACC)"
+    )
+    follower_accel_err_mps2: float = Field(
+        2.0, ge=0.0, le=20.0, description="bound on the loop's deviation from a = K(u − v_f)"
+    )
+    a_brake_mps2: float = Field(
+        3.0, gt=0.0, le=20.0, description="relative braking deceleration the barrier plans with"
+    )
+    dead_time_s: float = Field(
+        0.3, gt=0.0, le=2.0, description="tick + bridge hold + PX4 loop latency + attitude lag"
+    )
+    robust_alpha_per_s: float = Field(
+        5.0, gt=0.0, le=100.0, description="class-K gain of the robust barrier (1/s)"
+    )
+    # every mode
+    altitude_floor_m: float | None = Field(
+        None, ge=-1000.0, le=10000.0, description="keep altitude (−z, NED) at or above this (m)"
+    )
+    geofence_ned_m: tuple[tuple[float, float, float], tuple[float, float, float]] | None = Field(
+        None, description="box geofence ((min n, e, d), (max n, e, d)) in the local NED frame (m)"
+    )
+
+    @model_validator(mode="after")
+    def _fence_ordered(self) -> FilterNodeConfig:
+        if self.geofence_ned_m is not None:
+            lo, hi = self.geofence_ned_m
+            if not all(a < b for a, b in zip(lo, hi, strict=True)):
+                raise ValueError(
+                    f"geofence_ned_m needs min < max per axis, got {self.geofence_ned_m}"
+                )
+        return self
+
+    @property
+    def effective_track_deadline_s(self) -> float:
+        """Robust mode never acts on a track older than the age its guarantee covers."""
+        if self.mode == "robust":
+            return min(self.track_deadline_s, self.max_age_s)
+        return self.track_deadline_s
 
     def filter_config(self) -> FilterConfig:
-        mode = "aware" if self.mode == "robust" else self.mode  # robust: see issue 6
         return FilterConfig(
-            mode=mode,  # type: ignore[arg-type]
+            mode=self.mode,  # type: ignore[arg-type]
             alpha_per_s=self.alpha_per_s,
             d_min_m=self.d_min_m,
             v_xy_max_mps=self.v_xy_max_mps,
@@ -56,6 +113,18 @@ class FilterNodeConfig(BaseModel):
             v_z_dn_max_mps=self.v_z_dn_max_mps,
             limit_shape=self.limit_shape,  # type: ignore[arg-type]
             retreat_speed_mps=self.retreat_speed_mps,
+            a_target_max_mps2=self.a_target_max_mps2,
+            max_age_s=self.max_age_s,
+            k_sigma_pos=self.k_sigma_pos,
+            k_sigma_vel=self.k_sigma_vel,
+            v_follower_err_mps=self.v_follower_err_mps,
+            follower_gain_per_s=self.follower_gain_per_s,
+            follower_accel_err_mps2=self.follower_accel_err_mps2,
+            a_brake_mps2=self.a_brake_mps2,
+            dead_time_s=self.dead_time_s,
+            robust_alpha_per_s=self.robust_alpha_per_s,
+            altitude_floor_m=self.altitude_floor_m,
+            geofence_ned_m=self.geofence_ned_m,
         )
 
 
@@ -104,7 +173,7 @@ class FilterNode:
             ages["state"] = max(0.0, now_unix_s - follower.stamp)
         if desired is not None:
             ages["desired"] = max(0.0, now_unix_s - desired.stamp)
-        if track is None or ages["track"] > c.track_deadline_s:
+        if track is None or ages["track"] > c.effective_track_deadline_s:
             stale.append("track")
         if follower is None or ages["state"] > c.state_deadline_s:
             stale.append("state")
@@ -114,23 +183,42 @@ class FilterNode:
         else:
             u_des = desired.velocity_ned_mps
 
-        stamps = [m.stamp for m in (follower,) if m is not None]
+        # e2e latency is measured from the localisation sample the track rests on.
         if track is not None:
-            stamps.append(track.oldest_input_stamp)
-        input_stamp = min(stamps) if stamps else now_unix_s
+            input_stamp = track.oldest_input_stamp
+        else:
+            input_stamp = follower.stamp if follower is not None else now_unix_s
 
         if "track" in stale or "state" in stale:
             return self._brake(track, follower, u_des, ages, input_stamp, tuple(stale))
 
         assert track is not None and follower is not None
-        result = self.filter.filter(
-            FilterInputs(
-                follower_position_ned_m=np.asarray(follower.position_ned_m),
-                target_position_ned_m=np.asarray(track.position_ned_m),
-                target_velocity_ned_mps=np.asarray(track.velocity_ned_mps),
-                u_des_ned_mps=np.asarray(u_des),
-            )
+        target_ned_m = np.asarray(track.position_ned_m, dtype=float)
+        follower_ned_m = np.asarray(follower.position_ned_m, dtype=float)
+        inputs = FilterInputs(
+            follower_position_ned_m=follower_ned_m,
+            target_position_ned_m=target_ned_m,
+            target_velocity_ned_mps=np.asarray(track.velocity_ned_mps),
+            u_des_ned_mps=np.asarray(u_des),
         )
+        if c.mode == "robust":
+            # Both estimates are brought to the tick along their own velocities (constant-
+            # velocity prediction, as the tracker does), and the track's age is the full age
+            # of its newest measurement at the tick: the margins grow with it.
+            v_t = np.asarray(track.velocity_ned_mps, dtype=float)
+            v_f = np.asarray(follower.velocity_ned_mps, dtype=float)
+            track_lead_s = max(0.0, now_unix_s - track.stamp)
+            state_lead_s = max(0.0, now_unix_s - follower.stamp)
+            inputs = FilterInputs(
+                follower_position_ned_m=follower_ned_m + v_f * state_lead_s,
+                target_position_ned_m=target_ned_m + v_t * track_lead_s,
+                target_velocity_ned_mps=v_t,
+                u_des_ned_mps=np.asarray(u_des),
+                follower_velocity_ned_mps=v_f,
+                target_covariance=np.asarray(track.covariance, dtype=float).reshape(6, 6),
+                target_age_s=ages["track"],
+            )
+        result = self.filter.filter(inputs)
         self.last_result = result
         return NodeOutput(
             velocity_ned_mps=_t3(result.u_safe_ned_mps),
