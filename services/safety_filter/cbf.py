@@ -163,8 +163,7 @@ class FilterConfig:
             "dead_time_s",
         ):
             _check_positive(name, getattr(self, name))
-        for name in ("k_sigma_pos", "k_sigma_vel", "v_follower_err_mps",
-                     "follower_accel_err_mps2"):
+        for name in ("k_sigma_pos", "k_sigma_vel", "v_follower_err_mps", "follower_accel_err_mps2"):
             _check_non_negative(name, getattr(self, name))
         if self.altitude_floor_m is not None:
             fl = self.altitude_floor_m
@@ -352,15 +351,20 @@ def _stopping(config: FilterConfig, closing_mps: float) -> tuple[float, float]:
 
 
 def _robust_b(
-    config: FilterConfig, n: np.ndarray, v_f: np.ndarray, h_m: float, closing_mps: float,
+    config: FilterConfig,
+    n: np.ndarray,
+    v_f: np.ndarray,
+    h_m: float,
+    closing_mps: float,
     accel_err_mps2: float,
 ) -> float:
     """Right side of ``n·u ≤ b`` from ḣ ≥ −γh on n·a_f = K n·(u − v_f) + δ (see module doc)."""
     _, dphi = _stopping(config, closing_mps)
     k = config.follower_gain_per_s  # dphi ≥ T_d > 0 (validated)
-    return float(n @ v_f) + (
-        (config.robust_alpha_per_s * h_m - closing_mps) / dphi - accel_err_mps2
-    ) / k
+    return (
+        float(n @ v_f)
+        + ((config.robust_alpha_per_s * h_m - closing_mps) / dphi - accel_err_mps2) / k
+    )
 
 
 def robust_terms(
@@ -409,8 +413,14 @@ def _robust_barrier_row(
     d_min_m: float,
 ) -> tuple[ConstraintRow, float, bool]:
     n, t, coincident = robust_terms(
-        config, follower_ned_m, follower_velocity_ned_mps, other_ned_m, other_velocity_ned_mps,
-        covariance, age_s, d_min_m,
+        config,
+        follower_ned_m,
+        follower_velocity_ned_mps,
+        other_ned_m,
+        other_velocity_ned_mps,
+        covariance,
+        age_s,
+        d_min_m,
     )
     b = min(t.b_brake_mps, t.b_aware_mps)
     h = float(np.linalg.norm(other_ned_m - follower_ned_m)) - d_min_m
@@ -473,9 +483,15 @@ def _barrier_rows_detail(
     if robust:
         assert vf is not None
         row, h_target, coincident = _robust_barrier_row(
-            config, "target", pf, vf, pt, vt,
+            config,
+            "target",
+            pf,
+            vf,
+            pt,
+            vt,
             _cov6(getattr(inputs, "target_covariance", None)),
-            _age(getattr(inputs, "target_age_s", 0.0)), config.d_min_m,
+            _age(getattr(inputs, "target_age_s", 0.0)),
+            config.d_min_m,
         )
     else:
         row, h_target, coincident = _barrier_row(config, "target", pf, pt, vt, config.d_min_m)
@@ -488,8 +504,15 @@ def _barrier_rows_detail(
         if robust:
             assert vf is not None
             row, _, c = _robust_barrier_row(
-                config, obs.name, pf, vf, po, vo,
-                _cov6(getattr(obs, "covariance", None)), _age(getattr(obs, "age_s", 0.0)), d_min,
+                config,
+                obs.name,
+                pf,
+                vf,
+                po,
+                vo,
+                _cov6(getattr(obs, "covariance", None)),
+                _age(getattr(obs, "age_s", 0.0)),
+                d_min,
             )
         else:
             row, _, c = _barrier_row(config, obs.name, pf, po, vo, d_min)

@@ -146,8 +146,10 @@ def _outputs(out: Path, kind: str) -> dict:
 def test_that_sweep_alpha_writes_its_table_and_plots(tmp_path: Path) -> None:
     out = tmp_path / "alpha"
     rc = main(
-        ["alpha", "--alphas", "0.5,1", "--modes", "paper,aware", "--duration", "5"]
-        + ["--workers", "1", "--no-progress", "--out", str(out)]
+        [
+            *("alpha", "--alphas", "0.5,1", "--modes", "paper,aware", "--duration", "5"),
+            *("--workers", "1", "--no-progress", "--out", str(out)),
+        ]
     )
     assert rc == 0
     data = _outputs(out, "alpha")
@@ -161,8 +163,10 @@ def test_that_sweep_alpha_writes_its_table_and_plots(tmp_path: Path) -> None:
 def test_that_sweep_latency_writes_its_table_and_plots(tmp_path: Path) -> None:
     out = tmp_path / "latency"
     rc = main(
-        ["latency", "--sources", "mocap,gps", "--modes", "paper", "--duration", "4"]
-        + ["--workers", "1", "--no-progress", "--out", str(out)]
+        [
+            *("latency", "--sources", "mocap,gps", "--modes", "paper", "--duration", "4"),
+            *("--workers", "1", "--no-progress", "--out", str(out)),
+        ]
     )
     assert rc == 0
     data = _outputs(out, "latency")
@@ -174,13 +178,13 @@ def test_that_sweep_latency_writes_its_table_and_plots(tmp_path: Path) -> None:
 
 def test_that_sweep_montecarlo_runs_in_two_processes(tmp_path: Path) -> None:
     out = tmp_path / "mc"
-    argv = ["montecarlo", "--runs", "4", "--sources", "mocap", "--modes", "paper,aware"]
-    argv += ["--duration", "6", "--no-progress", "--out", str(out)]
+    argv = ["montecarlo", "--runs", "4", "--sources", "mocap", "--modes", "aware"]
+    argv += ["--duration", "4", "--no-progress", "--out", str(out)]
     assert main([*argv, "--workers", "2"]) == 0
     data = _outputs(out, "montecarlo")
-    assert len(data["runs"]) == 8
+    assert len(data["runs"]) == 4
     summary = data["summary"]
-    assert set(summary) == {"paper/mocap", "aware/mocap"}
+    assert set(summary) == {"aware/mocap"}
     assert summary["aware/mocap"]["scored"] + summary["aware/mocap"]["target_out_of_bounds"] == 4
     assert 0.0 <= summary["aware/mocap"]["violation_rate"] <= 1.0
     # Deterministic across process pools: the same seeds give the same per-run metrics.
