@@ -813,6 +813,9 @@ class MavlinkSourceConfig(BaseModel):
     )
     local_frames: dict[str, LocalFrame] = Field(default_factory=dict)
     scope: str = Field(default="system", description="first key chunk of the status key")
+    no_data_degraded_s: float = Field(
+        default=2.0, gt=0.0, description="status DEGRADED when nothing was published this long"
+    )
     converter: ConverterSettings = ConverterSettings()
     runtime: RuntimeSettings = RuntimeSettings()
 
@@ -1036,13 +1039,18 @@ def run_mavlink_source(cfg: MavlinkSourceConfig) -> int:
     with ServiceRuntime(SERVICE_NAME, cfg.runtime, scope=cfg.scope) as rt:
         source = cfg.converter.source
         pubs = {v: rt.publisher(rt.keys.pose(v, source), PoseEstimate) for v in names}
-        reader = _Reader(cfg.listen_mavlink)
         try:
-            rt.set_state(
-                ServiceState.OK,
-                f"reading {cfg.listen_mavlink}; vehicles {','.join(names) or '-'}",
-            )
+            reader = _Reader(cfg.listen_mavlink)
+        except (OSError, ValueError) as exc:  # port taken, bad URL, no such device
+            log.error("cannot open MAVLink %r: %s", cfg.listen_mavlink, exc)
+            rt.set_state(ServiceState.FAILED, f"cannot open {cfg.listen_mavlink}: {exc}")
+            return 1
+        ok_detail = f"reading {cfg.listen_mavlink}; vehicles {','.join(names) or '-'}"
+        stale_detail = f"no position published for > {cfg.no_data_degraded_s:g} s; " + ok_detail
+        try:
+            rt.set_state(ServiceState.OK, ok_detail)
             last_gauges = 0.0
+            last_published = time.monotonic()
             while not rt.stopping:
                 try:
                     batches = reader.read(0.1)
@@ -1067,7 +1075,12 @@ def run_mavlink_source(cfg: MavlinkSourceConfig) -> int:
                             est.model_copy(update={"seq": pub.next_seq(), "sent_at": time.time()})
                         )
                         rt.count(f"published.{est.vehicle}")
+                        last_published = time.monotonic()
                 now = time.monotonic()
+                if now - last_published > cfg.no_data_degraded_s:
+                    rt.set_state(ServiceState.DEGRADED, stale_detail)
+                elif rt.state is not ServiceState.OK:
+                    rt.set_state(ServiceState.OK, ok_detail)
                 if now - last_gauges > 0.2:
                     last_gauges = now
                     rt.set_gauges({**dict(converter.counters), **reader.counters()})

@@ -127,14 +127,14 @@ class FilterConfig:
     # --- robust mode (docs/robust-cbf.md); ignored by paper/aware ---------------------------
     a_target_max_mps2: float = 3.5  # bound on |target acceleration| (erratic: 3 m/s²)
     max_age_s: float = 0.5  # the guarantee assumes track age ≤ this; older: node brakes
-    k_sigma_pos: float = 3.0  # k-sigma of the position covariance projected on n
+    k_sigma_pos: float = 2.5  # k-sigma of the position covariance projected on n
     k_sigma_vel: float = 0.5  # k-sigma of the velocity covariance projected on n
     v_follower_err_mps: float = 0.6  # bound on the autopilot's velocity-estimate error
     follower_gain_per_s: float = 1.8  # PX4 MPC_XY_VEL_P_ACC: a ≈ K(u − v_f) + δ
     follower_accel_err_mps2: float = 2.0  # |δ|: integrator, drag, D-term, axis mismatch
     a_brake_mps2: float = 3.0  # relative braking the barrier plans with
     dead_time_s: float = 0.3  # tick + hold (≤ 50 ms) + PX4 loop latency + attitude lag
-    robust_alpha_per_s: float = 5.0  # class-K gain of the robust barrier
+    robust_alpha_per_s: float = 8.0  # class-K gain of the robust barrier
     # --- extra safety rows, every mode ------------------------------------------------------
     altitude_floor_m: float | None = None  # keep altitude −z ≥ floor (NED)
     geofence_ned_m: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None

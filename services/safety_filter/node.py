@@ -55,7 +55,7 @@ class FilterNodeConfig(BaseModel):
         description="robust: oldest track the guarantee covers; older tracks brake (s)",
     )
     k_sigma_pos: float = Field(
-        3.0, ge=0.0, le=10.0, description="k-sigma of the track position covariance along n"
+        2.5, ge=0.0, le=10.0, description="k-sigma of the track position covariance along n"
     )
     k_sigma_vel: float = Field(
         0.5, ge=0.0, le=10.0, description="k-sigma of the track velocity covariance along n"
@@ -76,7 +76,7 @@ class FilterNodeConfig(BaseModel):
         0.3, gt=0.0, le=2.0, description="tick + bridge hold + PX4 loop latency + attitude lag"
     )
     robust_alpha_per_s: float = Field(
-        5.0, gt=0.0, le=100.0, description="class-K gain of the robust barrier (1/s)"
+        8.0, gt=0.0, le=100.0, description="class-K gain of the robust barrier (1/s)"
     )
     # every mode
     altitude_floor_m: float | None = Field(

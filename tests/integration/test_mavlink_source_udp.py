@@ -37,13 +37,28 @@ ADSB_FLAGS = (
 
 def _start(tmp_path: Path, endpoint: str, port: int) -> ServiceProcess:
     return ServiceProcess(
-        ["service", "localisation", "--source", "mavlink",
-         "--listen-mavlink", f"udpin:127.0.0.1:{port}",
-         "--origin", f"{LAT0},{LON0},{ALT0}",
-         "--map", "2=target", "--map-icao", f"{ICAO:06X}=target",
-         "--local-frame", "target=10,20,-1",
-         "--connect", endpoint, "--instance", "mav-it"],
+        [
+            "service",
+            "localisation",
+            "--source",
+            "mavlink",
+            "--listen-mavlink",
+            f"udpin:127.0.0.1:{port}",
+            "--origin",
+            f"{LAT0},{LON0},{ALT0}",
+            "--map",
+            "2=target",
+            "--map-icao",
+            f"{ICAO:06X}=target",
+            "--local-frame",
+            "target=10,20,-1",
+            "--connect",
+            endpoint,
+            "--instance",
+            "mav-it",
+        ],
         tmp_path / "localisation-mavlink.log",
+        env={"SAFEFOLLOW__NO_DATA_DEGRADED_S": "1.0"},  # status DEGRADED 1 s after the feed stops
     )
 
 
@@ -52,8 +67,9 @@ def _subscribe(session: zenoh.Session) -> tuple[Collector, Collector, list[objec
     subs = [
         session.declare_subscriber(
             KEYS.pose("target", "mavlink"),
-            lambda s: poses.add((decode(s.payload.to_bytes(), PoseEstimate,
-                                        encoding=str(s.encoding)), time.time())),
+            lambda s: poses.add(
+                (decode(s.payload.to_bytes(), PoseEstimate, encoding=str(s.encoding)), time.time())
+            ),
         ),
         session.declare_subscriber(
             KEYS.status("system", "localisation-mavlink"),
@@ -74,12 +90,17 @@ def test_mavlink_positions_arrive_on_zenoh_and_bad_packets_are_counted(
     port = free_port(socket.SOCK_DGRAM)
     poses, statuses, subs = _subscribe(zsession)
     with _start(tmp_path, zenoh_endpoint, port) as proc:
-        wait_for(lambda: any(s.state is ServiceState.OK for s in statuses.snapshot()), 20,
-                 "an OK status from localisation-mavlink")
-        target = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=2,
-                                            source_component=1)
-        adsb_rx = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=51,
-                                             source_component=156)
+        wait_for(
+            lambda: any(s.state is ServiceState.OK for s in statuses.snapshot()),
+            20,
+            "an OK status from localisation-mavlink",
+        )
+        target = mavutil.mavlink_connection(
+            f"udpout:127.0.0.1:{port}", source_system=2, source_component=1
+        )
+        adsb_rx = mavutil.mavlink_connection(
+            f"udpout:127.0.0.1:{port}", source_system=51, source_component=156
+        )
         stranger = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=9)
         raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         boot_epoch = time.time() - 123.0  # the target "booted" 123 s ago on its own clock
@@ -89,8 +110,15 @@ def test_mavlink_positions_arrive_on_zenoh_and_bad_packets_are_counted(
             now = time.time()
             lat = LAT0 + north_m / 111_200.0
             target.mav.global_position_int_send(
-                int((now - boot_epoch) * 1e3), round(lat * 1e7), round(LON0 * 1e7),
-                round((ALT0 + 15.0) * 1e3), 15_000, 200, -100, -50, 65535,
+                int((now - boot_epoch) * 1e3),
+                round(lat * 1e7),
+                round(LON0 * 1e7),
+                round((ALT0 + 15.0) * 1e3),
+                15_000,
+                200,
+                -100,
+                -50,
+                65535,
             )
             sent.append((now, north_m))
 
@@ -103,8 +131,9 @@ def test_mavlink_positions_arrive_on_zenoh_and_bad_packets_are_counted(
             gps = [p for p, _ in poses.snapshot()]
             for est, (t_true, north_m) in zip(gps, sent, strict=True):
                 lat_q = round((LAT0 + north_m / 111_200.0) * 1e7) * 1e-7
-                expected = pymap3d.geodetic2ned(lat_q, round(LON0 * 1e7) * 1e-7, ALT0 + 15.0,
-                                                LAT0, LON0, ALT0)
+                expected = pymap3d.geodetic2ned(
+                    lat_q, round(LON0 * 1e7) * 1e-7, ALT0 + 15.0, LAT0, LON0, ALT0
+                )
                 assert est.position_ned_m == pytest.approx(expected, abs=1e-3)
                 assert est.velocity_ned_mps == pytest.approx((2.0, -1.0, -0.5), abs=1e-3)
                 assert est.covariance_ned_m2 == pytest.approx((2.25, 0, 0, 0, 2.25, 0, 0, 0, 9.0))
@@ -121,24 +150,49 @@ def test_mavlink_positions_arrive_on_zenoh_and_bad_packets_are_counted(
             cov[1:6] = [0.0] * 5
             cov[7:11] = [0.0] * 4
             target.mav.odometry_send(
-                int((time.time() - boot_epoch) * 1e6), mavlink2.MAV_FRAME_LOCAL_NED,
-                mavlink2.MAV_FRAME_LOCAL_NED, 1.0, 2.0, -3.0, [1.0, 0.0, 0.0, 0.0],
-                0.5, 0.25, 0.0, 0.0, 0.0, 0.0, cov, [NAN] * 21, 0, mavlink2.MAV_ESTIMATOR_TYPE_VIO,
+                int((time.time() - boot_epoch) * 1e6),
+                mavlink2.MAV_FRAME_LOCAL_NED,
+                mavlink2.MAV_FRAME_LOCAL_NED,
+                1.0,
+                2.0,
+                -3.0,
+                [1.0, 0.0, 0.0, 0.0],
+                0.5,
+                0.25,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                cov,
+                [NAN] * 21,
+                0,
+                mavlink2.MAV_ESTIMATOR_TYPE_VIO,
                 90,
             )
             wait_for(lambda: len(poses.snapshot()) >= 11, 5, "the ODOMETRY pose")
             od = poses.snapshot()[10][0]
             assert od.position_ned_m == pytest.approx((11.0, 22.0, -4.0), abs=1e-5)
             assert od.velocity_ned_mps == pytest.approx((0.5, 0.25, 0.0), abs=1e-6)
-            assert od.covariance_ned_m2 == pytest.approx((0.04, 0, 0, 0, 0.09, 0, 0, 0, 0.16),
-                                                         abs=1e-7)
+            assert od.covariance_ned_m2 == pytest.approx(
+                (0.04, 0, 0, 0, 0.09, 0, 0, 0, 0.16), abs=1e-7
+            )
 
             # 3. ADSB_VEHICLE relayed by an ADS-B receiver (another sysid), mapped by ICAO
             t_adsb = time.time()
             adsb_rx.mav.adsb_vehicle_send(
-                ICAO, round((LAT0 + 0.000899) * 1e7), round(LON0 * 1e7),
-                mavlink2.ADSB_ALTITUDE_TYPE_GEOMETRIC, round((ALT0 + 20.0) * 1e3),
-                9000, 1000, 200, b"TARGET", mavlink2.ADSB_EMITTER_TYPE_UAV, 0, ADSB_FLAGS, 0,
+                ICAO,
+                round((LAT0 + 0.000899) * 1e7),
+                round(LON0 * 1e7),
+                mavlink2.ADSB_ALTITUDE_TYPE_GEOMETRIC,
+                round((ALT0 + 20.0) * 1e3),
+                9000,
+                1000,
+                200,
+                b"TARGET",
+                mavlink2.ADSB_EMITTER_TYPE_UAV,
+                0,
+                ADSB_FLAGS,
+                0,
             )
             wait_for(lambda: len(poses.snapshot()) >= 12, 5, "the ADSB pose")
             ad = poses.snapshot()[11][0]
@@ -150,30 +204,68 @@ def test_mavlink_positions_arrive_on_zenoh_and_bad_packets_are_counted(
             # 4. garbage, truncated and corrupt datagrams, NaN and sentinel messages
             n_before = len(poses.snapshot())
             raw.sendto(b"definitely not mavlink", ("127.0.0.1", port))
-            raw.sendto(os.urandom(64).replace(b"\xfd", b"\x01").replace(b"\xfe", b"\x01"),
-                       ("127.0.0.1", port))
+            raw.sendto(
+                os.urandom(64).replace(b"\xfd", b"\x01").replace(b"\xfe", b"\x01"),
+                ("127.0.0.1", port),
+            )
             raw.sendto(bytes([0xFD, 200, 0, 0, 0, 2, 1, 0, 0, 0]), ("127.0.0.1", port))
             tx = mavlink2.MAVLink(None, srcSystem=2, srcComponent=1)
             good = mavlink2.MAVLink_global_position_int_message(
-                int((time.time() - boot_epoch) * 1e3), round(LAT0 * 1e7), round(LON0 * 1e7),
-                round(ALT0 * 1e3), 0, 0, 0, 0, 65535,
+                int((time.time() - boot_epoch) * 1e3),
+                round(LAT0 * 1e7),
+                round(LON0 * 1e7),
+                round(ALT0 * 1e3),
+                0,
+                0,
+                0,
+                0,
+                65535,
             ).pack(tx)
             corrupt = bytearray(good)
             corrupt[-1] ^= 0x5A
             raw.sendto(bytes(corrupt), ("127.0.0.1", port))
             raw.sendto(good[:15], ("127.0.0.1", port))
             target.mav.odometry_send(
-                int((time.time() - boot_epoch) * 1e6), mavlink2.MAV_FRAME_LOCAL_NED,
-                mavlink2.MAV_FRAME_LOCAL_NED, NAN, NAN, NAN, [NAN] * 4, NAN, NAN, NAN,
-                NAN, NAN, NAN, [NAN] * 21, [NAN] * 21, 0, 0, 0,
+                int((time.time() - boot_epoch) * 1e6),
+                mavlink2.MAV_FRAME_LOCAL_NED,
+                mavlink2.MAV_FRAME_LOCAL_NED,
+                NAN,
+                NAN,
+                NAN,
+                [NAN] * 4,
+                NAN,
+                NAN,
+                NAN,
+                NAN,
+                NAN,
+                NAN,
+                [NAN] * 21,
+                [NAN] * 21,
+                0,
+                0,
+                0,
             )
             target.mav.global_position_int_send(
-                int((time.time() - boot_epoch) * 1e3), 2**31 - 1, 2**31 - 1, 2**31 - 1, 0,
-                0, 0, 0, 65535,
+                int((time.time() - boot_epoch) * 1e3),
+                2**31 - 1,
+                2**31 - 1,
+                2**31 - 1,
+                0,
+                0,
+                0,
+                0,
+                65535,
             )
             stranger.mav.global_position_int_send(
-                int((time.time() - boot_epoch) * 1e3), round(LAT0 * 1e7), round(LON0 * 1e7),
-                round(ALT0 * 1e3), 0, 0, 0, 0, 65535,
+                int((time.time() - boot_epoch) * 1e3),
+                round(LAT0 * 1e7),
+                round(LON0 * 1e7),
+                round(ALT0 * 1e3),
+                0,
+                0,
+                0,
+                0,
+                65535,
             )
             time.sleep(0.05)
             # then a good fix right behind them: it is published, nothing else was
@@ -187,8 +279,13 @@ def test_mavlink_positions_arrive_on_zenoh_and_bad_packets_are_counted(
 
             def counted() -> dict[str, int] | None:
                 c = _latest_counters(statuses)
-                need = ("rejected.not_finite", "rejected.unknown_sentinel",
-                        "rejected.unmapped_sysid", "rx.bad_data", "rx.truncated")
+                need = (
+                    "rejected.not_finite",
+                    "rejected.unknown_sentinel",
+                    "rejected.unmapped_sysid",
+                    "rx.bad_data",
+                    "rx.truncated",
+                )
                 return c if all(c.get(k, 0) >= 1 for k in need) else None
 
             counters = wait_for(counted, 5, "rejection counters in the status")
@@ -197,6 +294,14 @@ def test_mavlink_positions_arrive_on_zenoh_and_bad_packets_are_counted(
             assert counters["rejected.total"] == 3
             assert proc.proc.poll() is None, proc.log_text()
             assert "rejected ODOMETRY from 2/1: not_finite" in proc.log_text()
+
+            # 5. the feed stops: the status says so
+            def degraded() -> bool:
+                snap = statuses.snapshot()
+                return bool(snap) and snap[-1].state is ServiceState.DEGRADED
+
+            wait_for(degraded, 5, "DEGRADED once no position arrives")
+            assert "no position published" in statuses.snapshot()[-1].detail
         finally:
             target.close()
             adsb_rx.close()
@@ -212,7 +317,8 @@ def test_mavlink_positions_arrive_on_zenoh_and_bad_packets_are_counted(
 
 
 def test_the_module_runs_on_its_own_and_rejects_a_bad_command_line(tmp_path: Path) -> None:
-    with ServiceProcess(["--map", "2=target"], tmp_path / "bad.log",
-                        module="services.localisation.mavlink_source") as proc:
+    with ServiceProcess(
+        ["--map", "2=target"], tmp_path / "bad.log", module="services.localisation.mavlink_source"
+    ) as proc:
         assert proc.proc.wait(20) == 2
         assert "--origin" in proc.log_text()

@@ -1,0 +1,111 @@
+"""End to end: `safefollow run` flies the paper's three scenarios with every service as its own
+process (real zenoh, real MAVLink over UDP to the simulated PX4), for each localisation source;
+the report and metrics exist, the CBF row holds on every published command (checked from the
+recording against the recorded track and telemetry, not from the filter's claim), and the
+command streams have no gap above their deadlines."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from tests.support import REPO
+
+pytestmark = pytest.mark.e2e
+
+METRIC_FIELDS = (
+    "min_distance", "mean_distance", "violation_time_s", "max_penetration_m", "response_time_s",
+    "filter_active_fraction", "qp_solve_us", "e2e_latency_ms", "config",
+)
+REPORT_FILES = ("metrics.json", "report.html", "trajectory_top.png", "trajectory_3d.png",
+                "velocities.png", "distance.png", "recording.mcap")
+# The bridge streams at 20 Hz (50 ms); PX4 needs > 2 Hz. 150 ms = three periods: a missed
+# tick on a loaded 2-core machine is tolerated, a stall is not.
+SETPOINT_GAP_LIMIT_MS = 150
+# The filter publishes at 50 Hz and the bridge drops commands older than 300 ms.
+SAFE_COMMAND_GAP_LIMIT_MS = 300
+
+
+def fly(out: Path, *args: str, timeout_s: float = 240) -> dict:
+    cmd = [sys.executable, "-m", "services.cli", "run", "--out", str(out), "--quiet", *args]
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout_s)
+    assert proc.returncode == 0, f"{proc.stdout}\n{proc.stderr}\n{(out / 'services.log').read_text()[-4000:] if (out / 'services.log').exists() else ''}"
+    assert "min_distance=" in proc.stdout
+    return json.loads((out / "metrics.json").read_text())
+
+
+def check_run(out: Path, metrics: dict) -> None:
+    for name in REPORT_FILES:
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    for field in METRIC_FIELDS:
+        assert field in metrics, field
+    assert metrics["run"]["error"] is None
+    assert all(code == 0 for code in metrics["run"]["exit_codes"].values()), metrics["run"]
+    cmds = metrics["commands"]
+    assert cmds["published"] > 100
+    assert cmds["barrier_rows_checked"] > 0.9 * cmds["by_status"].get("unchanged", 0)
+    assert cmds["barrier_row_violations"] == 0, cmds
+    assert cmds["setpoint_max_gap_ms"] < SETPOINT_GAP_LIMIT_MS, cmds
+    assert cmds["safe_command_max_gap_ms"] < SAFE_COMMAND_GAP_LIMIT_MS, cmds
+    assert metrics["e2e_latency_ms"]["p50"] is not None and metrics["e2e_latency_ms"]["p50"] > 0
+    assert metrics["scored_duration_s"] > 5.0
+    with (out / "recording.mcap").open("rb") as fh:
+        summary = make_reader(fh).get_summary()
+        topics = {ch.topic for ch in summary.channels.values()}
+    assert "/safefollow/follower/cmd/safe" in topics and "/safefollow/target/truth" in topics
+
+
+@pytest.mark.parametrize("source", ["gps", "mocap", "uips"])
+@pytest.mark.parametrize("scenario", ["forward", "backward", "turns"])
+def test_that_each_paper_scenario_flies_to_completion_with_every_source(
+    tmp_path: Path, scenario: str, source: str
+) -> None:
+    out = tmp_path / f"{scenario}-{source}"
+    metrics = fly(out, "--scenario", scenario, "--source", source, "--mode", "aware", "--no-land")
+    check_run(out, metrics)
+    assert metrics["config"]["scenario"] == scenario and metrics["config"]["source"] == source
+
+
+@pytest.fixture(scope="module")
+def landed_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("landed") / "run"
+    return out, fly(out, "--scenario", "forward", "--source", "mocap", "--mode", "aware")
+
+
+def test_that_the_full_flight_lands_at_the_end(landed_run: tuple[Path, dict]) -> None:
+    out, metrics = landed_run
+    check_run(out, metrics)
+    assert metrics["run"]["landed"] is True
+
+
+def test_that_the_html_report_renders_with_every_image_in_a_real_browser(
+    landed_run: tuple[Path, dict],
+) -> None:
+    from selenium import webdriver
+    from selenium.webdriver.chrome.options import Options
+    from selenium.webdriver.chrome.service import Service
+
+    out, _ = landed_run
+    options = Options()
+    options.binary_location = "/usr/bin/chromium"
+    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                 "--no-first-run", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync"):
+        options.add_argument(flag)
+    driver = webdriver.Chrome(service=Service("/usr/bin/chromedriver"), options=options)
+    try:
+        driver.set_page_load_timeout(30)
+        driver.get((out / "report.html").as_uri())
+        images = driver.execute_script(
+            "return Array.from(document.images).map(i => [i.src, i.complete, i.naturalWidth]);"
+        )
+        assert len(images) == 4, images
+        assert all(complete and width > 100 for _src, complete, width in images), images
+        assert "min_distance" in driver.page_source
+    finally:
+        driver.quit()
