@@ -27,6 +27,23 @@ With the paper's row, a target flying at the follower at speed s is "not seen": 
 only retreats at α|h|, so the pair settles where α(d_min − λ) = s, i.e. λ = d_min − s/α.
 The aware row makes h decay no faster than e^{−αt}, so h stays ≥ 0.
 
+Mode ``robust`` (derivation, assumptions and proof sketch: docs/robust-cbf.md). The follower
+is not an integrator: PX4's loop gives n·a_f = K n·(u − v_f) + δ (|δ| ≤ δ_max), after a dead
+time T_d, with v_f known only to ±e_f; the target accelerates at most A; its estimate has
+covariance Σ and age τ_a. With the worst-case closing speed and the estimate's margin
+
+    c̄ = n·(v_f − v_t) + e_f + k_v σ_v,n + A τ_a,    m = k_p σ_p,n + ½ A τ_a²,
+    φ(c) = T_d c₊ + c₊²/(2 a_b),    h_r = λ − d_min − m − φ(c̄)
+
+(distance left after the dead time and a braking at a_b), ḣ_r ≥ −γ h_r gives one row linear
+in u per vehicle:
+
+    n·u ≤ min( n·v_f + ((γ h_r − c̄)/φ'(c̄) − δ_max − A)/K ,  n·v_t + α (λ − d_min) )
+
+(the second term keeps robust never looser than aware). The altitude floor and the geofence
+faces are rows of the same form for a static plane (A = 0, no covariance); in paper/aware
+mode they are ``a·u ≤ α·gap``. All of them are kind "barrier" (safety).
+
 Every constraint is a row ``a·u ≤ b`` with a name:
 
 * ``cbf:target`` (and ``cbf:<name>`` for each extra obstacle): ``a = n``, ``b = α h`` (+ ``n·v``

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
+import pymap3d
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2
@@ -258,15 +259,14 @@ class AutopilotStatus:
 def ned_to_geodetic(
     lat0_deg: float, lon0_deg: float, alt0_m: float, position_ned_m: np.ndarray
 ) -> tuple[float, float, float]:
-    """Local NED (m) about a home point to (lat deg, lon deg, alt AMSL m).
+    """Local NED (m) about a home point to (lat deg, lon deg, alt AMSL m) on WGS-84.
 
-    Flat-earth (equirectangular) approximation, good to centimetres within a few km.
-    The single place that converts; swap for pymap3d.ned2geodetic if it is added.
+    The single place the simulator converts; pymap3d, as the localisation adapters use for
+    the inverse, so both sides of a MAVLink position agree exactly.
     """
     n, e, d = (float(v) for v in position_ned_m)
-    lat = lat0_deg + math.degrees(n / _EARTH_RADIUS_M)
-    lon = lon0_deg + math.degrees(e / (_EARTH_RADIUS_M * math.cos(math.radians(lat0_deg))))
-    return lat, lon, alt0_m - d
+    lat, lon, alt = pymap3d.ned2geodetic(n, e, d, lat0_deg, lon0_deg, alt0_m)
+    return float(lat), float(lon), float(alt)
 
 
 def _wrap_pi(a: float) -> float:

@@ -9,13 +9,24 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
+import os
 import signal
+import socket
 import sys
 import threading
 import time
 from types import FrameType
 
-from services.sim.autopilot import AutopilotConfig, OffboardLossAction, Px4AutopilotCore
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink2
+
+from services.sim.autopilot import (
+    AutopilotConfig,
+    OffboardLossAction,
+    Px4AutopilotCore,
+    ned_to_geodetic,
+)
 from services.sim.mavlink_endpoint import MavlinkUdpEndpoint
 from services.sim.vehicle import MulticopterModel
 
@@ -54,7 +65,59 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--initial-yaw", type=float, default=0.0, metavar="RAD")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--log-level", default="INFO")
+    p.add_argument(
+        "--hil-state-port",
+        type=int,
+        default=0,
+        metavar="PORT",
+        help="also send true state as HIL_STATE_QUATERNION at 50 Hz to this UDP port on "
+        "127.0.0.1, as PX4's SIH does on its display port (19410); 0: off",
+    )
     return p
+
+
+class HilStateSender:
+    """True vehicle state as HIL_STATE_QUATERNION, like PX4 SIH's display link (UDP 19410).
+
+    Called from the endpoint's tick (under its lock) and rate-limited to 50 Hz.
+    """
+
+    PERIOD_S = 0.02
+
+    def __init__(self, core: Px4AutopilotCore, address: tuple[str, int], sysid: int) -> None:
+        self._core = core
+        self._address = address
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        self._next_s = 0.0
+
+    def __call__(self, now_s: float) -> None:
+        if now_s < self._next_s:
+            return
+        self._next_s = now_s + self.PERIOD_S
+        cfg = self._core.config
+        truth = self._core.vehicle.state
+        lat, lon, alt = ned_to_geodetic(
+            cfg.home_lat_deg, cfg.home_lon_deg, cfg.home_alt_amsl_m, truth.position_ned_m
+        )
+        cr, sr = math.cos(truth.roll_rad / 2), math.sin(truth.roll_rad / 2)
+        cp, sp = math.cos(truth.pitch_rad / 2), math.sin(truth.pitch_rad / 2)
+        cy, sy = math.cos(truth.yaw_rad / 2), math.sin(truth.yaw_rad / 2)
+        q = [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+             cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy]
+        v = truth.velocity_ned_mps
+        a = truth.acceleration_ned_mps2
+        msg = self._mav.hil_state_quaternion_encode(
+            int(now_s * 1e6), q, truth.rollspeed_radps, truth.pitchspeed_radps,
+            truth.yawspeed_radps, int(lat * 1e7), int(lon * 1e7), int(alt * 1000),
+            int(v[0] * 100), int(v[1] * 100), int(v[2] * 100),
+            int(math.hypot(v[0], v[1]) * 100), int(math.hypot(v[0], v[1]) * 100),
+            int(a[0] / 9.80665 * 1000), int(a[1] / 9.80665 * 1000), int(a[2] / 9.80665 * 1000),
+        )
+        try:
+            self._sock.sendto(msg.pack(self._mav), self._address)
+        except OSError as exc:  # nobody listening is fine, as for PX4
+            log.debug("HIL state send failed: %s", exc)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -76,6 +139,9 @@ def main(argv: list[str] | None = None) -> int:
         seed=args.seed,
     )
     core = Px4AutopilotCore(vehicle, config, boot_time_s=time.monotonic())
+    on_tick = None
+    if args.hil_state_port:
+        on_tick = HilStateSender(core, ("127.0.0.1", args.hil_state_port), args.sysid)
     endpoint = MavlinkUdpEndpoint(
         core,
         local_host=args.local_host,
@@ -83,6 +149,7 @@ def main(argv: list[str] | None = None) -> int:
         remote_host=args.remote_host,
         remote_port=args.remote_port,
         physics_rate_hz=args.physics_rate,
+        on_tick=on_tick,
     )
     stop = threading.Event()
 

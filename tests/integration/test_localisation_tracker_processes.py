@@ -1,0 +1,463 @@
+"""Localisation adapters and the tracker as real processes, fed by a truth stream from the test.
+
+The test process plays the simulator: it publishes ``truth`` of the target (a rounded-square
+path at a constant 2 m/s: straight legs and 90° right turns) and of a hovering follower, plus the
+follower's ``telemetry``, at 100 Hz with ``stamp = time.time()``. Because the path is analytic,
+"the truth at a sample's stamp" is evaluated exactly (it is what the adapter interpolates from
+the published samples, to well under the noise of every source).
+
+Checked end to end over zenoh: each sensing model's rate, latency and noise against its
+configuration (``default_config``), the tracker's error per source, a gps→mocap switch by the
+real ``safefollow source set`` CLI (error drops, no jump, refusal of a silent source), bad
+payloads on ``pose/*`` (rejected, counted, harmless), and SIGTERM (exit 0 within 1 s) of every
+process started.
+
+Tolerances are statistical where the quantity is random (a few seconds of samples), stated next
+to each check. The sensing models are seeded (``SEED``), so the sample stream of one seed is the
+same from run to run (loss pattern, noise and latency per ``seq``); the tolerances do not rely
+on that, they hold for any seed with a large margin.
+
+Run: ``.venv/bin/pytest -q tests/integration/test_localisation_tracker_processes.py -s``
+(``-s`` prints the measured figures).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from schemas import (
+    Keys,
+    PoseEstimate,
+    ServiceState,
+    ServiceStatus,
+    StateSource,
+    TrackState,
+    VehicleState,
+    decode,
+    encode,
+    encoding_for,
+)
+from services.localisation.sensing import SensingConfig, default_config
+from services.localisation.service import MAX_SLEEP_S
+from services.tracker.kalman import TrackerConfig
+from tests.support import REPO, Collector, ServiceProcess, wait_for
+
+pytestmark = [pytest.mark.e2e, pytest.mark.timeout(90)]
+
+KEYS = Keys()
+TARGET = "target"
+FOLLOWER = "follower"
+SEED = 1  # sensing seed of every localisation process (seed 1: no gps fix loss for minutes)
+SPEED_MPS = 2.0  # target ground speed
+TURN_RADIUS_M = 4.0  # 90° right turns: centripetal acceleration 1 m/s²
+LEG_M = 4.0  # straight part of each side (2 s at 2 m/s)
+ALTITUDE_M = 10.0
+TRUTH_RATE_HZ = 100.0
+FOLLOWER_POS_NED_M = (-8.0, -8.0, -ALTITUDE_M)
+
+STARTUP_S = 20.0  # a python service process takes 1-3 s to start; 20 s on a loaded 2-core VM
+SIGTERM_LIMIT_S = 1.0  # DESIGN.md: SIGTERM stops a service within 1 s
+
+
+# ---- the target's path -----------------------------------------------------------------------
+
+
+class RoundedSquare:
+    """Constant-speed closed path: straight leg, 90° right turn, four times (NED, z fixed)."""
+
+    def __init__(self, t0_s: float) -> None:
+        self.t0_s = t0_s
+        quarter_turn_m = 0.5 * math.pi * TURN_RADIUS_M
+        self.side_m = LEG_M + quarter_turn_m
+        self.perimeter_m = 4.0 * self.side_m
+        # start point and heading of each side (heading from north towards east)
+        self._starts: list[tuple[np.ndarray, float]] = []
+        p, heading = np.zeros(2), 0.0
+        for _ in range(4):
+            self._starts.append((p.copy(), heading))
+            end = p + LEG_M * _dir(heading)
+            centre = end + TURN_RADIUS_M * _dir(heading + 0.5 * math.pi)
+            heading += 0.5 * math.pi
+            p = centre + TURN_RADIUS_M * _dir(heading - 0.5 * math.pi)
+
+    def state(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """(position, velocity) NED at Unix time ``t_s``."""
+        s = (SPEED_MPS * (t_s - self.t0_s)) % self.perimeter_m
+        k = min(3, int(s // self.side_m))
+        u = s - k * self.side_m
+        start, heading = self._starts[k]
+        if u <= LEG_M:
+            xy = start + u * _dir(heading)
+            vxy = SPEED_MPS * _dir(heading)
+        else:
+            end = start + LEG_M * _dir(heading)
+            centre = end + TURN_RADIUS_M * _dir(heading + 0.5 * math.pi)
+            theta = (u - LEG_M) / TURN_RADIUS_M
+            xy = centre + TURN_RADIUS_M * _dir(heading - 0.5 * math.pi + theta)
+            vxy = SPEED_MPS * _dir(heading + theta)
+        return np.array([xy[0], xy[1], -ALTITUDE_M]), np.array([vxy[0], vxy[1], 0.0])
+
+    def positions(self, stamps: np.ndarray) -> np.ndarray:
+        return np.array([self.state(float(t))[0] for t in stamps])
+
+    def velocities(self, stamps: np.ndarray) -> np.ndarray:
+        return np.array([self.state(float(t))[1] for t in stamps])
+
+
+def _dir(heading: float) -> np.ndarray:
+    return np.array([math.cos(heading), math.sin(heading)])
+
+
+class TruthPublisher:
+    """The simulator's part: truth of both vehicles and the follower's telemetry at 100 Hz."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.path = RoundedSquare(time.time())
+        self._session = session
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="truth", daemon=True)
+        self.published = 0
+
+    def __enter__(self) -> TruthPublisher:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+
+    def _run(self) -> None:
+        s = self._session
+        enc = encoding_for(VehicleState)
+        pubs = {
+            "target": s.declare_publisher(KEYS.truth(TARGET), encoding=enc),
+            "follower": s.declare_publisher(KEYS.truth(FOLLOWER), encoding=enc),
+            "telemetry": s.declare_publisher(KEYS.telemetry(FOLLOWER), encoding=enc),
+        }
+        period_s = 1.0 / TRUTH_RATE_HZ
+        next_mono = time.monotonic()
+        seq = 0
+        try:
+            while not self._stop.is_set():
+                now = time.time()
+                p, v = self.path.state(now)
+                pubs["target"].put(encode(VehicleState(
+                    stamp=now, seq=seq, vehicle=TARGET, source=StateSource.SIM,
+                    position_ned_m=tuple(p), velocity_ned_mps=tuple(v),
+                )))
+                for name, source in (("follower", StateSource.SIM),
+                                     ("telemetry", StateSource.AUTOPILOT)):
+                    pubs[name].put(encode(VehicleState(
+                        stamp=now, seq=seq, vehicle=FOLLOWER, source=source,
+                        position_ned_m=FOLLOWER_POS_NED_M, velocity_ned_mps=(0.0, 0.0, 0.0),
+                    )))
+                seq += 1
+                self.published = seq
+                next_mono += period_s
+                delay = next_mono - time.monotonic()
+                if delay < -period_s:  # fell behind (loaded machine): do not burst
+                    next_mono = time.monotonic()
+                elif delay > 0:
+                    self._stop.wait(delay)
+        finally:
+            for pub in pubs.values():
+                pub.undeclare()
+
+
+# ---- collectors and processes ----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Received:
+    recv_s: float  # time.time() in the callback
+    msg: object
+
+
+def _subscribe(session: zenoh.Session, key: str, model: type) -> tuple[Collector, object]:
+    col = Collector()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        recv = time.time()
+        col.add(Received(recv, decode(sample.payload.to_bytes(), model)))
+
+    return col, session.declare_subscriber(key, on_sample)
+
+
+def _window(col: Collector, t_from: float, t_to: float) -> list[Received]:
+    return [r for r in col.snapshot() if t_from <= r.recv_s <= t_to]
+
+
+def _localisation(tmp_path: Path, endpoint: str, source: str) -> ServiceProcess:
+    return ServiceProcess(
+        ["service", "localisation", "--source", source, "--seed", str(SEED),
+         "--vehicles", f"{TARGET},{FOLLOWER}", "--connect", endpoint,
+         "--instance", f"loc-{source}"],
+        tmp_path / f"localisation-{source}.log",
+    )
+
+
+def _tracker(tmp_path: Path, endpoint: str, source: str) -> ServiceProcess:
+    return ServiceProcess(
+        ["service", "tracker", "--source", source, "--connect", endpoint,
+         "--instance", f"tracker-{source}"],
+        tmp_path / f"tracker-{source}.log",
+    )
+
+
+def _stop(proc: ServiceProcess) -> float:
+    """SIGTERM: the process must exit 0 within SIGTERM_LIMIT_S."""
+    rc, took_s = proc.terminate(timeout_s=5.0)
+    assert rc == 0, f"exit code {rc}\n{proc.log_text()[-3000:]}"
+    assert took_s < SIGTERM_LIMIT_S, f"SIGTERM took {took_s:.2f} s\n{proc.log_text()[-2000:]}"
+    return took_s
+
+
+def _cli(endpoint: str, *args: str, timeout_s: float = 20.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", *args, "--connect", endpoint],
+        capture_output=True, text=True, timeout=timeout_s, cwd=REPO,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"}, check=False,
+    )
+
+
+@pytest.fixture
+def truth(zsession: zenoh.Session) -> Iterator[TruthPublisher]:
+    with TruthPublisher(zsession) as pub:
+        yield pub
+
+
+# ---- figures ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SensingFigures:
+    n: int
+    duration_s: float
+    sample_rate_hz: float  # sensor clock from seq/stamp, lost samples included
+    delivered_rate_hz: float
+    loss_fraction: float
+    latency_mean_s: float
+    latency_min_s: float
+    hop_median_s: float  # receive - sent_at: the zenoh hop
+    error_mean_ned_m: np.ndarray
+    error_std_ned_m: np.ndarray
+    noise_ratio: float  # pooled std of (error - mean) / configured noise std
+
+
+def sensing_figures(samples: list[Received], path: RoundedSquare, cfg: SensingConfig
+                    ) -> SensingFigures:
+    poses: list[PoseEstimate] = [r.msg for r in samples]  # type: ignore[misc]
+    stamps = np.array([p.stamp for p in poses])
+    seqs = np.array([p.seq for p in poses])
+    recv = np.array([r.recv_s for r in samples])
+    sent = np.array([p.sent_at for p in poses])
+    pos = np.array([p.position_ned_m for p in poses])
+    span_s = float(stamps[-1] - stamps[0])
+    taken = int(seqs[-1] - seqs[0]) + 1
+    err = pos - path.positions(stamps)
+    mean = err.mean(axis=0)
+    std = err.std(axis=0, ddof=1)
+    sigma = np.asarray(cfg.noise_std_ned_m)
+    z = (err - mean) / sigma
+    return SensingFigures(
+        n=len(poses), duration_s=span_s,
+        sample_rate_hz=(taken - 1) / span_s,
+        delivered_rate_hz=(len(poses) - 1) / span_s,
+        loss_fraction=1.0 - len(poses) / taken,
+        latency_mean_s=float(np.mean(recv - stamps)),
+        latency_min_s=float(np.min(recv - stamps)),
+        hop_median_s=float(np.median(recv - sent)),
+        error_mean_ned_m=mean, error_std_ned_m=std,
+        noise_ratio=float(np.sqrt(np.sum(z**2) / (z.size - 3))),
+    )
+
+
+def loss_fraction_bounds(cfg: SensingConfig, window_s: float, n_taken: int) -> tuple[float, float]:
+    """Where the lost fraction of ``n_taken`` samples over ``window_s`` falls (≈ ±3σ).
+
+    Losses come in Gilbert–Elliott bursts: over a window T the number of bursts is about
+    Poisson(T / burst_mean_good_s) and each loses Exp(burst_mean_bad_s)·loss_bad of the time,
+    so the lost fraction has variance ≈ 2·bad²·loss_bad² / (good·T); plus the binomial
+    loss_good term. A few seconds hold ~1 burst, hence the wide band.
+    """
+    p = cfg.expected_link_loss_fraction()
+    var_burst = 2.0 * cfg.burst_mean_bad_s**2 * cfg.loss_bad**2 / (cfg.burst_mean_good_s * window_s)
+    var_binom = p * (1.0 - p) / n_taken
+    half = 3.0 * math.sqrt(var_burst + var_binom)
+    return max(0.0, p - half), min(1.0, p + half)
+
+
+def expected_noise_ratio(cfg: SensingConfig, window_s: float) -> float:
+    """The bias is a Gauss–Markov process (τ = bias_tau_s): within a window T it drifts, which
+    adds ≈ σ_b²·T/(3τ) to the variance of the error about its window mean (pooled over axes)."""
+    sn = np.asarray(cfg.noise_std_ned_m)
+    sb = np.asarray(cfg.bias_std_ned_m)
+    extra = sb**2 * window_s / (3.0 * cfg.bias_tau_s)
+    return float(np.sqrt(np.mean((sn**2 + extra) / sn**2)))
+
+
+def report(title: str, **figures: object) -> None:
+    parts = []
+    for k, v in figures.items():
+        if isinstance(v, float):
+            parts.append(f"{k}={v:.4g}")
+        elif isinstance(v, np.ndarray):
+            parts.append(f"{k}=[{', '.join(f'{x:.4g}' for x in v)}]")
+        else:
+            parts.append(f"{k}={v}")
+    print(f"\n[{title}] " + " ".join(parts))
+
+
+# ---- 1. sensing models ------------------------------------------------------------------------
+
+SAMPLE_WINDOW_S = {"mocap": 3.0, "gps": 4.0, "uips": 3.5}  # enough samples for each rate
+
+
+@pytest.mark.parametrize("source", ["gps", "mocap", "uips"])
+def test_that_each_localisation_process_matches_its_sensing_model(
+    tmp_path: Path, zenoh_endpoint: str, zsession: zenoh.Session, truth: TruthPublisher,
+    source: str,
+) -> None:
+    cfg = default_config(source)  # type: ignore[arg-type]
+    col, sub = _subscribe(zsession, KEYS.pose("*", source), PoseEstimate)
+    with _localisation(tmp_path, zenoh_endpoint, source) as loc:
+        wait_for(lambda: col.snapshot(), STARTUP_S, f"a {source} pose")
+        # skip the first 0.3 s (first samples: session joining) then take the window
+        t_from = time.time() + 0.3
+        t_to = t_from + SAMPLE_WINDOW_S[source]
+        time.sleep(max(0.0, t_to - time.time()) + 0.05)
+        took_s = _stop(loc)
+    sub.undeclare()  # type: ignore[attr-defined]
+
+    window = _window(col, t_from, t_to)
+    target = [r for r in window if r.msg.vehicle == TARGET]  # type: ignore[attr-defined]
+    follower = [r for r in window if r.msg.vehicle == FOLLOWER]  # type: ignore[attr-defined]
+    assert all(r.msg.source == source for r in window)  # type: ignore[attr-defined]
+    assert len(target) >= 20, f"only {len(target)} target poses"
+    f = sensing_figures(target, truth.path, cfg)
+    taken = round(f.sample_rate_hz * f.duration_s) + 1
+    loss_lo, loss_hi = loss_fraction_bounds(cfg, f.duration_s, taken)
+    ratio_expected = expected_noise_ratio(cfg, f.duration_s)
+    report(f"sensing {source}", n=f.n, window_s=f.duration_s, sample_rate_hz=f.sample_rate_hz,
+           delivered_rate_hz=f.delivered_rate_hz, loss=f.loss_fraction,
+           loss_band=f"[{loss_lo:.3f},{loss_hi:.3f}]",
+           latency_mean_ms=f.latency_mean_s * 1e3, latency_min_ms=f.latency_min_s * 1e3,
+           hop_median_ms=f.hop_median_s * 1e3, err_mean_m=f.error_mean_ned_m,
+           err_std_m=f.error_std_ned_m, noise_ratio=f.noise_ratio,
+           noise_ratio_expected=ratio_expected, sigterm_s=took_s)
+
+    # Rate. The sensor clock (seq counts lost samples too) runs at rate_hz: 1 % covers the
+    # clipped sample jitter of uips (±0.45 period at the two ends over a few seconds: < 0.5 %).
+    assert f.sample_rate_hz == pytest.approx(cfg.rate_hz, rel=0.01)
+    # Delivered rate = rate x (1 - lost fraction); the lost fraction of this window lies in the
+    # ~3σ band of the burst-loss model.
+    assert loss_lo <= f.loss_fraction <= loss_hi, (f.loss_fraction, loss_lo, loss_hi)
+    assert f.delivered_rate_hz == pytest.approx(cfg.rate_hz * (1.0 - f.loss_fraction), rel=0.02)
+    # The follower is observed by the same process at the same rate (same model, own streams).
+    assert len(follower) >= 0.5 * len(target)
+
+    # Latency (receive time − stamp, the zenoh hop included). Never below the floor: a sample
+    # is published only once its delivery time has come. The mean is the configured mean
+    # within 3 standard errors of the gamma jitter; above it the adapter's loop may wake up to
+    # MAX_SLEEP_S late and the VM's scheduler adds up to ~1 ms more under load.
+    sem_s = cfg.latency_std_s / math.sqrt(f.n)
+    assert f.latency_min_s >= cfg.latency_min_s - 1e-6
+    assert f.latency_mean_s >= cfg.latency_mean_s - 3 * sem_s
+    assert f.latency_mean_s <= cfg.latency_mean_s + 3 * sem_s + MAX_SLEEP_S + 0.001
+    # sent_at is when the adapter published: the hop to us is ~0.1 ms; 5 ms allows a loaded VM.
+    assert 0.0 <= f.hop_median_s < 0.005
+
+    # Noise: the spread of the error about its mean, per axis normalised by the configured
+    # white-noise std and pooled over axes, is 1 (slightly more from the bias drifting within
+    # the window). 4 standard errors of a std estimate (1/sqrt(2N)) plus 0.05 for the adapter's
+    # truth interpolation (tens of µm on 1 mm, at 1 m/s²).
+    tol = 4.0 / math.sqrt(2.0 * 3 * f.n) + 0.05
+    assert abs(f.noise_ratio - ratio_expected) <= tol, (f.noise_ratio, ratio_expected, tol)
+    # The mean error is the bias (std bias_std per axis) plus the noise's mean: within 4 σ per
+    # axis. A stamp that is not "when true" would show as v·Δt here (2 mm per ms at 2 m/s).
+    mean_sigma = np.sqrt(np.square(cfg.bias_std_ned_m)
+                         + np.square(cfg.noise_std_ned_m) / f.n)
+    assert np.all(np.abs(f.error_mean_ned_m) <= 4.0 * mean_sigma), (f.error_mean_ned_m,
+                                                                    mean_sigma)
+
+
+# ---- 2. tracker error per source --------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TrackFigures:
+    n: int
+    rate_hz: float
+    pos_rms_m: float
+    pos_max_m: float
+    pos_rms_debiased_m: float  # after removing the source's mean error in the window (its bias)
+    vel_rms_mps: float
+    vel_max_mps: float
+    max_step_m: float  # largest |Δp - v_true·Δt| between consecutive tracks
+
+
+def track_figures(tracks: list[Received], path: RoundedSquare,
+                  bias_ned_m: np.ndarray) -> TrackFigures:
+    msgs: list[TrackState] = [r.msg for r in tracks]  # type: ignore[misc]
+    stamps = np.array([m.stamp for m in msgs])
+    pos = np.array([m.position_ned_m for m in msgs])
+    vel = np.array([m.velocity_ned_mps for m in msgs])
+    perr = pos - path.positions(stamps)
+    verr = vel - path.velocities(stamps)
+    pn = np.linalg.norm(perr, axis=1)
+    vn = np.linalg.norm(verr, axis=1)
+    steps = np.diff(pos, axis=0) - path.velocities(stamps[:-1]) * np.diff(stamps)[:, None]
+    return TrackFigures(
+        n=len(msgs), rate_hz=(len(msgs) - 1) / float(stamps[-1] - stamps[0]),
+        pos_rms_m=float(np.sqrt(np.mean(pn**2))), pos_max_m=float(pn.max()),
+        pos_rms_debiased_m=float(np.sqrt(np.mean(np.sum((perr - bias_ned_m) ** 2, axis=1)))),
+        vel_rms_mps=float(np.sqrt(np.mean(vn**2))), vel_max_mps=float(vn.max()),
+        max_step_m=float(np.linalg.norm(steps, axis=1).max()),
+    )
+
+
+TRACK_SETTLE_S = 1.5  # from the first track: the filter converges (velocity from 5 m/s std)
+TRACK_WINDOW_S = 3.5
+
+
+@pytest.mark.parametrize("source", ["gps", "mocap", "uips"])
+def test_that_the_tracker_follows_the_moving_target_with_each_source(
+    tmp_path: Path, zenoh_endpoint: str, zsession: zenoh.Session, truth: TruthPublisher,
+    source: str,
+) -> None:
+    cfg = default_config(source)  # type: ignore[arg-type]
+    poses, sub_p = _subscribe(zsession, KEYS.pose(TARGET, source), PoseEstimate)
+    tracks, sub_t = _subscribe(zsession, KEYS.track(FOLLOWER, TARGET), TrackState)
+    with _localisation(tmp_path, zenoh_endpoint, source) as loc, \
+            _tracker(tmp_path, zenoh_endpoint, source) as trk:
+        wait_for(lambda: tracks.snapshot(), STARTUP_S, "a TrackState")
+        t_from = time.time() + TRACK_SETTLE_S
+        t_to = t_from + TRACK_WINDOW_S
+        time.sleep(max(0.0, t_to - time.time()) + 0.05)
+        took_trk = _stop(trk)
+        took_loc = _stop(loc)
+    sub_p.undeclare()  # type: ignore[attr-defined]
+    sub_t.undeclare()  # type: ignore[attr-defined]
+
+    window = _window(tracks, t_from, t_to)
+    assert all(r.msg.source == source for r in window)  # type: ignore[attr-defined]
+    raw = sensing_figures(_window(poses, t_from - 1.0, t_to), truth.path, cfg)
+    f = track_figures(window, truth.path, raw.error_mean_ned_m)
+    report(f"tracker {source}", n=f.n, rate_hz=f.rate_hz, pos_rms_m=f.pos_rms_m,
+           pos_max_m=f.pos_max_m, pos_rms_debiased_m=f.pos_rms_debiased_m,
+           vel_rms_mps=f.vel_rms_mps, vel_max_mps=f.vel_max_mps, max_step_m=f.max_step_m,
+           source_bias_m=raw.error_mean_ned_m, sigterm_s=(took_trk, took_loc))
