@@ -465,7 +465,8 @@ def test_global_position_about_home() -> None:
         cfg.home_lat_deg, cfg.home_lon_deg, cfg.home_alt_amsl_m, np.array([111.0, 0.0, -10.0])
     )
     assert lat - cfg.home_lat_deg == pytest.approx(111.0 / 111_320.0, rel=0.01)
-    assert alt == pytest.approx(cfg.home_alt_amsl_m + 10.0)
+    # WGS-84: 111 m away the tangent plane is ~1 mm above the ellipsoid (d²/2R).
+    assert alt == pytest.approx(cfg.home_alt_amsl_m + 10.0, abs=0.01)
     h = Harness(cfg)
     h.run(0.1)
     g = h.last("GLOBAL_POSITION_INT")
