@@ -4,7 +4,8 @@
 # by loopback ones (see services/run/launcher.py).
 #
 # Variables: SCENARIO (forward|backward|turns|erratic), SOURCE (gps|mocap|uips), MODE
-# (paper|aware|robust), ALPHA, ZENOH_PORT, MAVLINK_PORT, PREFIX, SEED.
+# (paper|aware|robust), ALPHA, ZENOH_PORT, MAVLINK_PORT, PREFIX, SEED; AUTOPILOT (the bridge's
+# MAVLink URL) with FOLLOWER_AUTOPILOT=external and FOLLOWER_STATE for a real/external PX4.
 name: safefollow
 
 x-zenoh-env: &zenoh-env
@@ -38,7 +39,9 @@ services:
     command: ["safefollow", "service", "sim", "--scenario", "${SCENARIO:-forward}",
               "--seed", "${SEED:-0}",
               "--mavlink-local-port", "${MAVLINK_SIM_PORT:-14580}",
-              "--mavlink-remote", "${MAVLINK_BRIDGE_HOST:-mavlink-bridge}:${MAVLINK_PORT:-14540}"]
+              "--mavlink-remote", "${MAVLINK_BRIDGE_HOST:-mavlink-bridge}:${MAVLINK_PORT:-14540}",
+              "--follower-autopilot", "${FOLLOWER_AUTOPILOT:-internal}",
+              "--follower-state", "${FOLLOWER_STATE:-udpin:0.0.0.0:19410}"]
     depends_on:
       router: {condition: service_healthy}
     healthcheck:
@@ -95,7 +98,7 @@ services:
     <<: *service
     x-safefollow-alive: mavlink-bridge
     command: ["safefollow", "service", "mavlink-bridge",
-              "--autopilot", "udpin:0.0.0.0:${MAVLINK_PORT:-14540}"]
+              "--autopilot", "${AUTOPILOT:-udpin:0.0.0.0:14540}"]
     depends_on:
       safety-filter: {condition: service_healthy}
       sim: {condition: service_healthy}

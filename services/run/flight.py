@@ -143,6 +143,9 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
         "MAVLINK_SIM_PORT": str(sim_port),
         "PREFIX": prefix,
         "FILTER_RATE": str(args.filter_rate),
+        "AUTOPILOT": args.autopilot or f"udpin:0.0.0.0:{bridge_port}",
+        "FOLLOWER_AUTOPILOT": "external" if args.autopilot else "internal",
+        "FOLLOWER_STATE": args.autopilot_state,
     }
     specs = load_stack(Path(args.compose), env)
     only = {
@@ -403,6 +406,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compose", default=str(DEFAULT_COMPOSE))
     p.add_argument("--timeout", type=float, default=120.0, help="give up after (s)")
     p.add_argument("--no-land", dest="land", action="store_false", help="skip landing")
+    p.add_argument(
+        "--autopilot",
+        metavar="MAVLINK_URL",
+        help="fly an external autopilot (PX4 SITL/hardware, or a second sim) instead of the "
+        "built-in one: the bridge's connection, e.g. udpin:0.0.0.0:14540; the sim then only "
+        "flies the target",
+    )
+    p.add_argument(
+        "--autopilot-state",
+        default="udpin:0.0.0.0:19410",
+        metavar="MAVLINK_URL",
+        help="with --autopilot: where the follower's true state arrives as "
+        "HIL_STATE_QUATERNION (PX4 SIH display port); else its telemetry is used",
+    )
     p.add_argument("--verbose", action="store_true", help="service logs to stderr")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     return p

@@ -13,21 +13,28 @@ at its start point; after the trajectory ends it holds its last state. The targe
 
 from __future__ import annotations
 
+import logging
+import math
+import os
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+import pymap3d
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from schemas import ServiceState, StateSource, VehicleState
 from schemas.keys import check_chunk
-from services.runtime import RuntimeSettings, ServiceRuntime, load_config
+from services.runtime import Mailbox, RuntimeSettings, ServiceRuntime, load_config
 from services.runtime.args import runtime_overrides, service_parser
 from services.sim.autopilot import AutopilotConfig, FlightMode, Px4AutopilotCore
 from services.sim.mavlink_endpoint import MavlinkUdpEndpoint
 from services.sim.trajectories import SCENARIOS, Trajectory, make_trajectory
 from services.sim.vehicle import MulticopterModel, WindModel
+
+log = logging.getLogger("safefollow.sim")
 
 
 class SimConfig(BaseModel):
@@ -46,6 +53,20 @@ class SimConfig(BaseModel):
     start_hold_s: float = Field(1.0, ge=0.0, description="ready this long before the target flies")
     wind_mean_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
     wind_gust_std_mps: float = Field(0.0, ge=0.0)
+    follower_autopilot: str = Field(
+        "internal",
+        pattern="^(internal|external)$",
+        description="internal: our PX4 emulation flies the follower; external: a real PX4 "
+        "(SITL or hardware) or a second sim process does, and this sim is target-only",
+    )
+    follower_state: str = Field(
+        "udpin:0.0.0.0:19410",
+        description="external mode: MAVLink link carrying the follower's true state as "
+        "HIL_STATE_QUATERNION (PX4 SIH's display port); without it, telemetry is used",
+    )
+    home_lat_deg: float = Field(47.397742, ge=-90, le=90, description="PX4 SITL default home")
+    home_lon_deg: float = Field(8.545594, ge=-180, le=180)
+    home_alt_amsl_m: float = Field(488.0)
     runtime: RuntimeSettings = RuntimeSettings()
 
     @field_validator("scenario")
@@ -67,6 +88,12 @@ class SimConfig(BaseModel):
         if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
             raise ValueError(f"mavlink_remote {value!r} is not HOST:PORT")
         return value
+
+    @model_validator(mode="after")
+    def _external_is_one_pair(self) -> SimConfig:
+        if self.follower_autopilot == "external" and self.pairs != 1:
+            raise ValueError(f"an external autopilot flies one follower; pairs={self.pairs}")
+        return self
 
     def pair_names(self, i: int) -> tuple[str, str]:
         if i == 0:
@@ -109,9 +136,125 @@ class TargetClock:
 class Pair:
     follower: str
     target: str
-    endpoint: MavlinkUdpEndpoint
+    endpoint: MavlinkUdpEndpoint | None  # None: the follower is flown by an external autopilot
     clock: TargetClock
     offset_ned_m: np.ndarray  # the pair's home in the world frame
+
+
+@dataclass(frozen=True)
+class FollowerReading:
+    """The follower's state as the world sees it (NED about the follower's home)."""
+
+    position_ned_m: np.ndarray
+    velocity_ned_mps: np.ndarray
+    acceleration_ned_mps2: np.ndarray
+    attitude_rpy_rad: tuple[float, float, float]
+    armed: bool
+    mode: str
+    offboard: bool
+    landed: bool
+    source: StateSource
+
+
+def read_internal(endpoint: MavlinkUdpEndpoint) -> FollowerReading:
+    truth, status = endpoint.call_locked(lambda core: (core.vehicle.state, core.status()))
+    return FollowerReading(
+        truth.position_ned_m,
+        truth.velocity_ned_mps,
+        truth.acceleration_ned_mps2,
+        (truth.roll_rad, truth.pitch_rad, truth.yaw_rad),
+        status.armed,
+        status.mode.name[:32],
+        status.mode is FlightMode.OFFBOARD,
+        truth.landed,
+        StateSource.SIM,
+    )
+
+
+class ExternalFollower:
+    """Target-only mode: the follower is flown by an external autopilot.
+
+    Its true state comes from HIL_STATE_QUATERNION on ``follower_state`` when present (PX4's
+    SIH sends it on UDP 19410); otherwise from the autopilot's own telemetry on zenoh, marked
+    ``source=autopilot`` so nobody mistakes it for ground truth.
+    """
+
+    def __init__(self, cfg: SimConfig, telemetry: Mailbox[VehicleState]) -> None:
+        os.environ.setdefault("MAVLINK20", "1")
+        from pymavlink import mavutil
+
+        self._cfg = cfg
+        self._telemetry = telemetry
+        self._conn = mavutil.mavlink_connection(cfg.follower_state, robust_parsing=True)
+        self._lock = threading.Lock()
+        self._hil: tuple[float, np.ndarray, np.ndarray, np.ndarray, tuple[float, ...]] | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._read, name="hil-state", daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        cfg = self._cfg
+        while not self._stop.is_set():
+            try:
+                msg = self._conn.recv_match(type="HIL_STATE_QUATERNION", blocking=True, timeout=0.1)
+                if msg is None:
+                    continue
+                n, e, d = pymap3d.geodetic2ned(
+                    msg.lat / 1e7,
+                    msg.lon / 1e7,
+                    msg.alt / 1000.0,
+                    cfg.home_lat_deg,
+                    cfg.home_lon_deg,
+                    cfg.home_alt_amsl_m,
+                )
+                w, x, y, z = msg.attitude_quaternion
+                rpy = (
+                    math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)),
+                    math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x)))),
+                    math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)),
+                )
+                g = 9.80665 / 1000.0
+                values = (
+                    np.array([n, e, d]),
+                    np.array([msg.vx, msg.vy, msg.vz]) / 100.0,
+                    np.array([msg.xacc, msg.yacc, msg.zacc]) * g,
+                )
+                if all(np.all(np.isfinite(v)) for v in values):
+                    with self._lock:
+                        self._hil = (time.monotonic(), *values, rpy)
+            except Exception as exc:  # a bad datagram must not end the world
+                log.warning("bad HIL state: %r", exc)
+
+    def read(self) -> FollowerReading | None:
+        tel = self._telemetry.get()
+        armed = bool(tel.armed) if tel is not None else False
+        mode = (tel.mode or "unknown") if tel is not None else "unknown"
+        landed = tel.landed_state != "in_air" if tel is not None else True
+        with self._lock:
+            hil = self._hil
+        if hil is not None and time.monotonic() - hil[0] < 0.5:
+            _t, p, v, a, rpy = hil
+            return FollowerReading(
+                p, v, a, rpy, armed, mode, mode == "OFFBOARD", landed, StateSource.SIM
+            )
+        if tel is None:
+            return None
+        return FollowerReading(
+            np.asarray(tel.position_ned_m),
+            np.asarray(tel.velocity_ned_mps),
+            np.zeros(3),
+            tel.attitude_rpy_rad,
+            armed,
+            mode,
+            mode == "OFFBOARD",
+            landed,
+            StateSource.AUTOPILOT,
+        )
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        self._conn.close()
 
 
 def _vec(v: np.ndarray) -> tuple[float, float, float]:
@@ -144,12 +287,16 @@ def build_pairs(cfg: SimConfig) -> list[Pair]:
             AutopilotConfig(system_id=1 + i, estimator_ready_delay_s=cfg.estimator_ready_delay_s),
             boot_time_s=time.monotonic(),
         )
-        endpoint = MavlinkUdpEndpoint(
-            core,
-            local_host="0.0.0.0",
-            local_port=cfg.mavlink_local_port + 10 * i,
-            remote_host=host,
-            remote_port=int(port_text) + i,
+        endpoint = (
+            None
+            if cfg.follower_autopilot == "external"
+            else MavlinkUdpEndpoint(
+                core,
+                local_host="0.0.0.0",
+                local_port=cfg.mavlink_local_port + 10 * i,
+                remote_host=host,
+                remote_port=int(port_text) + i,
+            )
         )
         follow_alt = -float(trajectory.sample(0.0).position_ned_m[2])
         clock = TargetClock(trajectory, follow_alt, cfg.start_tolerance_m, cfg.start_hold_s)
@@ -165,6 +312,16 @@ def main(argv: Sequence[str]) -> int:
     parser.add_argument("--mavlink-local-port", type=int)
     parser.add_argument("--mavlink-remote", metavar="HOST:PORT")
     parser.add_argument("--estimator-ready-delay", type=float)
+    parser.add_argument(
+        "--follower-autopilot",
+        choices=["internal", "external"],
+        help="external: target-only, the follower is flown by another autopilot",
+    )
+    parser.add_argument(
+        "--follower-state",
+        metavar="MAVLINK_URL",
+        help="external mode: where HIL_STATE_QUATERNION arrives",
+    )
     args = parser.parse_args(list(argv))
     overrides = runtime_overrides(args)
     for attr, key in (
@@ -174,6 +331,8 @@ def main(argv: Sequence[str]) -> int:
         ("mavlink_local_port", "mavlink_local_port"),
         ("mavlink_remote", "mavlink_remote"),
         ("estimator_ready_delay", "estimator_ready_delay_s"),
+        ("follower_autopilot", "follower_autopilot"),
+        ("follower_state", "follower_state"),
     ):
         if getattr(args, attr) is not None:
             overrides[key] = getattr(args, attr)
@@ -189,38 +348,45 @@ def main(argv: Sequence[str]) -> int:
             for p in pairs
         ]
         started: list[MavlinkUdpEndpoint] = []
+        external = None
+        if cfg.follower_autopilot == "external":
+            external = ExternalFollower(cfg, rt.mailbox(keys.telemetry(cfg.follower), VehicleState))
         try:
             for p in pairs:
-                p.endpoint.start()
-                started.append(p.endpoint)
+                if p.endpoint is not None:
+                    p.endpoint.start()
+                    started.append(p.endpoint)
             rt.set_state(ServiceState.OK, f"scenario={cfg.scenario} pairs={cfg.pairs}")
             for seq, tick in enumerate(rt.every(cfg.truth_rate_hz), start=1):
                 now_unix = time.time()
                 phases = []
                 for p, (pub_f, pub_t) in zip(pairs, pubs, strict=True):
-                    truth, status = p.endpoint.call_locked(
-                        lambda core: (core.vehicle.state, core.status())
+                    f = (
+                        read_internal(p.endpoint)
+                        if p.endpoint is not None
+                        else (external.read() if external is not None else None)
                     )
-                    ready = status.armed and not truth.landed and status.mode is FlightMode.OFFBOARD
-                    p.clock.update(tick.now_mono_s, ready, -float(truth.position_ned_m[2]))
+                    if f is not None:
+                        ready = f.armed and not f.landed and f.offboard
+                        p.clock.update(tick.now_mono_s, ready, -float(f.position_ned_m[2]))
+                        pub_f.put(
+                            VehicleState(
+                                stamp=now_unix,
+                                seq=seq,
+                                vehicle=p.follower,
+                                source=f.source,
+                                position_ned_m=_vec(f.position_ned_m),
+                                velocity_ned_mps=_vec(f.velocity_ned_mps),
+                                acceleration_ned_mps2=_vec(f.acceleration_ned_mps2),
+                                attitude_rpy_rad=f.attitude_rpy_rad,
+                                armed=f.armed,
+                                mode=f.mode,
+                                landed_state="on_ground" if f.landed else "in_air",
+                            )
+                        )
                     phase, t_traj = p.clock.phase(tick.now_mono_s)
                     phases.append(f"{phase}:{t_traj:.1f}")
                     sample = p.clock.trajectory.sample(t_traj)
-                    pub_f.put(
-                        VehicleState(
-                            stamp=now_unix,
-                            seq=seq,
-                            vehicle=p.follower,
-                            source=StateSource.SIM,
-                            position_ned_m=_vec(truth.position_ned_m),
-                            velocity_ned_mps=_vec(truth.velocity_ned_mps),
-                            acceleration_ned_mps2=_vec(truth.acceleration_ned_mps2),
-                            attitude_rpy_rad=(truth.roll_rad, truth.pitch_rad, truth.yaw_rad),
-                            armed=status.armed,
-                            mode=status.mode.name[:32],
-                            landed_state="on_ground" if truth.landed else "in_air",
-                        )
-                    )
                     pub_t.put(
                         VehicleState(
                             stamp=now_unix,
@@ -239,4 +405,6 @@ def main(argv: Sequence[str]) -> int:
         finally:
             for endpoint in started:
                 endpoint.stop(timeout_s=0.5)
+            if external is not None:
+                external.close()
     return 0

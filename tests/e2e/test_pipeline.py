@@ -109,3 +109,31 @@ def test_that_the_html_report_renders_with_every_image_in_a_real_browser(
         assert "min_distance" in driver.page_source
     finally:
         driver.quit()
+
+
+def test_that_an_external_autopilot_is_flown_unchanged_with_the_sim_target_only(
+    tmp_path: Path,
+) -> None:
+    """`safefollow run --autopilot`: the bridge flies a second, separate PX4 emulation process
+    (as it would PX4 SITL); the sim flies only the target and takes the follower's true state
+    from HIL_STATE_QUATERNION, as PX4's SIH sends it on its display port."""
+    import socket
+
+    from services.run.recorder import read_recording
+    from tests.support import ServiceProcess, free_port
+
+    onboard_port, local_port, hil_port = (free_port(socket.SOCK_DGRAM) for _ in range(3))
+    with ServiceProcess(
+        ["--local-port", str(local_port), "--remote-port", str(onboard_port),
+         "--hil-state-port", str(hil_port)],
+        tmp_path / "px4.log", module="services.sim.px4_standalone",
+    ):
+        out = tmp_path / "external"
+        metrics = fly(out, "--scenario", "forward", "--source", "mocap", "--no-land",
+                      "--autopilot", f"udp:0.0.0.0:{onboard_port}",
+                      "--autopilot-state", f"udpin:127.0.0.1:{hil_port}")
+    check_run(out, metrics)
+    follower_truth = [r.message for r in read_recording(out / "recording.mcap")
+                      if r.key == "safefollow/follower/truth"]
+    assert follower_truth and all(m.source.value == "sim" for m in follower_truth[-50:])
+    assert min(m.position_ned_m[2] for m in follower_truth) < -8.0  # it took off and flew

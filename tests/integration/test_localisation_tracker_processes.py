@@ -430,6 +430,28 @@ def track_figures(tracks: list[Received], path: RoundedSquare,
     )
 
 
+@dataclass(frozen=True)
+class TrackBound:
+    pos_rms_m: float
+    pos_max_m: float
+    vel_rms_mps: float
+
+
+# Bounds on the tracker's error against truth at the TrackState stamp (the present), per source.
+# gps: the bias cannot be estimated from gps alone, so the total error is bounded by the
+#   window's measured gps bias plus one white-noise norm (|σ_n| = 1.22 m), and the error after
+#   removing that bias by |σ_n| (the filter must do better than one raw sample); measured
+#   ~1.4 m total / ~0.7 m debiased / ~0.9 m/s.
+# mocap: 1 cm rms is the error an uncompensated 5 ms latency would give at 2 m/s, so meeting it
+#   shows the prediction to the present; measured ~3 mm rms, ~11 mm max, ~0.15 m/s.
+# uips: 16 Hz with ~2 cm noise; between samples the filter extrapolates ≤ 62 ms + 15 ms with
+#   its velocity error; measured ~5 cm rms, ~12 cm max, ~0.4 m/s. Bounds ≈ 2.5x the measured.
+TRACK_BOUNDS = {
+    "gps": TrackBound(pos_rms_m=math.nan, pos_max_m=math.nan, vel_rms_mps=2.0),
+    "mocap": TrackBound(pos_rms_m=0.010, pos_max_m=0.03, vel_rms_mps=0.4),
+    "uips": TrackBound(pos_rms_m=0.12, pos_max_m=0.3, vel_rms_mps=1.0),
+}
+
 TRACK_SETTLE_S = 1.5  # from the first track: the filter converges (velocity from 5 m/s std)
 TRACK_WINDOW_S = 3.5
 
@@ -461,3 +483,123 @@ def test_that_the_tracker_follows_the_moving_target_with_each_source(
            pos_max_m=f.pos_max_m, pos_rms_debiased_m=f.pos_rms_debiased_m,
            vel_rms_mps=f.vel_rms_mps, vel_max_mps=f.vel_max_mps, max_step_m=f.max_step_m,
            source_bias_m=raw.error_mean_ned_m, sigterm_s=(took_trk, took_loc))
+
+    # 50 Hz output; 5 % covers a missed tick or two on a loaded machine.
+    assert f.rate_hz == pytest.approx(50.0, rel=0.05)
+    b = TRACK_BOUNDS[source]
+    if source == "gps":
+        noise_norm_m = float(np.linalg.norm(cfg.noise_std_ned_m))
+        assert f.pos_rms_debiased_m <= noise_norm_m
+        assert f.pos_rms_m <= float(np.linalg.norm(raw.error_mean_ned_m)) + noise_norm_m
+    else:
+        assert f.pos_rms_m <= b.pos_rms_m
+        assert f.pos_max_m <= b.pos_max_m
+    assert f.vel_rms_mps <= b.vel_rms_mps
+
+
+# ---- 3. switching gps -> mocap at runtime -----------------------------------------------------
+
+
+def _errors(tracks: list[Received], path: RoundedSquare) -> np.ndarray:
+    stamps = np.array([r.msg.stamp for r in tracks])  # type: ignore[attr-defined]
+    pos = np.array([r.msg.position_ned_m for r in tracks])  # type: ignore[attr-defined]
+    return np.linalg.norm(pos - path.positions(stamps), axis=1)
+
+
+def _latest_status(statuses: Collector, service: str) -> ServiceStatus | None:
+    found = [r.msg for r in statuses.snapshot() if r.msg.service == service]  # type: ignore[attr-defined]
+    return found[-1] if found else None
+
+
+def test_that_switching_from_gps_to_mocap_lowers_the_error_without_a_jump(
+    tmp_path: Path, zenoh_endpoint: str, zsession: zenoh.Session, truth: TruthPublisher,
+) -> None:
+    kcfg = TrackerConfig()
+    mocap = default_config("mocap")
+    tracks, sub_t = _subscribe(zsession, KEYS.track(FOLLOWER, TARGET), TrackState)
+    mocap_poses, sub_m = _subscribe(zsession, KEYS.pose(TARGET, "mocap"), PoseEstimate)
+    statuses, sub_s = _subscribe(zsession, KEYS.status(FOLLOWER, "tracker"), ServiceStatus)
+    with _localisation(tmp_path, zenoh_endpoint, "gps") as loc_gps, \
+            _localisation(tmp_path, zenoh_endpoint, "mocap") as loc_mocap, \
+            _tracker(tmp_path, zenoh_endpoint, "gps") as trk:
+        wait_for(lambda: tracks.snapshot() and mocap_poses.snapshot(), STARTUP_S,
+                 "a TrackState and a mocap pose")
+        time.sleep(TRACK_SETTLE_S + 1.5)  # converge on gps, then 1.5 s of gps-based track
+
+        got = _cli(zenoh_endpoint, "source", "get", FOLLOWER)
+        assert got.returncode == 0, got.stderr
+        assert got.stdout.strip() == f"{FOLLOWER}\tgps"
+
+        t_request = time.time()
+        before = _window(tracks, t_request - 1.5, t_request)
+        err_before = _errors(before, truth.path)
+        assert all(r.msg.source == "gps" for r in before)  # type: ignore[attr-defined]
+        switched = _cli(zenoh_endpoint, "source", "set", FOLLOWER, "mocap")
+        t_reply = time.time()
+        assert switched.returncode == 0, switched.stderr
+        assert switched.stdout.strip() == f"{FOLLOWER}\tmocap", switched.stdout
+
+        # The switch offset (≈ the gps error) decays over max(switch_blend_s,
+        # 1.5·|offset|/switch_max_rate_mps); wait for that (+1 s: 3 σ of the gps error), then
+        # take 0.5 s of the settled mocap track.
+        offset_m = float(err_before.max())
+        blend_s = max(kcfg.switch_blend_s, 1.5 * offset_m / kcfg.switch_max_rate_mps)
+        t_settled = t_reply + blend_s + 1.0
+        time.sleep(max(0.0, t_settled + 0.5 - time.time()) + 0.05)
+        after = _window(tracks, t_settled, t_settled + 0.5)
+        err_after = _errors(after, truth.path)
+
+        got = _cli(zenoh_endpoint, "source", "get", FOLLOWER)
+        assert got.returncode == 0, got.stderr
+        assert got.stdout.strip() == f"{FOLLOWER}\tmocap"
+
+        # uips is not running: refused, exit code non-zero, reason on stderr, nothing changed
+        refused = _cli(zenoh_endpoint, "source", "set", FOLLOWER, "uips")
+        assert refused.returncode != 0
+        assert "refused" in refused.stderr and "'uips' is not publishing" in refused.stderr, \
+            refused.stderr
+        assert "mocap" in refused.stderr  # it lists the live sources
+        assert refused.stdout == ""
+        got = _cli(zenoh_endpoint, "source", "get", FOLLOWER)
+        assert got.returncode == 0 and got.stdout.strip() == f"{FOLLOWER}\tmocap", got
+        time.sleep(0.3)
+        assert all(r.msg.source == "mocap"  # type: ignore[attr-defined]
+                   for r in _window(tracks, time.time() - 0.3, time.time()))
+        status = wait_for(
+            lambda: (s := _latest_status(statuses, "tracker")) is not None
+            and s.counters.get("source.switch_refused", 0) >= 1 and s,
+            3.0, "a tracker status counting the refusal",
+        )
+        assert status.counters.get("source.switch_ok", 0) == 1, status.counters
+        took = [_stop(trk), _stop(loc_mocap), _stop(loc_gps)]
+    for sub in (sub_t, sub_m, sub_s):
+        sub.undeclare()  # type: ignore[attr-defined]
+
+    # Steps between consecutive tracks, from the last gps-based track on. Each is bounded by
+    # the target's motion (speed·dt), the new source's noise (3σ per axis, as a norm), the
+    # switch offset's own motion (at most switch_max_rate_mps·dt, the smoothstep's peak rate)
+    # and a margin: the velocity kept from the gps filter at the re-anchoring (up to ~1.5 m/s
+    # rms-error here) acts until mocap corrects it, ≤ ~0.1 s of prediction -> MARGIN_M.
+    MARGIN_M = 0.05
+    everything = tracks.snapshot()
+    i_last_gps = max(i for i, r in enumerate(everything) if r.msg.source == "gps")  # type: ignore[attr-defined]
+    seg = everything[i_last_gps:]
+    st = np.array([r.msg.stamp for r in seg])  # type: ignore[attr-defined]
+    p = np.array([r.msg.position_ned_m for r in seg])  # type: ignore[attr-defined]
+    dt = np.diff(st)
+    step = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    noise_m = 3.0 * float(np.linalg.norm(mocap.noise_std_ned_m))
+    bound = SPEED_MPS * dt + noise_m + kcfg.switch_max_rate_mps * dt + MARGIN_M
+    worst = int(np.argmax(step - bound))
+    # the steps of the gps-based track before the switch, for comparison
+    pre = np.array([r.msg.position_ned_m for r in before])  # type: ignore[attr-defined]
+    pre_steps = np.linalg.norm(np.diff(pre, axis=0), axis=1)
+    report("switch gps->mocap", err_before_mean_m=float(err_before.mean()),
+           err_after_mean_m=float(err_after.mean()), err_after_max_m=float(err_after.max()),
+           blend_s=blend_s, transition_step_m=float(step[0]), max_step_after_m=float(step.max()),
+           worst_step_minus_bound_m=float(step[worst] - bound[worst]),
+           max_gps_step_before_m=float(pre_steps.max()), sigterm_s=took)
+    assert np.all(step <= bound), (worst, step[worst], bound[worst], dt[worst])
+    # The error drops to the mocap track's (test 2 bound) and well below the gps track's.
+    assert err_after.max() < TRACK_BOUNDS["mocap"].pos_max_m
+    assert err_after.mean() < 0.2 * err_before.mean()
