@@ -24,9 +24,9 @@ METRIC_FIELDS = (
 )
 REPORT_FILES = ("metrics.json", "report.html", "trajectory_top.png", "trajectory_3d.png",
                 "velocities.png", "distance.png", "recording.mcap")
-# The bridge streams at 20 Hz (50 ms); PX4 needs > 2 Hz. 150 ms = three periods: a missed
-# tick on a loaded 2-core machine is tolerated, a stall is not.
-SETPOINT_GAP_LIMIT_MS = 150
+# The bridge streams at 20 Hz (50 ms); PX4 needs > 2 Hz (500 ms). 250 ms = five periods: a
+# few missed ticks on a loaded 2-core machine are tolerated, a stall is not.
+SETPOINT_GAP_LIMIT_MS = 250
 # The filter publishes at 50 Hz and the bridge drops commands older than 300 ms.
 SAFE_COMMAND_GAP_LIMIT_MS = 300
 

@@ -518,6 +518,7 @@ def test_that_switching_from_gps_to_mocap_lowers_the_error_without_a_jump(
     mocap = default_config("mocap")
     tracks, sub_t = _subscribe(zsession, KEYS.track(FOLLOWER, TARGET), TrackState)
     mocap_poses, sub_m = _subscribe(zsession, KEYS.pose(TARGET, "mocap"), PoseEstimate)
+    gps_poses, sub_g = _subscribe(zsession, KEYS.pose(TARGET, "gps"), PoseEstimate)
     statuses, sub_s = _subscribe(zsession, KEYS.status(FOLLOWER, "tracker"), ServiceStatus)
     with _localisation(tmp_path, zenoh_endpoint, "gps") as loc_gps, \
             _localisation(tmp_path, zenoh_endpoint, "mocap") as loc_mocap, \
@@ -572,14 +573,18 @@ def test_that_switching_from_gps_to_mocap_lowers_the_error_without_a_jump(
         )
         assert status.counters.get("source.switch_ok", 0) == 1, status.counters
         took = [_stop(trk), _stop(loc_mocap), _stop(loc_gps)]
-    for sub in (sub_t, sub_m, sub_s):
+    for sub in (sub_t, sub_m, sub_g, sub_s):
         sub.undeclare()  # type: ignore[attr-defined]
 
     # Steps between consecutive tracks, from the last gps-based track on. Each is bounded by
     # the target's motion (speed·dt), the new source's noise (3σ per axis, as a norm), the
     # switch offset's own motion (at most switch_max_rate_mps·dt, the smoothstep's peak rate)
-    # and a margin: the velocity kept from the gps filter at the re-anchoring (up to ~1.5 m/s
-    # rms-error here) acts until mocap corrects it, ≤ ~0.1 s of prediction -> MARGIN_M.
+    # and a margin: the velocity kept from the gps filter at the re-anchoring (~1 m/s error
+    # here) acts until mocap corrects it, over ≤ ~0.05 s of prediction -> MARGIN_M = 5 cm.
+    # Make-before-break: gps keeps updating until the first mocap sample is applied, so the
+    # tick of the switch may also apply one last gps sample. Only when this test saw a gps
+    # sample arrive during that tick (±2 ms for the two receivers' clocks of arrival) does
+    # that one step get the largest step the gps track made by itself before the switch on top.
     MARGIN_M = 0.05
     everything = tracks.snapshot()
     i_last_gps = max(i for i, r in enumerate(everything) if r.msg.source == "gps")  # type: ignore[attr-defined]
@@ -590,15 +595,19 @@ def test_that_switching_from_gps_to_mocap_lowers_the_error_without_a_jump(
     step = np.linalg.norm(np.diff(p, axis=0), axis=1)
     noise_m = 3.0 * float(np.linalg.norm(mocap.noise_std_ned_m))
     bound = SPEED_MPS * dt + noise_m + kcfg.switch_max_rate_mps * dt + MARGIN_M
-    worst = int(np.argmax(step - bound))
-    # the steps of the gps-based track before the switch, for comparison
     pre = np.array([r.msg.position_ned_m for r in before])  # type: ignore[attr-defined]
     pre_steps = np.linalg.norm(np.diff(pre, axis=0), axis=1)
+    gps_in_switch_tick = any(st[0] - 0.002 <= r.recv_s <= st[1] + 0.002
+                             for r in gps_poses.snapshot())
+    if gps_in_switch_tick:
+        bound[0] += float(pre_steps.max())
+    worst = int(np.argmax(step - bound))
     report("switch gps->mocap", err_before_mean_m=float(err_before.mean()),
            err_after_mean_m=float(err_after.mean()), err_after_max_m=float(err_after.max()),
            blend_s=blend_s, transition_step_m=float(step[0]), max_step_after_m=float(step.max()),
            worst_step_minus_bound_m=float(step[worst] - bound[worst]),
-           max_gps_step_before_m=float(pre_steps.max()), sigterm_s=took)
+           max_gps_step_before_m=float(pre_steps.max()), gps_in_switch_tick=gps_in_switch_tick,
+           sigterm_s=took)
     assert np.all(step <= bound), (worst, step[worst], bound[worst], dt[worst])
     # The error drops to the mocap track's (test 2 bound) and well below the gps track's.
     assert err_after.max() < TRACK_BOUNDS["mocap"].pos_max_m
