@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import logging
 import sys
 from collections.abc import Callable, Sequence
 from importlib import metadata
@@ -116,5 +115,4 @@ def die_usage(parser: argparse.ArgumentParser, message: str) -> None:
 
 
 if __name__ == "__main__":
-    logging.basicConfig()
     sys.exit(main())

@@ -54,7 +54,7 @@ def test_sources_and_defaults() -> None:
     assert set(SOURCES) == {"gps", "mocap", "uips"}
     assert default_config("mocap").rate_hz == 120.0
     assert default_config("gps").latency_mean_s == pytest.approx(0.1)
-    assert default_config("uips").range_max_m == 30.0
+    assert default_config("uips").range_max_m == 80.0
     with pytest.raises(ValueError, match="lidar"):
         default_config("lidar")  # type: ignore[arg-type]
 
@@ -139,7 +139,7 @@ def test_deterministic_for_seed_and_differs_across_seeds_and_vehicles() -> None:
 
 
 def test_uips_range_limit() -> None:
-    cfg = _variant("uips", loss_good=0.0, loss_bad=0.0)
+    cfg = _variant("uips", loss_good=0.0, loss_bad=0.0, range_max_m=30.0)
     model = SensingModel(cfg, seed=1, vehicle="t")
     # fly north at 2 m/s from the anchor: in range for 15 s, then out
     out, times = _run(model, 25.0, truth=lambda t: np.array([2.0 * t, 0.0, 0.0]))
