@@ -4,6 +4,7 @@ from schemas.codec import PayloadError, PayloadErrorKind, decode, decode_any, en
 from schemas.keys import Keys
 from schemas.models import (
     ALL_MESSAGES,
+    FaultCommand,
     FilterStatus,
     Message,
     OperatorRequest,
@@ -20,6 +21,7 @@ from schemas.models import (
 
 __all__ = [
     "ALL_MESSAGES",
+    "FaultCommand",
     "FilterStatus",
     "Keys",
     "Message",

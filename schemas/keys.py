@@ -13,6 +13,7 @@ No other file spells a key by hand: services, tools and tests call :class:`Keys`
 | ``<p>/<follower>/status/<service>`` | ServiceStatus |
 | ``<p>/config/<follower>/localisation`` | SourceSelection (put / query) |
 | ``<p>/<follower>/operator`` | OperatorRequest (land / follow / hold, to the bridge) |
+| ``<p>/fault/<service>`` | FaultCommand (fault injection, tests and drills) |
 | ``<p>/alive/<service>/<instance>`` | liveliness token |
 """
 
@@ -27,7 +28,7 @@ WILDCARD = "*"
 _CHUNK = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 _PREFIX = re.compile(r"^[A-Za-z0-9_\-]{1,64}(/[A-Za-z0-9_\-]{1,64}){0,7}$")
 # Names that would collide with the fixed second-level chunks of the key space.
-RESERVED_VEHICLE_NAMES = frozenset({"config", "alive"})
+RESERVED_VEHICLE_NAMES = frozenset({"config", "alive", "fault"})
 
 
 class InvalidKeyError(ValueError):
@@ -96,6 +97,9 @@ class Keys:
     def alive(self, service: str, instance: str) -> str:
         s = check_chunk(service, "service", allow_wildcard=True)
         return f"{self.prefix}/alive/{s}/{check_chunk(instance, 'instance', allow_wildcard=True)}"
+
+    def fault(self, service: str) -> str:
+        return f"{self.prefix}/fault/{check_chunk(service, 'service', allow_wildcard=True)}"
 
     def everything(self) -> str:
         """All keys under the prefix (recorders)."""

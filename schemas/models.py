@@ -234,6 +234,20 @@ class OperatorRequest(Message):
     requested_by: str = Field(default="", max_length=128)
 
 
+class FaultCommand(Message):
+    """Fault injection (tests and drills): a service applies a message fault to what it
+    publishes on keys intersecting ``key_expr`` for ``duration_s`` from receipt."""
+
+    SCHEMA_NAME: ClassVar[str] = "FaultCommand"
+
+    service: Name
+    kind: Literal["drop", "delay", "duplicate"]
+    key_expr: str = Field(max_length=256, description="zenoh key expression the fault applies to")
+    duration_s: NonNegFloat = Field(le=3600.0)
+    delay_s: NonNegFloat = Field(default=0.0, le=60.0, description="for kind=delay")
+    jitter_s: NonNegFloat = Field(default=0.0, le=60.0, description="random extra delay")
+
+
 ALL_MESSAGES: tuple[type[Message], ...] = (
     VehicleState,
     PoseEstimate,
@@ -243,4 +257,5 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     ServiceStatus,
     SourceSelection,
     OperatorRequest,
+    FaultCommand,
 )

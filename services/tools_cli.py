@@ -12,6 +12,7 @@ import zenoh
 
 from schemas import SourceSelection, encode
 from schemas.codec import PayloadError, decode, decode_any
+from schemas.keys import InvalidKeyError, check_chunk
 from services.runtime import RuntimeSettings, load_config
 from services.runtime.args import runtime_overrides, service_parser
 from services.runtime.service import build_zenoh_config
@@ -104,7 +105,12 @@ def source_main(argv: Sequence[str]) -> int:
         parser.error("'set' needs a source name")
     settings = _settings(args)
     keys = settings.keys()
-    key = keys.config_localisation(args.follower)
+    try:  # a bad name is a usage error (one line, exit 2), not a traceback
+        key = keys.config_localisation(args.follower)
+        if args.source:
+            check_chunk(args.source, "source")
+    except InvalidKeyError as exc:
+        parser.error(str(exc))
     payload = None
     if args.action == "set":
         payload = encode(

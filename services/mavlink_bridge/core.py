@@ -89,6 +89,13 @@ class BridgeConfig(BaseModel):
     cmd_deadline_s: float = Field(
         0.3, gt=0.0, le=5.0, description="a safe command older than this is never forwarded"
     )
+    input_deadline_s: float = Field(
+        0.8,
+        gt=0.0,
+        le=10.0,
+        description="a command resting on a sensor sample older than this is never forwarded "
+        "(the filter's track deadline plus the command deadline)",
+    )
     hold_after_s: float = Field(1.0, ge=0.0, le=30.0, description="brake this long, then HOLD")
     resume_after_s: float = Field(
         0.5, ge=0.0, le=30.0, description="fresh commands before resuming"
@@ -272,6 +279,9 @@ class OffboardStateMachine:
         if age_s > deadline or now_mono_s - arrival_mono_s > deadline:
             self.counters["cmd.stale_blocked"] += 1
             return None
+        if now_unix_s - cmd.input_stamp_s > self.config.input_deadline_s:
+            self.counters["cmd.stale_input_blocked"] += 1
+            return None
         if age_s < -deadline:  # from the future: a clock is wrong; trust nothing
             self.counters["cmd.future_blocked"] += 1
             return None
@@ -321,7 +331,13 @@ class OffboardStateMachine:
             else:
                 commands += self._command(OFFBOARD, now_mono_s)
         elif ph is Phase.ARMING:
-            if ap.armed:
+            if ap.armed and ap.landed_state == LANDED_IN_AIR:
+                # A restarted bridge finds the vehicle flying (PX4 held it): resume, never
+                # take off again from the current height.
+                self._enter(Phase.FOLLOW if c.auto_follow else Phase.HOLD, now_mono_s,
+                            "already airborne: resuming")
+                self._stale_since_mono_s = None
+            elif ap.armed:
                 self._start_altitude_m = ap.altitude_m or 0.0
                 self._enter(Phase.TAKEOFF, now_mono_s, "armed")
             elif self._in_phase_s(now_mono_s) > c.arm_timeout_s:

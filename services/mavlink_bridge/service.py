@@ -320,7 +320,10 @@ class MavlinkBridge:
                 self._max_gap_s = max(self._max_gap_s, gap_s)
             self._last_setpoint_mono = now_mono
             if out.forwarded is not None:
-                self.latency.add(sent_unix - out.forwarded.input_stamp_s)
+                input_age_s = sent_unix - out.forwarded.input_stamp_s
+                self.latency.add(input_age_s)
+                if input_age_s > self.cfg.bridge.input_deadline_s:  # checks the gate: must be 0
+                    self.rt.count("forwarded_stale_input")
         state = {
             Phase.FAILED: ServiceState.FAILED,
             Phase.HOLD: ServiceState.DEGRADED,

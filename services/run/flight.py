@@ -35,6 +35,7 @@ from schemas import (
 )
 from schemas.codec import PayloadError, decode
 from schemas.keys import Keys
+from services.run.faults import FaultContext, FaultScheduler, FaultSpec, FaultSpecError
 from services.run.launcher import DEFAULT_COMPOSE, Launcher, load_stack
 from services.run.metrics import (
     barrier_row_violation,
@@ -53,6 +54,8 @@ SCENARIOS = ("forward", "backward", "turns", "erratic", "replay")
 SOURCES = ("gps", "mocap", "uips")
 # How long after the trajectory ends the follower keeps being scored (it settles behind it).
 SETTLE_S = 2.0
+# After the last fault ends, keep flying this long so recovery can be measured.
+FAULT_RECOVERY_S = 6.0
 LAND_DEADLINE_S = 40.0
 
 
@@ -178,11 +181,16 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
     )
     recorder = None
     subs: list[Any] = []
+    scheduler = FaultScheduler(FaultContext(session, keys, [], launcher.signal), [])
     t_start = time.monotonic()
     try:
         launcher.start()
         recorder = McapRecorder(out_dir / "recording.mcap", session, keys.everything())
         subs = _subscribe_view(session, keys, "follower", "target", view)
+        services = [s.alive_name for s in launcher.specs if s.alive_name]
+        scheduler = FaultScheduler(
+            FaultContext(session, keys, services, launcher.signal), args.faults
+        )
         deadline = t_start + args.timeout
         last_print = 0.0
         while not stop.is_set():
@@ -206,7 +214,16 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
                     file=sys.stderr,
                     flush=True,
                 )
-            if finished_at is not None and time.time() > finished_at + SETTLE_S:
+            with view.lock:
+                flying_since = view.first_flying_unix
+            if flying_since is not None:
+                scheduler.start(now - (time.time() - flying_since))
+            faults_done = flying_since is None or (
+                time.time() > flying_since + scheduler.last_end_s() + FAULT_RECOVERY_S
+                if args.faults
+                else True
+            )
+            if finished_at is not None and time.time() > finished_at + SETTLE_S and faults_done:
                 break
             if phase == "failed":
                 facts["error"] = f"bridge failed: {view.bridge_detail}"
@@ -216,6 +233,8 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
                 break
             stop.wait(0.1)
         facts["follow_end_unix"] = time.time()
+        scheduler.close()
+        facts["faults"] = scheduler.summary()
         if args.land and "error" not in facts:
             session.put(
                 keys.operator("follower"),
@@ -266,8 +285,16 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
     tracks: dict[int, TrackState] = {}
     telemetry: dict[int, VehicleState] = {}
     commands: list[SafeCommand] = []
+    bridge_phases: list[tuple[float, str]] = []
+    stale_by_instance: dict[str, int] = {}
     for rec in read_recording(out_dir / "recording.mcap"):
         m = rec.message
+        if isinstance(m, ServiceStatus) and m.service == "mavlink-bridge":
+            if m.detail.startswith("phase="):
+                bridge_phases.append((m.stamp, m.detail.split()[0].removeprefix("phase=")))
+            stale_by_instance[m.instance] = max(
+                stale_by_instance.get(m.instance, 0), m.counters.get("forwarded_stale_input", 0)
+            )
         if isinstance(m, VehicleState) and rec.key == keys.truth(m.vehicle):
             truth.setdefault(m.vehicle, []).append(m)
         elif isinstance(m, VehicleState) and rec.key == keys.telemetry("follower"):
@@ -334,6 +361,7 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
         v = bridge.get(f"e2e_latency_{name}_us")
         return None if v is None else v / 1000.0
 
+    stale_forwarded = sum(stale_by_instance.values())
     statuses: dict[str, int] = {}
     for c in scored:
         statuses[c.status.value] = statuses.get(c.status.value, 0) + 1
@@ -352,6 +380,7 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
             "safe_command_max_gap_ms": float(gaps.max() * 1000) if gaps.size else None,
             "setpoint_max_gap_ms": bridge.get("setpoint_max_gap_ms"),
             "stale_blocked_at_bridge": bridge.get("bridge.cmd.stale_blocked"),
+            "forwarded_with_stale_inputs": stale_forwarded,
         },
         "run": {
             k: facts.get(k)
@@ -369,6 +398,10 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
             "prefix": args.prefix,
         },
     }
+    if facts.get("faults"):
+        metrics["faults"] = fault_metrics(
+            facts["faults"], series, t0, commands, bridge_phases, stale_forwarded
+        )
     metrics = summarise(metrics)
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     if series is not None:
@@ -389,6 +422,68 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
         images = make_plots(run_series, args.d_min, out_dir, title)
         write_html(out_dir, f"safefollow run: {title}", images, metrics)
     return metrics
+
+
+SAFE_STATUSES = {
+    "brake_stale_input",
+    "retreat_infeasible",
+    "retreat_solver_error",
+    "retreat_bad_input",
+    "retreat_coincident",
+}
+NORMAL_STATUSES = {"unchanged", "filtered"}
+
+
+def fault_metrics(
+    faults: list[dict[str, Any]],
+    series: Any,
+    t0: float,
+    commands: list[SafeCommand],
+    bridge_phases: list[tuple[float, str]],
+    stale_forwarded: int,
+) -> list[dict[str, Any]]:
+    """Per fault: min distance during it, time to a safe state, time to normal following."""
+    out = []
+    for f in faults:
+        start, end = f.get("started_unix"), f.get("ended_unix")
+        row: dict[str, Any] = {
+            **f,
+            "min_distance_during": None,
+            "time_to_safe_s": None,
+            "time_to_resume_s": None,
+            "commands_forwarded_with_stale_inputs": stale_forwarded,
+        }
+        if start is None:
+            out.append(row)
+            continue
+        end = end if end is not None else start
+        if series is not None and series.t_s.size:
+            t_abs = series.t_s + t0
+            during = (t_abs >= start) & (t_abs <= max(end, start + 1.0))
+            if during.any():
+                row["min_distance_during"] = float(series.distance_m[during].min())
+        # Safe state: the filter braking/retreating, or the bridge holding/braking.
+        safe_times = [
+            c.stamp for c in commands if c.stamp >= start and c.status.value in SAFE_STATUSES
+        ]
+        safe_times += [t for t, ph in bridge_phases if t >= start and ph == "hold"]
+        if safe_times:
+            row["time_to_safe_s"] = min(safe_times) - start
+        # Normal following: the bridge in FOLLOW and the filter's commands normal again.
+        follow_since = [t for t, ph in bridge_phases if t >= end and ph == "follow"]
+        normal_after = [
+            c.stamp for c in commands if c.stamp >= end and c.status.value in NORMAL_STATUSES
+        ]
+        last_hold = max([t for t, ph in bridge_phases if ph == "hold"], default=None)
+        if normal_after:
+            t_resume = normal_after[0]
+            if last_hold is not None and last_hold >= start:
+                after_hold = [t for t in follow_since if t >= last_hold]
+                t_resume = max(t_resume, after_hold[0]) if after_hold else None
+            if t_resume is not None:
+                row["time_to_resume_s"] = max(0.0, t_resume - end)
+        out.append(row)
+    return out
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -420,15 +515,29 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --autopilot: where the follower's true state arrives as "
         "HIL_STATE_QUATERNION (PX4 SIH display port); else its telemetry is used",
     )
+    p.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="SPEC",
+        help="inject a fault, e.g. kill:safety-filter@6s, freeze:safety-filter@6s+2s, "
+        "dropout:gps@5s+3s, latency:gps@5s+3s=500ms, corrupt:follower/cmd/safe@5s+1s "
+        "(repeatable; see services/run/faults.py)",
+    )
     p.add_argument("--verbose", action="store_true", help="service logs to stderr")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     return p
 
 
 def run_main(argv: Sequence[str]) -> int:
-    args = build_parser().parse_args(list(argv))
+    parser = build_parser()
+    args = parser.parse_args(list(argv))
     if args.alpha <= 0 or args.d_min <= 0:
-        build_parser().error("--alpha and --d-min must be > 0")
+        parser.error("--alpha and --d-min must be > 0")
+    try:
+        args.faults = [FaultSpec.parse(text) for text in args.fault]
+    except FaultSpecError as exc:
+        parser.error(str(exc))
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     facts = fly(args, out_dir)

@@ -30,8 +30,9 @@ import zenoh
 
 from schemas.codec import PayloadError, decode, encode, encoding_for
 from schemas.keys import Keys
-from schemas.models import Message, ServiceState, ServiceStatus
+from schemas.models import FaultCommand, Message, ServiceState, ServiceStatus
 from services.runtime.config import RuntimeSettings, ZenohSettings
+from services.runtime.faults import FaultState
 from services.runtime.logs import RateLimitedLog, setup_logging
 
 M = TypeVar("M", bound=Message)
@@ -111,9 +112,12 @@ class Inbox(Generic[M]):
 class TypedPublisher(Generic[M]):
     """A zenoh publisher that only takes messages of one model and numbers them."""
 
-    def __init__(self, session: zenoh.Session, key: str, model: type[M]) -> None:
+    def __init__(
+        self, session: zenoh.Session, key: str, model: type[M], faults: FaultState | None = None
+    ) -> None:
         self.key = key
         self.model = model
+        self._faults = faults
         self._publisher = session.declare_publisher(key, encoding=encoding_for(model))
         self._seq = 0
         self._lock = threading.Lock()
@@ -126,7 +130,11 @@ class TypedPublisher(Generic[M]):
     def put(self, message: M) -> None:
         if not isinstance(message, self.model):
             raise TypeError(f"{self.key} takes {self.model.__name__}, got {type(message).__name__}")
-        self._publisher.put(encode(message))
+        payload = encode(message)
+        if self._faults is None:
+            self._publisher.put(payload)
+        else:
+            self._faults.route(self.key, lambda: self._publisher.put(payload))
 
     def undeclare(self) -> None:
         self._publisher.undeclare()
@@ -172,6 +180,7 @@ class ServiceRuntime:
         self._status_thread: threading.Thread | None = None
         self._session: zenoh.Session | None = None
         self._bad_payload_log = RateLimitedLog(log, period_s=1.0)
+        self.faults = FaultState()
         self.log = logging.getLogger(f"safefollow.{service}")
         setup_logging(service, self.instance, settings.log_level, settings.log_format)
 
@@ -197,6 +206,7 @@ class ServiceRuntime:
                 self._session, self.keys.status(self.scope, self.service), ServiceStatus
             )
             self._declared.append(self._status_pub)
+            self.subscribe(self.keys.fault(self.service), FaultCommand, self._on_fault)
             self._status_thread = threading.Thread(
                 target=self._status_loop, name=f"{self.service}-status", daemon=True
             )
@@ -232,10 +242,22 @@ class ServiceRuntime:
             except Exception as exc:  # closing must go on whatever one entity does
                 log.debug("undeclare failed: %s", exc)
         self._declared.clear()
+        self.faults.close()
         if self._session is not None:
             self._session.close()
             self._session = None
         self.log.info("stopped")
+
+    def _on_fault(self, command: FaultCommand, _key: str) -> None:
+        try:
+            self.faults.add(command)
+        except ValueError as exc:
+            self.log.warning("fault refused: %s", exc)
+            return
+        self.count(f"faults.{command.kind}")
+        self.log.warning(
+            "FAULT %s on %s for %.1f s", command.kind, command.key_expr, command.duration_s
+        )
 
     def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
         self.log.info("signal %s: stopping", signal.Signals(signum).name)
@@ -299,7 +321,7 @@ class ServiceRuntime:
         return entity
 
     def publisher(self, key: str, model: type[M]) -> TypedPublisher[M]:
-        return self._track(TypedPublisher(self.session, key, model))
+        return self._track(TypedPublisher(self.session, key, model, self.faults))
 
     def subscribe(self, key: str, model: type[M], on_message: Callable[[M, str], None]) -> None:
         """Decode samples on ``key`` as ``model`` and hand each good one to ``on_message``.

@@ -69,6 +69,15 @@ def _t3(v: np.ndarray) -> tuple[float, float, float]:
     return (float(v[0]), float(v[1]), float(v[2]))
 
 
+def covariance_is_psd(cov: np.ndarray) -> bool:
+    """A usable measurement covariance: no negative eigenvalue (beyond rounding).
+
+    An indefinite one gives a negative Mahalanobis distance along its negative direction, so a
+    far-off sample would pass the gate and pull the estimate the wrong way.
+    """
+    return bool(np.linalg.eigvalsh(cov)[0] >= -1e-9 * max(1.0, float(np.trace(cov))))
+
+
 def track_message(cfg: TrackerServiceConfig, est: TrackEstimate, seq: int) -> TrackState:
     cov = np.asarray(est.covariance, float)
     cov = 0.5 * (cov + cov.T)  # exact symmetry for the schema's check
@@ -199,13 +208,17 @@ def main(argv: Sequence[str]) -> int:
 
         for seq, _tick in enumerate(rt.every(cfg.rate_hz), start=1):
             for pose in poses.drain():
+                if pose.vehicle != cfg.target:  # misrouted: never fuse another vehicle
+                    rt.count("rejected.vehicle")
+                    continue
+                cov = np.asarray(pose.covariance_ned_m2).reshape(3, 3)
+                if not covariance_is_psd(cov):  # the schema checks symmetry and diagonal only
+                    rt.count("rejected.covariance")
+                    continue
                 switch.heard(pose.source)
                 with lock:
                     outcome = tracker.update(
-                        pose.stamp,
-                        np.asarray(pose.position_ned_m),
-                        np.asarray(pose.covariance_ned_m2).reshape(3, 3),
-                        pose.source,
+                        pose.stamp, np.asarray(pose.position_ned_m), cov, pose.source
                     )
                 rt.count(f"update.{outcome.name.lower()}")
             now = time.time()

@@ -11,6 +11,7 @@ failsafe action 1 s later. Each bound below is that figure plus a margin for sch
 
 from __future__ import annotations
 
+import bisect
 import math
 import os
 import signal
@@ -62,20 +63,23 @@ class Watch(Generic[M]):
         self._model = model
         self._lock = threading.Lock()
         self.items: list[tuple[float, M]] = []
+        self._times: list[float] = []
         self._sub = session.declare_subscriber(key, self._on)
 
     def _on(self, sample: zenoh.Sample) -> None:
         msg = decode(sample.payload.to_bytes(), self._model, encoding=str(sample.encoding))
+        now = time.monotonic()
         with self._lock:
-            self.items.append((time.monotonic(), msg))
+            self.items.append((now, msg))
+            self._times.append(now)
 
     def since(self, t_mono: float) -> list[M]:
-        with self._lock:
-            return [m for t, m in self.items if t >= t_mono]
+        return [m for _, m in self.timed(t_mono)]
 
-    def timed(self) -> list[tuple[float, M]]:
+    def timed(self, since: float = 0.0) -> list[tuple[float, M]]:
+        """(arrival, message) from ``since`` on (bisect: the test polls this often)."""
         with self._lock:
-            return list(self.items)
+            return self.items[bisect.bisect_left(self._times, since) :]
 
     def latest(self) -> M | None:
         with self._lock:
@@ -188,7 +192,7 @@ class Flight:
         """Arrival time of the first status in ``phase`` after ``since`` (waits for it)."""
         def seen() -> float | None:
             return next(
-                (t for t, s in self.status.timed() if t >= since and phase_of(s) == phase), None
+                (t for t, s in self.status.timed(since) if phase_of(s) == phase), None
             )
         try:
             return wait_for(seen, timeout_s, f"bridge phase {phase}")
@@ -198,7 +202,7 @@ class Flight:
     def wait_truth(self, pred: Callable[[VehicleState], bool], timeout_s: float, what: str,
                    since: float = 0.0) -> float:  # fmt: skip
         def seen() -> float | None:
-            return next((t for t, s in self.truth.timed() if t >= since and pred(s)), None)
+            return next((t for t, s in self.truth.timed(since) if pred(s)), None)
         try:
             return wait_for(seen, timeout_s, what)
         except AssertionError as exc:
@@ -207,7 +211,7 @@ class Flight:
     def wait_mode(self, mode: str, timeout_s: float, since: float = 0.0) -> float:
         def seen() -> float | None:
             return next(
-                (t for t, s in self.telemetry.timed() if t >= since and s.mode == mode), None
+                (t for t, s in self.telemetry.timed(since) if s.mode == mode), None
             )
         try:
             return wait_for(seen, timeout_s, f"telemetry mode {mode}")
@@ -223,7 +227,7 @@ class Flight:
         """
         def seen() -> dict[str, int] | None:
             return next(
-                (s.counters for t, s in self.status.timed() if t >= t_mono + 1.1), None
+                (s.counters for _, s in self.status.timed(t_mono + 1.1)), None
             )
         return wait_for(seen, timeout_s, "a fresh bridge status")
 
@@ -479,7 +483,7 @@ def test_killed_bridge_leaves_px4_to_its_offboard_loss_failsafe(flight: Flight) 
     # after 1 s more: the mode leaves OFFBOARD ~2 s after the last setpoint.
     t_left = f.wait_truth(lambda s: s.mode != "OFFBOARD", 4.0, "mode leaving OFFBOARD",
                           since=t_kill)  # fmt: skip
-    left = next(s for t, s in f.truth.timed() if t >= t_left)
+    left = f.truth.since(t_left)[0]
     assert t_left - t_kill < 2.5, f"left OFFBOARD {t_left - t_kill:.2f} s after the kill"
     assert t_left - t_kill > 0.8, "left OFFBOARD before the loss timeout"
     # and holds position: speed to ~0, armed, in the air

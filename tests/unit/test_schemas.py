@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 
 from schemas import (
     ALL_MESSAGES,
+    FaultCommand,
     FilterStatus,
     OperatorRequest,
     Keys,
@@ -97,6 +98,11 @@ STRATEGIES = {
         stamp=stamps, seq=seqs, service=names, instance=names,
         state=st.sampled_from(ServiceState), detail=st.text(max_size=100), uptime_s=nonneg,
         counters=st.dictionaries(st.text(max_size=20), st.integers(-(2**40), 2**40), max_size=5),
+    ),
+    FaultCommand: st.builds(
+        FaultCommand, stamp=stamps, seq=seqs, service=names,
+        kind=st.sampled_from(["drop", "delay", "duplicate"]), key_expr=st.text(max_size=256),
+        duration_s=st.floats(0, 3600), delay_s=st.floats(0, 60), jitter_s=st.floats(0, 60),
     ),
     OperatorRequest: st.builds(
         OperatorRequest, stamp=stamps, seq=seqs, follower=names,
@@ -211,7 +217,7 @@ def test_that_every_key_is_built_under_the_prefix() -> None:
     built = [
         keys.truth("target"), keys.pose("target", "gps"), keys.track("f1", "target"),
         keys.cmd_desired("f1"), keys.cmd_safe("f1"), keys.telemetry("f1"),
-        keys.status("f1", "tracker"), keys.config_localisation("f1"), keys.operator("f1"), keys.alive("sim", "sim-1"),
+        keys.status("f1", "tracker"), keys.config_localisation("f1"), keys.operator("f1"), keys.fault("tracker"), keys.alive("sim", "sim-1"),
     ]
     assert all(k.startswith("lab/site-2/") for k in built)
     assert len(set(built)) == len(built)

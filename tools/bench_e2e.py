@@ -1,0 +1,180 @@
+"""Bench ``e2e``: localisation sample → tracker → filter → bridge → MAVLink setpoint.
+
+One ``safefollow run --scenario forward --source mocap --filter-rate R --no-land --quiet`` per
+rate, every service its own process. From each run: ``metrics.json`` (``e2e_latency_ms``,
+measured by the bridge as setpoint send time − stamp of the localisation sample the command
+rests on, and ``commands.safe_command_max_gap_ms``) and, from ``recording.mcap``, the last
+``ServiceStatus`` counters of every service (the filter's ``ticks.missed``).
+
+Baseline, measured in the same invocation: the one-way hop p50 of ``bench hop`` (read from
+``--hop-json``, or measured now) × 3 hops, plus the mocap latency and the pipeline's tick
+periods. The services are free-running fixed-rate loops, so a sample waits for the next
+tracker tick, the next filter tick and the next bridge tick (20 Hz); the model gives the
+floor (hops + sensor latency), the mean with uniformly random phases (half of every period)
+and the worst case (every period in full).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+TRACKER_RATE_HZ = 50.0  # deploy/compose.yaml runs the tracker at its default rate
+BRIDGE_RATE_HZ = 20.0  # BridgeConfig.setpoint_rate_hz
+MOCAP_RATE_HZ = 120.0
+MOCAP_LATENCY_S = 0.005  # mean; sensing.default_config("mocap")
+HOPS = 3  # localisation → tracker → filter → bridge
+
+
+def _mocap() -> tuple[float, float]:
+    try:
+        from services.localisation.sensing import default_config
+
+        c = default_config("mocap")
+        return float(c.rate_hz), float(c.latency_mean_s)
+    except Exception:  # fall back to the DESIGN.md table
+        return MOCAP_RATE_HZ, MOCAP_LATENCY_S
+
+
+def _hop_us(hop_json: Path) -> tuple[float, float, str]:
+    """(codec one-way p50, p99) in µs and where it came from."""
+    if hop_json.is_file():
+        doc = json.loads(hop_json.read_text())
+        codec = next(c for c in doc["cases"] if c["name"] == "codec")
+        return float(codec["p50"]), float(codec["p99"]), str(hop_json)
+    from tools import bench_hop
+
+    doc = bench_hop.run(n=300, repeat=1, warmup=50)
+    codec = next(c for c in doc["cases"] if c["name"] == "codec")
+    return float(codec["p50"]), float(codec["p99"]), "measured now (bench hop --n 300)"
+
+
+def model_ms(rate_hz: float, hop_us: float) -> dict[str, float]:
+    m_rate, m_lat = _mocap()
+    floor = m_lat * 1e3 + HOPS * hop_us / 1e3
+    periods = [1e3 / m_rate, 1e3 / TRACKER_RATE_HZ, 1e3 / rate_hz, 1e3 / BRIDGE_RATE_HZ]
+    return {
+        "floor": floor,
+        "sum_of_hops": HOPS * hop_us / 1e3,
+        "sum_of_periods": sum(periods),
+        "mean_random_phase": floor + sum(periods) / 2,
+        "worst": floor + sum(periods),
+    }
+
+
+def _statuses(path: Path) -> dict[str, dict[str, int]]:
+    from schemas import ServiceStatus
+    from services.run.recorder import read_recording
+
+    last: dict[str, dict[str, int]] = {}
+    if not path.is_file():
+        return last
+    for rec in read_recording(path):
+        if isinstance(rec.message, ServiceStatus):
+            last[rec.message.service] = dict(rec.message.counters)
+    return last
+
+
+def run(*, rates: list[float], out_dir: Path, hop_json: Path, timeout_s: float) -> dict[str, Any]:
+    hop_p50, hop_p99, hop_src = _hop_us(hop_json)
+    results = []
+    for rate in rates:
+        run_dir = out_dir / f"rate-{rate:g}"
+        cmd = [sys.executable, "-m", "services.cli", "run", "--scenario", "forward",
+               "--source", "mocap", "--filter-rate", f"{rate:g}", "--no-land", "--quiet",
+               "--out", str(run_dir)]
+        t0 = time.perf_counter()
+        try:
+            proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True,
+                                  timeout=timeout_s)
+            rc, tail = proc.returncode, (proc.stdout + proc.stderr)[-2000:]
+        except subprocess.TimeoutExpired:
+            rc, tail = -1, "timeout"
+        wall = time.perf_counter() - t0
+        entry: dict[str, Any] = {"rate_hz": rate, "rc": rc, "wall_s": wall, "out": str(run_dir),
+                                 "model_ms": model_ms(rate, hop_p50)}
+        mpath = run_dir / "metrics.json"
+        if mpath.is_file():
+            m = json.loads(mpath.read_text())
+            entry["e2e_latency_ms"] = m.get("e2e_latency_ms")
+            entry["safe_command_max_gap_ms"] = m.get("commands", {}).get(
+                "safe_command_max_gap_ms")
+            entry["by_status"] = m.get("commands", {}).get("by_status")
+            entry["min_distance"] = m.get("min_distance")
+        else:
+            entry["error"] = tail
+        st = _statuses(run_dir / "recording.mcap")
+        entry["counters"] = st
+        flt = st.get("safety-filter", {})
+        entry["filter_ticks_missed"] = int(flt.get("ticks.missed", 0)) if st else None
+        entry["tracker_ticks_missed"] = int(st.get("tracker", {}).get("ticks.missed", 0))
+        entry["bridge_ticks_missed"] = int(st.get("mavlink-bridge", {}).get("ticks.missed", 0))
+        entry["sim_ticks_missed"] = int(st.get("sim", {}).get("ticks.missed", 0))
+        p50 = (entry.get("e2e_latency_ms") or {}).get("p50")
+        entry["ratio_p50_to_hops"] = None if p50 is None else p50 / (HOPS * hop_p50 / 1e3)
+        entry["ratio_p50_to_mean_model"] = (
+            None if p50 is None else p50 / entry["model_ms"]["mean_random_phase"])
+        results.append(entry)
+    ok = [r["rate_hz"] for r in results if r.get("filter_ticks_missed") == 0 and r["rc"] == 0]
+    doc = {
+        "baseline": f"{HOPS} × bench hop codec one-way p50 + mocap latency + tick periods",
+        "hop_one_way_us": {"p50": hop_p50, "p99": hop_p99, "source": hop_src},
+        "tracker_rate_hz": TRACKER_RATE_HZ,
+        "bridge_rate_hz": BRIDGE_RATE_HZ,
+        "highest_rate_no_missed_tick": max(ok) if ok else None,
+        "cases": results,
+    }
+    _plot(doc, out_dir)
+    return doc
+
+
+def _plot(doc: dict[str, Any], out_dir: Path) -> None:
+    rows = [r for r in doc["cases"] if r.get("e2e_latency_ms")]
+    if not rows:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = [r["rate_hz"] for r in rows]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for key, style in (("p50", "o-"), ("p99", "s-"), ("max", "^:")):
+        ax.plot(x, [r["e2e_latency_ms"][key] for r in rows], style, label=f"measured {key}")
+    ax.plot(x, [r["model_ms"]["mean_random_phase"] for r in rows], "k--",
+            label="model: hops + latency + ½ periods")
+    ax.plot(x, [r["model_ms"]["floor"] for r in rows], "k:", label="floor: 3 hops + latency")
+    ax.set_xlabel("filter rate (Hz)")
+    ax.set_ylabel("e2e latency (ms)")
+    ax.set_title("sample → setpoint latency vs filter rate")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(out_dir / "e2e_latency_vs_rate.png", dpi=120)
+    plt.close(fig)
+
+
+def summary(doc: dict[str, Any]) -> str:
+    h = doc["hop_one_way_us"]
+    return (f"hop one-way p50 {h['p50']:.0f} µs ({h['source']}); highest filter rate with no "
+            f"missed filter tick: {doc['highest_rate_no_missed_tick']}")
+
+
+def table_rows(doc: dict[str, Any]) -> tuple[list[str], list[list[Any]]]:
+    headers = ["filter Hz", "e2e p50 ms", "p99", "max", "model mean ms", "floor ms",
+               "×model", "×3 hops", "cmd max gap ms", "filter missed", "sim missed", "rc"]
+    rows = []
+    for r in doc["cases"]:
+        e = r.get("e2e_latency_ms") or {}
+        rows.append([f"{r['rate_hz']:g}", e.get("p50"), e.get("p99"), e.get("max"),
+                     r["model_ms"]["mean_random_phase"], r["model_ms"]["floor"],
+                     r.get("ratio_p50_to_mean_model"), r.get("ratio_p50_to_hops"),
+                     r.get("safe_command_max_gap_ms"), str(r.get("filter_ticks_missed")),
+                     str(r.get("sim_ticks_missed")), str(r["rc"])])
+    return headers, rows
