@@ -6,7 +6,7 @@
     safefollow bench e2e       [--rates 50,100,250] [--hop-json out/bench-hop/hop.json]
     safefollow bench scale     [--pairs 1,4] [--duration S]
     safefollow bench lockstep  [--scenarios forward,...] [--modes ...] [--repeat R]
-    safefollow bench all       (qp, codec, hop, lockstep, e2e, scale in turn)
+    safefollow bench all       (qp, codec, hop, lockstep, e2e in turn; scale: not done)
 
 Each prints a Markdown table and writes ``<what>.json`` (and PNGs where there are figures)
 under ``--out`` (default ``out/bench-<what>``). Numbers are p50/p99/max over every repetition;
@@ -117,10 +117,9 @@ def run_one(what: str, args: argparse.Namespace) -> int:
                       timeout_s=args.timeout)
         extra = mod.summary(doc)
     elif what == "scale":
-        from tools import bench_scale as mod  # type: ignore[no-redef]
-
-        doc = mod.run(pairs=args.pairs, out_dir=out_dir, duration_s=args.duration)
-        extra = mod.summary(doc)
+        print("bench scale is not implemented yet (see docs/benchmarks.md, 'Not done')",
+              file=sys.stderr)
+        return 2
     elif what == "lockstep":
         from tools import bench_lockstep as mod  # type: ignore[no-redef]
 
@@ -137,7 +136,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(list(sys.argv[1:] if argv is None else argv))
     if args.what == "all":
         rc = 0
-        for what in ("qp", "codec", "hop", "lockstep", "e2e", "scale"):
+        for what in ("qp", "codec", "hop", "lockstep", "e2e"):
             sub_args = _parser().parse_args([what, "--out", str(Path(args.out) / f"bench-{what}")])
             rc |= run_one(what, sub_args)
         return rc

@@ -11,7 +11,9 @@ from __future__ import annotations
 import gc
 import time
 from collections.abc import Callable
-from typing import Any
+from enum import Enum
+from types import UnionType
+from typing import Annotated, Any, Literal, Union, get_args, get_origin
 
 import msgpack
 
@@ -87,6 +89,60 @@ def example_messages() -> dict[type[Message], Message]:
     }
 
 
+def _value(annotation: Any) -> Any:
+    """A plausible value of a (simple) field type, for messages without a hand-made example."""
+    origin, args = get_origin(annotation), get_args(annotation)
+    if origin is Annotated:
+        return _value(args[0])
+    if origin is Literal:
+        return args[0]
+    if origin in (Union, UnionType):
+        return _value(next(a for a in args if a is not type(None)))
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return ()
+        return tuple(_value(a) for a in args)
+    if origin is dict:
+        return {}
+    if isinstance(annotation, type):
+        if issubclass(annotation, Enum):
+            return next(iter(annotation))
+        if annotation is bool:
+            return True
+        if annotation is int:
+            return 1
+        if annotation is float:
+            return 1.0
+        if annotation is str:
+            return "x1"
+    raise TypeError(f"no example value for {annotation!r}")
+
+
+def synthesise(model: type[Message]) -> Message:
+    """An instance with every required field filled by :func:`_value` (TypeError if it cannot)."""
+    data: dict[str, Any] = {}
+    for name, info in model.model_fields.items():
+        if info.is_required():
+            data[name] = _T if name == "stamp" else _value(info.annotation)
+    try:
+        return model(**data)
+    except ValueError as exc:
+        raise TypeError(f"cannot synthesise {model.__name__}: {exc}") from None
+
+
+def examples_for_all() -> tuple[dict[type[Message], Message], list[str]]:
+    """Hand-made examples, synthesised ones for new types; names of types with neither."""
+    examples = example_messages()
+    missing = []
+    for model in ALL_MESSAGES:
+        if model not in examples:
+            try:
+                examples[model] = synthesise(model)
+            except TypeError:
+                missing.append(model.SCHEMA_NAME)
+    return examples, missing
+
+
 def _batch_mean_us(fn: Callable[[], Any], batch: int) -> float:
     perf = time.perf_counter_ns
     t0 = perf()
@@ -98,8 +154,7 @@ def _batch_mean_us(fn: Callable[[], Any], batch: int) -> float:
 def run(*, n: int, repeat: int, warmup: int, batch: int = 20) -> dict[str, Any]:
     from tools.bench_common import ratio_summary, stats
 
-    examples = example_messages()
-    missing = [m.SCHEMA_NAME for m in ALL_MESSAGES if m not in examples]
+    examples, missing = examples_for_all()
     cases: list[dict[str, Any]] = []
     for model in ALL_MESSAGES:
         if model not in examples:

@@ -97,7 +97,9 @@ PAPER_TABLE_II: dict[str, tuple[float, float, float]] = {
 }
 
 # Metrics that come from the wall clock, not from the simulation (excluded from determinism).
-WALL_CLOCK_KEYS: frozenset[str] = frozenset({"qp_solve_us", "wall_s", "sim_per_wall"})
+WALL_CLOCK_KEYS: frozenset[str] = frozenset(
+    {"qp_solve_us", "wall_s", "sim_per_wall", "sim_per_cpu"}
+)
 # Relative slack on a trajectory's stated bounds before a sample counts as breaking them
 # (its own checks are exact on its grid; the numerical jerk here is a finite difference).
 _BOUNDS_SLACK = 1e-6
@@ -229,6 +231,7 @@ def run_scenario(
     Raises ValueError on a bad configuration; a trajectory that cannot be built raises too.
     """
     wall0 = time.perf_counter()
+    cpu0 = time.process_time()
     tm = timing or PipelineTiming()
     traj = trajectory or trajectories.make_trajectory(
         scenario, seed=seed, **(trajectory_params or {})
@@ -476,6 +479,7 @@ def run_scenario(
     status_counts = {s: int(np.sum(statuses == s)) for s in sorted(set(f_status))}
     resp = np.asarray(b_resp, dtype=float)
     wall_s = time.perf_counter() - wall0
+    cpu_s = time.process_time() - cpu0
     sim_s = t_end
     metrics.update(
         {
@@ -498,6 +502,7 @@ def run_scenario(
             "sim_s": sim_s,
             "wall_s": wall_s,
             "sim_per_wall": sim_s / max(wall_s, 1e-9),
+            "sim_per_cpu": sim_s / max(cpu_s, 1e-9),
         }
     )
     metrics.update(_trajectory_bounds_check(traj, rec_t, rec_vt, rec_at))

@@ -12,7 +12,7 @@ resume when fresh commands return) and FAILED (a step timed out; the bridge asks
 
 The command gate: a velocity from the safety filter reaches the autopilot only if it is
 fresh — its ``stamp`` (when its inputs were true) and its arrival are both within the deadline
-— and its sequence number moves forward. Otherwise the bridge streams zero velocity (brake) and
+— and its stamp does not go back (replay protection). Otherwise the bridge streams zero velocity (brake) and
 after ``hold_after_s`` switches PX4 to AUTO.LOITER. The only setpoints the bridge makes itself
 are zero (brake/hold) and the vertical take-off climb above the start point.
 """
@@ -213,7 +213,7 @@ class OffboardStateMachine:
         self._phase_mono_s = 0.0
         self._pending: _Pending | None = None
         self._start_altitude_m: float | None = None
-        self._last_forwarded_seq = -1
+        self._last_forwarded_stamp_s = -math.inf
         self._stale_since_mono_s: float | None = None
         self._fresh_since_mono_s: float | None = None
         self._hold_requested = False
@@ -285,7 +285,9 @@ class OffboardStateMachine:
         if age_s < -deadline:  # from the future: a clock is wrong; trust nothing
             self.counters["cmd.future_blocked"] += 1
             return None
-        if cmd.seq < self._last_forwarded_seq:
+        # Replay protection by stamp, not seq: a restarted filter counts from 1 again but its
+        # stamps move on; a replayed genuine command carries an old stamp.
+        if cmd.stamp_s < self._last_forwarded_stamp_s:
             self.counters["cmd.replay_blocked"] += 1
             return None
         if not all(math.isfinite(v) for v in cmd.velocity_ned_mps):
@@ -408,7 +410,7 @@ class OffboardStateMachine:
             self._fresh_since_mono_s = None
 
         if forwarded is not None:
-            self._last_forwarded_seq = forwarded.seq
+            self._last_forwarded_stamp_s = forwarded.stamp_s
         self.counters[f"setpoints.{source.value}"] += 1
         return TickOutput(self.phase, setpoint, source, commands, forwarded, self.detail)
 

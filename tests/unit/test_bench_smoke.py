@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from tools.bench import main
-from tools.bench_codec import example_messages
+from tools.bench_codec import examples_for_all
 
 STAT_KEYS = ("n", "p50", "p99", "max", "mean")
 
@@ -74,7 +74,8 @@ def test_codec_smoke(tmp_path: Path) -> None:
 def test_examples_cover_every_message() -> None:
     from schemas import ALL_MESSAGES, decode, encode
 
-    examples = example_messages()
+    examples, missing = examples_for_all()
+    assert missing == []
     assert set(examples) == set(ALL_MESSAGES)
     for model, msg in examples.items():
         assert decode(encode(msg), model) == msg

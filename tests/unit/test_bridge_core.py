@@ -121,12 +121,22 @@ def test_that_following_resumes_after_fresh_commands_return() -> None:
 def test_that_a_replayed_older_command_is_refused() -> None:
     loop = Loop(takeoff_altitude_m=2.0)
     loop.run_until(Phase.FOLLOW)
-    loop.fresh_cmd(10)
+    loop.fresh_cmd(10, age_s=0.02)
     loop.step()
-    loop.fresh_cmd(9, v=(5.0, 0.0, 0.0))
+    loop.fresh_cmd(11, v=(5.0, 0.0, 0.0), age_s=0.2)  # older stamp than the one forwarded
     loop.step()
     assert loop.outputs[-1].setpoint_ned_mps == (0.0, 0.0, 0.0)
     assert loop.sm.counters["cmd.replay_blocked"] >= 1
+
+
+def test_that_a_restarted_filter_counting_from_one_again_is_followed() -> None:
+    loop = Loop(takeoff_altitude_m=2.0)
+    loop.run_until(Phase.FOLLOW)
+    loop.fresh_cmd(500)
+    loop.step()
+    loop.fresh_cmd(1, v=(1.5, 0.0, 0.0))  # new process, seq from 1, newer stamp
+    loop.step()
+    assert loop.outputs[-1].setpoint_ned_mps == (1.5, 0.0, 0.0)
 
 
 def test_that_arming_is_retried_until_the_autopilot_accepts() -> None:

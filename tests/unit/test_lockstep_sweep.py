@@ -42,8 +42,9 @@ def test_that_a_different_seed_gives_a_different_erratic_run() -> None:
 
 def test_that_lockstep_runs_many_times_faster_than_real_time() -> None:
     r = run_scenario("forward", source="mocap", mode="paper", law="paper", duration_s=6.0)
-    # Loose bound against pathological regressions; the CLI prints the real figure.
-    assert r.metrics["sim_per_wall"] > 5.0
+    # Loose bound against pathological regressions; the CLI prints the real figure. CPU time
+    # of this process, so other load on the machine does not make it flaky.
+    assert r.metrics["sim_per_cpu"] > 5.0
 
 
 def test_that_series_and_metrics_are_consistent() -> None:
