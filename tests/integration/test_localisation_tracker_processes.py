@@ -752,13 +752,13 @@ def test_that_bad_pose_payloads_are_rejected_and_counted_without_disturbing_the_
     # none reset the filter (a good sample came between two gate rejections)
     assert delta(final, "update.reset") == 0
     # every decoded pose went through the filter, except the ones rejected before it; rx.*.ok
-    # counts on arrival, update.* at the next 50 Hz tick, so the status may catch up to one
-    # tick of mocap samples (≤ 3 at 120 Hz) received and not yet drained
+    # counts on arrival, update.* at the next 50 Hz tick, so each of the two statuses (base and
+    # final) may hold up to one tick of mocap samples (≤ 3 at 120 Hz) received, not drained
     outcomes = {k: n for k, n in counters.items() if k.startswith("update.") and n}
     assert set(outcomes) <= {"update.accepted", "update.rejected"}, outcomes
     undrained = (delta(final, "rx.PoseEstimate.ok") - sum(outcomes.values())
                  - expected["rejected.covariance"] - expected["rejected.vehicle"])
-    assert 0 <= undrained <= 3, counters
+    assert -3 <= undrained <= 3, counters
     assert "rejected payload" in log  # logged (rate-limited) too
     # The tracker kept publishing at 50 Hz (5 %: a missed tick on a loaded machine), and its
     # estimate stayed within the mocap bounds of test 2 throughout: no jump.
