@@ -56,17 +56,25 @@ def build_zenoh_config(settings: ZenohSettings) -> zenoh.Config:
 
 
 class Mailbox(Generic[M]):
-    """Latest value of one key, with its arrival time (monotonic) and a change event."""
+    """Newest value of one key *by stamp*, with its arrival time (monotonic) and an event.
+
+    A sample stamped older than the one held is dropped and counted: after a partition zenoh
+    delivers its backlog, and a replay repeats old samples; neither may displace newer data.
+    """
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._value: M | None = None
         self._received_mono_s = 0.0
         self.count = 0
+        self.older_dropped = 0
         self.changed = threading.Event()
 
     def put(self, value: M) -> None:
         with self._lock:
+            if self._value is not None and value.stamp < self._value.stamp:
+                self.older_dropped += 1
+                return
             self._value = value
             self._received_mono_s = time.monotonic()
             self.count += 1

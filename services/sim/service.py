@@ -13,6 +13,7 @@ at its start point; after the trajectory ends it holds its last state. The targe
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import os
@@ -407,4 +408,8 @@ def main(argv: Sequence[str]) -> int:
                 endpoint.stop(timeout_s=0.5)
             if external is not None:
                 external.close()
+    # Sockets and the zenoh session are closed. Python's final garbage collection of the
+    # modules (scipy, pydantic, pymavlink's dialect) took 0.3-1.5 s on a loaded 2-core
+    # machine, past the 1 s SIGTERM budget; the process is exiting, so let the OS reclaim it.
+    gc.freeze()
     return 0
