@@ -36,6 +36,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("services.run.flight:run_main", "fly a scenario with every service as a process"),
     "up": ("services.run.flight:up_main", "start the stack (deploy/compose.yaml) as processes"),
     "sweep": ("services.lockstep.sweep:main", "lock-step evaluation: alpha, latency, montecarlo"),
+    "keys": ("services.tools_cli:keys_main", "make a command-signing key for a deployment"),
+    "fault": ("services.run.faults:fault_main", "inject a fault into a running stack"),
     "bench": ("tools.bench:main", "benchmarks: qp, codec, hop, e2e, scale, lockstep"),
     "source": ("services.tools_cli:source_main", "get or set a follower's localisation source"),
     "echo": ("services.tools_cli:echo_main", "print decoded messages under a key expression"),

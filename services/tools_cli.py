@@ -142,3 +142,27 @@ def source_main(argv: Sequence[str]) -> int:
             time.sleep(0.2)  # no tracker answered yet: it may still be joining
     print(f"safefollow source: no tracker answered on {key}", file=sys.stderr)
     return 1
+
+
+def keys_main(argv: Sequence[str]) -> int:
+    """``safefollow keys init DIR``: a command key (HMAC) for one deployment."""
+    from pathlib import Path
+
+    from services.runtime.args import _Parser
+    from services.runtime.auth import write_key
+
+    parser = _Parser(prog="safefollow keys", description="make keys for a deployment")
+    parser.add_argument("action", choices=["init"])
+    parser.add_argument("directory")
+    args = parser.parse_args(list(argv))
+    path = Path(args.directory) / "command.key"
+    try:
+        write_key(path)
+    except FileExistsError:
+        print(f"safefollow keys: {path} exists; not overwritten", file=sys.stderr)
+        return 2
+    print(
+        f"wrote {path} (mode 600). Give it to the safety filter and the bridge only:\n"
+        f"  SAFEFOLLOW__RUNTIME__COMMAND_KEY_FILE={path.resolve()}"
+    )
+    return 0

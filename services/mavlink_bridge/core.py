@@ -12,9 +12,9 @@ resume when fresh commands return) and FAILED (a step timed out; the bridge asks
 
 The command gate: a velocity from the safety filter reaches the autopilot only if it is
 fresh — its ``stamp`` (when its inputs were true) and its arrival are both within the deadline
-— and its stamp does not go back (replay protection). Otherwise the bridge streams zero velocity (brake) and
-after ``hold_after_s`` switches PX4 to AUTO.LOITER. The only setpoints the bridge makes itself
-are zero (brake/hold) and the vertical take-off climb above the start point.
+— and its stamp does not go back (replay protection). Otherwise the bridge streams zero
+velocity (brake) and after ``hold_after_s`` switches PX4 to AUTO.LOITER. The only setpoints
+the bridge makes itself are zero (brake/hold) and the vertical take-off climb.
 """
 
 from __future__ import annotations
@@ -336,8 +336,11 @@ class OffboardStateMachine:
             if ap.armed and ap.landed_state == LANDED_IN_AIR:
                 # A restarted bridge finds the vehicle flying (PX4 held it): resume, never
                 # take off again from the current height.
-                self._enter(Phase.FOLLOW if c.auto_follow else Phase.HOLD, now_mono_s,
-                            "already airborne: resuming")
+                self._enter(
+                    Phase.FOLLOW if c.auto_follow else Phase.HOLD,
+                    now_mono_s,
+                    "already airborne: resuming",
+                )
                 self._stale_since_mono_s = None
             elif ap.armed:
                 self._start_altitude_m = ap.altitude_m or 0.0

@@ -135,8 +135,14 @@ class MavlinkBridge:
         self._last_setpoint_mono: float | None = None
         keys = rt.keys
         self._telemetry = rt.publisher(keys.telemetry(cfg.follower), VehicleState)
-        self._cmd = rt.mailbox(keys.cmd_safe(cfg.follower), SafeCommand)
-        rt.subscribe(keys.operator(cfg.follower), OperatorRequest, self._on_operator)
+        # Only the safety filter may steer: with a command key configured, anything on
+        # cmd/safe or operator without a valid tag is refused and counted.
+        self._cmd = rt.mailbox(keys.cmd_safe(cfg.follower), SafeCommand, authenticated=True)
+        rt.subscribe(
+            keys.operator(cfg.follower), OperatorRequest, self._on_operator, authenticated=True
+        )
+        if rt.signer is None:
+            rt.log.warning("no command_key_file: cmd/safe is NOT authenticated (development only)")
 
     # ---- zenoh inputs -----------------------------------------------------------------------
 

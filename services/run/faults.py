@@ -296,3 +296,62 @@ class FaultScheduler:
             }
             for r in self.records
         ]
+
+
+def fault_main(argv: list[str] | tuple[str, ...]) -> int:
+    """``safefollow fault SPEC...`` against a running stack (START counts from now).
+
+    Process faults find their target by its liveliness token (instance ``<service>-<pid>``)
+    and signal it, so they work only on the host the service runs on.
+    """
+    import os
+    import sys
+
+    from pydantic import BaseModel, ConfigDict
+
+    from services.runtime import RuntimeSettings, load_config
+    from services.runtime.args import runtime_overrides, service_parser
+    from services.runtime.service import build_zenoh_config
+
+    parser = service_parser("safefollow fault", "inject faults into a running stack")
+    parser.add_argument("spec", nargs="+", help="KIND:TARGET@START[+DURATION][=PARAM]")
+    args = parser.parse_args(list(argv))
+    try:
+        specs = [FaultSpec.parse(t) for t in args.spec]
+    except FaultSpecError as exc:
+        parser.error(str(exc))
+
+    class _Cfg(BaseModel):
+        model_config = ConfigDict(frozen=True, extra="forbid")
+        runtime: RuntimeSettings = RuntimeSettings()
+
+    settings = load_config(_Cfg, args.config, overrides=runtime_overrides(args)).runtime
+    keys = settings.keys()
+    with zenoh.open(build_zenoh_config(settings.zenoh)) as session:
+        time.sleep(0.5)  # meet the peers before asking who is alive
+        alive: dict[str, list[str]] = {}
+        for reply in session.liveliness().get(keys.alive("*", "*"), timeout=2.0):
+            if reply.ok is not None:
+                service, instance = keys.parse_alive(str(reply.ok.key_expr))
+                alive.setdefault(service, []).append(instance)
+
+        def signal_service(name: str, signum: int) -> bool:
+            sent = False
+            for instance in alive.get(name, []):
+                pid_text = instance.rpartition("-")[2]
+                if pid_text.isdigit():
+                    try:
+                        os.kill(int(pid_text), signum)
+                        sent = True
+                    except ProcessLookupError:
+                        pass
+            return sent
+
+        ctx = FaultContext(session, keys, sorted(alive), signal_service)
+        scheduler = FaultScheduler(ctx, specs)
+        scheduler.start(time.monotonic())
+        time.sleep(scheduler.last_end_s() + 0.2)
+        scheduler.close()
+    for row in scheduler.summary():
+        print(f"{row['spec']}: {row['detail']}", file=sys.stdout)
+    return 0

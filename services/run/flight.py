@@ -47,6 +47,7 @@ from services.run.metrics import (
 from services.run.recorder import McapRecorder, read_recording
 from services.run.report import RunSeries, make_plots, write_html
 from services.runtime.args import _Parser
+from services.runtime.auth import CommandSigner, load_key, write_key
 from services.runtime.config import ZenohSettings
 from services.runtime.service import build_zenoh_config
 
@@ -150,6 +151,11 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
         "FOLLOWER_AUTOPILOT": "external" if args.autopilot else "internal",
         "FOLLOWER_STATE": args.autopilot_state,
     }
+    # A fresh command key per run, outside the repository: only the filter's commands steer.
+    key_file = out_dir / "keys" / "command.key"
+    if not key_file.exists():
+        write_key(key_file)
+    signer = CommandSigner(load_key(key_file))
     specs = load_stack(Path(args.compose), env)
     only = {
         "router",
@@ -236,17 +242,19 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
         scheduler.close()
         facts["faults"] = scheduler.summary()
         if args.land and "error" not in facts:
+            request = encode(
+                OperatorRequest(
+                    stamp=time.time(),
+                    follower="follower",
+                    action="land",
+                    requested_by="safefollow run",
+                )
+            )
             session.put(
                 keys.operator("follower"),
-                encode(
-                    OperatorRequest(
-                        stamp=time.time(),
-                        follower="follower",
-                        action="land",
-                        requested_by="safefollow run",
-                    )
-                ),
+                request,
                 encoding=encoding_for(OperatorRequest),
+                attachment=signer.tag(OperatorRequest.schema_id(), request),
             )
             land_deadline = time.monotonic() + LAND_DEADLINE_S
             while time.monotonic() < land_deadline and not stop.is_set():

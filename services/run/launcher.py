@@ -170,7 +170,9 @@ class Launcher:
         log_dir: Path | None = None,
         only: set[str] | None = None,
         on_event: Callable[[str], None] | None = None,
+        extra_env: Mapping[str, str] | None = None,
     ) -> None:
+        self.extra_env = dict(extra_env or {})
         self.specs = [s for s in specs if only is None or s.name in only]
         self.keys = Keys(prefix)
         self.endpoint = zenoh_endpoint
@@ -241,7 +243,7 @@ class Launcher:
         command = list(spec.command)
         if command[0] == "safefollow":  # run our CLI with this interpreter, no PATH needed
             command = [sys.executable, "-m", "services.cli", *command[1:]]
-        env = {**os.environ, **spec.environment, "PYTHONUNBUFFERED": "1"}
+        env = {**os.environ, **spec.environment, **self.extra_env, "PYTHONUNBUFFERED": "1"}
         proc = subprocess.Popen(
             command,
             stdout=subprocess.PIPE,

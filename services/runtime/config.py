@@ -86,6 +86,11 @@ class RuntimeSettings(FrozenModel):
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     log_format: Literal["json", "text"] = "text"
     zenoh: ZenohSettings = ZenohSettings()
+    command_key_file: Path | None = Field(
+        default=None,
+        description="HMAC key for the command path (safefollow keys init); the filter signs "
+        "cmd/safe with it and the bridge refuses anything unsigned",
+    )
 
     @field_validator("prefix")
     @classmethod

@@ -31,6 +31,7 @@ import zenoh
 from schemas.codec import PayloadError, decode, encode, encoding_for
 from schemas.keys import Keys
 from schemas.models import FaultCommand, Message, ServiceState, ServiceStatus
+from services.runtime.auth import CommandSigner, load_key
 from services.runtime.config import RuntimeSettings, ZenohSettings
 from services.runtime.faults import FaultState
 from services.runtime.logs import RateLimitedLog, setup_logging
@@ -58,7 +59,8 @@ def build_zenoh_config(settings: ZenohSettings) -> zenoh.Config:
 class Mailbox(Generic[M]):
     """Newest value of one key *by stamp*, with its arrival time (monotonic) and an event.
 
-    A sample stamped older than the one held is dropped and counted: after a partition zenoh
+    A sample stamped older than (or as old as) the one held is dropped and counted: after a
+    partition zenoh
     delivers its backlog, and a replay repeats old samples; neither may displace newer data.
     """
 
@@ -72,7 +74,7 @@ class Mailbox(Generic[M]):
 
     def put(self, value: M) -> None:
         with self._lock:
-            if self._value is not None and value.stamp < self._value.stamp:
+            if self._value is not None and value.stamp <= self._value.stamp:
                 self.older_dropped += 1
                 return
             self._value = value
@@ -121,11 +123,17 @@ class TypedPublisher(Generic[M]):
     """A zenoh publisher that only takes messages of one model and numbers them."""
 
     def __init__(
-        self, session: zenoh.Session, key: str, model: type[M], faults: FaultState | None = None
+        self,
+        session: zenoh.Session,
+        key: str,
+        model: type[M],
+        faults: FaultState | None = None,
+        signer: CommandSigner | None = None,
     ) -> None:
         self.key = key
         self.model = model
         self._faults = faults
+        self._signer = signer
         self._publisher = session.declare_publisher(key, encoding=encoding_for(model))
         self._seq = 0
         self._lock = threading.Lock()
@@ -139,10 +147,11 @@ class TypedPublisher(Generic[M]):
         if not isinstance(message, self.model):
             raise TypeError(f"{self.key} takes {self.model.__name__}, got {type(message).__name__}")
         payload = encode(message)
+        tag = self._signer.tag(self.model.schema_id(), payload) if self._signer else None
         if self._faults is None:
-            self._publisher.put(payload)
+            self._publisher.put(payload, attachment=tag)
         else:
-            self._faults.route(self.key, lambda: self._publisher.put(payload))
+            self._faults.route(self.key, lambda: self._publisher.put(payload, attachment=tag))
 
     def undeclare(self) -> None:
         self._publisher.undeclare()
@@ -189,6 +198,9 @@ class ServiceRuntime:
         self._session: zenoh.Session | None = None
         self._bad_payload_log = RateLimitedLog(log, period_s=1.0)
         self.faults = FaultState()
+        self.signer: CommandSigner | None = None
+        if settings.command_key_file is not None:
+            self.signer = CommandSigner(load_key(settings.command_key_file))
         self.log = logging.getLogger(f"safefollow.{service}")
         setup_logging(service, self.instance, settings.log_level, settings.log_format)
 
@@ -328,17 +340,41 @@ class ServiceRuntime:
         self._declared.append(entity)
         return entity
 
-    def publisher(self, key: str, model: type[M]) -> TypedPublisher[M]:
-        return self._track(TypedPublisher(self.session, key, model, self.faults))
+    def publisher(self, key: str, model: type[M], *, signed: bool = False) -> TypedPublisher[M]:
+        """``signed``: tag every sample with the command key (when one is configured)."""
+        signer = self.signer if signed else None
+        return self._track(TypedPublisher(self.session, key, model, self.faults, signer))
 
-    def subscribe(self, key: str, model: type[M], on_message: Callable[[M, str], None]) -> None:
+    def subscribe(
+        self,
+        key: str,
+        model: type[M],
+        on_message: Callable[[M, str], None],
+        *,
+        authenticated: bool = False,
+    ) -> None:
         """Decode samples on ``key`` as ``model`` and hand each good one to ``on_message``.
 
         ``on_message(message, key)`` runs on a zenoh thread: it must be quick (store, signal).
+        ``authenticated``: with a command key configured, refuse samples without a valid tag.
         """
         counter_prefix = f"rx.{model.SCHEMA_NAME}"
 
+        signer = self.signer if authenticated else None
+
         def _callback(sample: zenoh.Sample) -> None:
+            if signer is not None:
+                attachment = sample.attachment
+                tag = attachment.to_bytes() if attachment is not None else None
+                if not signer.verify(model.schema_id(), sample.payload.to_bytes(), tag):
+                    self.count(f"{counter_prefix}.unauthenticated")
+                    self._bad_payload_log.warning(
+                        "auth",
+                        "unauthenticated %s on %s refused",
+                        model.SCHEMA_NAME,
+                        sample.key_expr,
+                    )
+                    return
             try:
                 message = decode(sample.payload.to_bytes(), model, encoding=str(sample.encoding))
             except PayloadError as exc:
@@ -361,9 +397,9 @@ class ServiceRuntime:
 
         self._track(self.session.declare_subscriber(key, _callback))
 
-    def mailbox(self, key: str, model: type[M]) -> Mailbox[M]:
+    def mailbox(self, key: str, model: type[M], *, authenticated: bool = False) -> Mailbox[M]:
         box: Mailbox[M] = Mailbox()
-        self.subscribe(key, model, lambda msg, _key: box.put(msg))
+        self.subscribe(key, model, lambda msg, _key: box.put(msg), authenticated=authenticated)
         return box
 
     def inbox(self, key: str, model: type[M], maxlen: int = 1024) -> Inbox[M]:

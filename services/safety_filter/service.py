@@ -75,7 +75,7 @@ def main(argv: Sequence[str]) -> int:
         track_box = rt.mailbox(keys.track(cfg.follower, cfg.target), TrackState)
         state_box = rt.mailbox(keys.telemetry(cfg.follower), VehicleState)
         desired_box = rt.mailbox(keys.cmd_desired(cfg.follower), VelocityCommand)
-        out = rt.publisher(keys.cmd_safe(cfg.follower), SafeCommand)
+        out = rt.publisher(keys.cmd_safe(cfg.follower), SafeCommand, signed=True)
         solve_us = LatencyStats()
         rt.set_state(ServiceState.OK, f"mode={cfg.filter.mode} alpha={cfg.filter.alpha_per_s}")
         for seq, _tick in enumerate(rt.every(cfg.filter.rate_hz), start=1):

@@ -608,10 +608,6 @@ def test_that_switching_from_gps_to_mocap_lowers_the_error_without_a_jump(
     if gps_in_switch_tick:
         bound[0] += float(pre_steps.max())
     worst = int(np.argmax(step - bound))
-    if os.environ.get("SF_DEBUG"):
-        for k in np.flatnonzero(step > 0.055):
-            print(f"step {k} t+{st[k + 1] - st[0]:.3f} dt={dt[k]:.4f} step={step[k]:.4f} "
-                  f"bound={bound[k]:.4f}")
     report("switch gps->mocap", err_before_mean_m=float(err_before.mean()),
            err_after_mean_m=float(err_after.mean()), err_after_max_m=float(err_after.max()),
            blend_s=blend_s, transition_step_m=float(step[0]), max_step_after_m=float(step.max()),
