@@ -7,6 +7,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import zenoh
 
@@ -144,25 +145,65 @@ def source_main(argv: Sequence[str]) -> int:
     return 1
 
 
-def keys_main(argv: Sequence[str]) -> int:
-    """``safefollow keys init DIR``: a command key (HMAC) for one deployment."""
-    from pathlib import Path
+def _openssl(*args: str) -> None:
+    import shutil
+    import subprocess
 
+    if shutil.which("openssl") is None:
+        raise RuntimeError("openssl is not installed (Debian: apt-get install openssl)")
+    subprocess.run(["openssl", *args], check=True, capture_output=True)
+
+
+def make_tls_set(directory: Path, names: Sequence[str], days: int = 365) -> None:
+    """A CA and one certificate per name (CN = name, SAN localhost/127.0.0.1 + name) for zenoh
+    (mutual) TLS; private keys mode 600."""
+    import os
+
+    directory.mkdir(parents=True, exist_ok=True)
+    ca_key, ca_pem = directory / "ca.key", directory / "ca.pem"
+    if not ca_pem.exists():
+        _openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
+                 "-nodes", "-keyout", str(ca_key), "-out", str(ca_pem), "-days", str(days),
+                 "-subj", "/CN=safefollow-ca")
+        os.chmod(ca_key, 0o600)
+    for name in names:
+        key, csr, pem = (directory / f"{name}.{ext}" for ext in ("key", "csr", "pem"))
+        ext = directory / f"{name}.ext"
+        ext.write_text(f"subjectAltName=DNS:localhost,DNS:{name},IP:127.0.0.1\n")
+        _openssl("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
+                 "-keyout", str(key), "-out", str(csr), "-subj", f"/CN={name}")
+        os.chmod(key, 0o600)
+        _openssl("x509", "-req", "-in", str(csr), "-CA", str(ca_pem), "-CAkey", str(ca_key),
+                 "-CAcreateserial", "-out", str(pem), "-days", str(days), "-extfile", str(ext))
+        csr.unlink()
+        ext.unlink()
+
+
+def keys_main(argv: Sequence[str]) -> int:
+    """``safefollow keys init DIR [--tls NAME ...]``: key material for one deployment."""
     from services.runtime.args import _Parser
     from services.runtime.auth import write_key
 
     parser = _Parser(prog="safefollow keys", description="make keys for a deployment")
     parser.add_argument("action", choices=["init"])
     parser.add_argument("directory")
+    parser.add_argument("--tls", nargs="*", metavar="NAME",
+                        help="also a CA and a certificate per NAME for zenoh mutual TLS")
     args = parser.parse_args(list(argv))
-    path = Path(args.directory) / "command.key"
+    directory = Path(args.directory)
+    path = directory / "command.key"
     try:
         write_key(path)
     except FileExistsError:
         print(f"safefollow keys: {path} exists; not overwritten", file=sys.stderr)
         return 2
-    print(
-        f"wrote {path} (mode 600). Give it to the safety filter and the bridge only:\n"
-        f"  SAFEFOLLOW__RUNTIME__COMMAND_KEY_FILE={path.resolve()}"
-    )
+    print(f"wrote {path} (mode 600). Give it to the safety filter and the bridge only:\n"
+          f"  SAFEFOLLOW__RUNTIME__COMMAND_KEY_FILE={path.resolve()}")
+    if args.tls is not None:
+        try:
+            make_tls_set(directory / "tls", args.tls or ["router", "vehicle", "ground"])
+        except (RuntimeError, OSError) as exc:
+            print(f"safefollow keys: {exc}", file=sys.stderr)
+            return 1
+        print(f"wrote a CA and certificates under {directory / 'tls'} (see docs/safety.md)")
     return 0

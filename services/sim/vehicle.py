@@ -150,14 +150,18 @@ def _euler_from_body_z(body_z: np.ndarray, yaw_rad: float) -> tuple[float, float
 
     Same construction as PX4's ``ControlMath::bodyzToAttitude``.
     """
-    y_c = np.array([-math.sin(yaw_rad), math.cos(yaw_rad), 0.0])
-    body_x = np.cross(y_c, body_z)
-    body_x /= np.linalg.norm(body_x)
-    body_y = np.cross(body_z, body_x)
+    # Cross products written out on floats: np.cross on 3-vectors costs ~10x more and this
+    # runs every 2.5 ms substep (it was a third of the lock-step sweep's time).
+    zx, zy, zz = float(body_z[0]), float(body_z[1]), float(body_z[2])
+    yx, yy = -math.sin(yaw_rad), math.cos(yaw_rad)  # y_c = (yx, yy, 0)
+    bx, by, bz = yy * zz, -yx * zz, yx * zy - yy * zx  # body_x = y_c x body_z
+    norm = math.sqrt(bx * bx + by * by + bz * bz)
+    bx, by, bz = bx / norm, by / norm, bz / norm
+    body_y_z = zx * by - zy * bx  # z component of body_z x body_x
     # R columns are body axes in NED; ZYX Euler angles.
-    roll = math.atan2(body_y[2], body_z[2])
-    pitch = math.asin(max(-1.0, min(1.0, -body_x[2])))
-    yaw = math.atan2(body_x[1], body_x[0])
+    roll = math.atan2(body_y_z, zz)
+    pitch = math.asin(max(-1.0, min(1.0, -bz)))
+    yaw = math.atan2(by, bx)
     return roll, pitch, yaw
 
 

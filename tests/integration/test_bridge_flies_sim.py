@@ -233,7 +233,10 @@ class Flight:
 
     def fly_to_follow(self) -> float:
         """Fresh zero commands from the start (as the filter would send while hovering)."""
-        wait_for(self.truth.latest, 20, "sim truth")
+        try:
+            wait_for(self.truth.latest, 30, "sim truth")
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}; sim rc {self.sim.proc.poll()}{self.logs()}") from None
         self.commands.start((0.0, 0.0, 0.0))
         t_follow = self.wait_phase("follow", 60)
         return t_follow

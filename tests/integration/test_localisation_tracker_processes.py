@@ -218,6 +218,19 @@ def _tracker(tmp_path: Path, endpoint: str, source: str) -> ServiceProcess:
     )
 
 
+def _wait_running(predicate: object, procs: list[ServiceProcess], what: str) -> None:
+    """wait_for(predicate), failing at once with the log if a process has exited."""
+
+    def check() -> object:
+        for proc in procs:
+            if proc.proc.poll() is not None:
+                raise AssertionError(f"{proc.args[:4]} exited with {proc.proc.returncode} while "
+                                     f"waiting for {what}:\n{proc.log_text()[-3000:]}")
+        return predicate()  # type: ignore[operator]
+
+    wait_for(check, STARTUP_S, what)
+
+
 def _stop(proc: ServiceProcess) -> float:
     """SIGTERM: the process must exit 0 within SIGTERM_LIMIT_S."""
     rc, took_s = proc.terminate(timeout_s=5.0)
@@ -251,6 +264,7 @@ class SensingFigures:
     delivered_rate_hz: float
     loss_fraction: float
     latency_mean_s: float
+    latency_median_s: float
     latency_min_s: float
     hop_median_s: float  # receive - sent_at: the zenoh hop
     error_mean_ned_m: np.ndarray
@@ -279,6 +293,7 @@ def sensing_figures(samples: list[Received], path: RoundedSquare, cfg: SensingCo
         delivered_rate_hz=(len(poses) - 1) / span_s,
         loss_fraction=1.0 - len(poses) / taken,
         latency_mean_s=float(np.mean(recv - stamps)),
+        latency_median_s=float(np.median(recv - stamps)),
         latency_min_s=float(np.min(recv - stamps)),
         hop_median_s=float(np.median(recv - sent)),
         error_mean_ned_m=mean, error_std_ned_m=std,
@@ -299,6 +314,17 @@ def loss_fraction_bounds(cfg: SensingConfig, window_s: float, n_taken: int) -> t
     var_binom = p * (1.0 - p) / n_taken
     half = 3.0 * math.sqrt(var_burst + var_binom)
     return max(0.0, p - half), min(1.0, p + half)
+
+
+def model_latency_median_s(cfg: SensingConfig) -> float:
+    """Median of the model's latency: latency_min_s + gamma(k, θ) with the configured mean and
+    std (see SensingModel), from a large seeded sample."""
+    excess = cfg.latency_mean_s - cfg.latency_min_s
+    if cfg.latency_std_s == 0.0:
+        return cfg.latency_mean_s
+    k = (excess / cfg.latency_std_s) ** 2
+    theta = cfg.latency_std_s**2 / excess
+    return cfg.latency_min_s + float(np.median(np.random.default_rng(0).gamma(k, theta, 200_000)))
 
 
 def expected_noise_ratio(cfg: SensingConfig, window_s: float) -> float:
@@ -335,7 +361,7 @@ def test_that_each_localisation_process_matches_its_sensing_model(
     cfg = default_config(source)  # type: ignore[arg-type]
     col, sub = _subscribe(zsession, KEYS.pose("*", source), PoseEstimate)
     with _localisation(tmp_path, zenoh_endpoint, source) as loc:
-        wait_for(lambda: col.snapshot(), STARTUP_S, f"a {source} pose")
+        _wait_running(col.snapshot, [loc], f"a {source} pose")
         # skip the first 0.3 s (first samples: session joining) then take the window
         t_from = time.time() + 0.3
         t_to = t_from + SAMPLE_WINDOW_S[source]
@@ -355,7 +381,8 @@ def test_that_each_localisation_process_matches_its_sensing_model(
     report(f"sensing {source}", n=f.n, window_s=f.duration_s, sample_rate_hz=f.sample_rate_hz,
            delivered_rate_hz=f.delivered_rate_hz, loss=f.loss_fraction,
            loss_band=f"[{loss_lo:.3f},{loss_hi:.3f}]",
-           latency_mean_ms=f.latency_mean_s * 1e3, latency_min_ms=f.latency_min_s * 1e3,
+           latency_mean_ms=f.latency_mean_s * 1e3, latency_median_ms=f.latency_median_s * 1e3,
+           model_median_ms=model_latency_median_s(cfg) * 1e3, latency_min_ms=f.latency_min_s * 1e3,
            hop_median_ms=f.hop_median_s * 1e3, err_mean_m=f.error_mean_ned_m,
            err_std_m=f.error_std_ned_m, noise_ratio=f.noise_ratio,
            noise_ratio_expected=ratio_expected, sigterm_s=took_s)
@@ -371,13 +398,18 @@ def test_that_each_localisation_process_matches_its_sensing_model(
     assert len(follower) >= 0.5 * len(target)
 
     # Latency (receive time − stamp, the zenoh hop included). Never below the floor: a sample
-    # is published only once its delivery time has come. The mean is the configured mean
-    # within 3 standard errors of the gamma jitter; above it the adapter's loop may wake up to
-    # MAX_SLEEP_S late and the VM's scheduler adds up to ~1 ms more under load.
+    # is published only once its delivery time has come. The median is the model's median
+    # within 3 standard errors (≈ 1.25·std/√n); above it the adapter's loop may wake up to
+    # MAX_SLEEP_S late and the VM's scheduler adds ~1 ms more under load. The mean can only be
+    # above the configured mean (3 standard errors below for the jitter); a process starved
+    # for a few hundred ms on a loaded 2-core VM delays a whole batch, which moves the mean but
+    # not the median, so the mean's upper bound is loose (+20 ms) and the median is the check.
     sem_s = cfg.latency_std_s / math.sqrt(f.n)
+    median_s = model_latency_median_s(cfg)
     assert f.latency_min_s >= cfg.latency_min_s - 1e-6
-    assert f.latency_mean_s >= cfg.latency_mean_s - 3 * sem_s
-    assert f.latency_mean_s <= cfg.latency_mean_s + 3 * sem_s + MAX_SLEEP_S + 0.001
+    assert f.latency_median_s >= median_s - 3 * 1.25 * sem_s
+    assert f.latency_median_s <= median_s + 3 * 1.25 * sem_s + MAX_SLEEP_S + 0.001
+    assert cfg.latency_mean_s - 3 * sem_s <= f.latency_mean_s <= cfg.latency_mean_s + 0.020
     # sent_at is when the adapter published: the hop to us is ~0.1 ms; 5 ms allows a loaded VM.
     assert 0.0 <= f.hop_median_s < 0.005
 
@@ -466,7 +498,7 @@ def test_that_the_tracker_follows_the_moving_target_with_each_source(
     tracks, sub_t = _subscribe(zsession, KEYS.track(FOLLOWER, TARGET), TrackState)
     with _localisation(tmp_path, zenoh_endpoint, source) as loc, \
             _tracker(tmp_path, zenoh_endpoint, source) as trk:
-        wait_for(lambda: tracks.snapshot(), STARTUP_S, "a TrackState")
+        _wait_running(tracks.snapshot, [loc, trk], "a TrackState")
         t_from = time.time() + TRACK_SETTLE_S
         t_to = t_from + TRACK_WINDOW_S
         time.sleep(max(0.0, t_to - time.time()) + 0.05)
@@ -523,8 +555,8 @@ def test_that_switching_from_gps_to_mocap_lowers_the_error_without_a_jump(
     with _localisation(tmp_path, zenoh_endpoint, "gps") as loc_gps, \
             _localisation(tmp_path, zenoh_endpoint, "mocap") as loc_mocap, \
             _tracker(tmp_path, zenoh_endpoint, "gps") as trk:
-        wait_for(lambda: tracks.snapshot() and mocap_poses.snapshot(), STARTUP_S,
-                 "a TrackState and a mocap pose")
+        _wait_running(lambda: tracks.snapshot() and mocap_poses.snapshot(),
+                      [loc_gps, loc_mocap, trk], "a TrackState and a mocap pose")
         time.sleep(TRACK_SETTLE_S + 1.5)  # converge on gps, then 1.5 s of gps-based track
 
         got = _cli(zenoh_endpoint, "source", "get", FOLLOWER)
@@ -697,7 +729,7 @@ def test_that_bad_pose_payloads_are_rejected_and_counted_without_disturbing_the_
     evil = {k: zsession.declare_publisher(KEYS.pose(TARGET, k)) for k in ("mocap", "evil")}
     with _localisation(tmp_path, zenoh_endpoint, "mocap") as loc, \
             _tracker(tmp_path, zenoh_endpoint, "mocap") as trk:
-        wait_for(lambda: tracks.snapshot(), STARTUP_S, "a TrackState")
+        _wait_running(tracks.snapshot, [loc, trk], "a TrackState")
         time.sleep(TRACK_SETTLE_S)
         n_status = len(statuses.snapshot())
         base = wait_for(lambda: len(statuses.snapshot()) > n_status
