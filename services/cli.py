@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
+import os
 import sys
 from collections.abc import Callable, Sequence
 from importlib import metadata
@@ -92,7 +94,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                 choices = ", ".join(sorted(SERVICES))
                 print(f"safefollow: unknown service {name!r} (choose: {choices})", file=sys.stderr)
                 return EXIT_USAGE
-            return _resolve(SERVICES[name])(rest[1:])
+            code = _resolve(SERVICES[name])(rest[1:])
+            # The service has closed its session; skip interpreter teardown (module
+            # finalisation took 0.2-1.9 s on a loaded machine, against the 1 s stop budget).
+            logging.shutdown()
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(code)
         if command in COMMANDS:
             return _resolve(COMMANDS[command][0])(rest)
         print(f"safefollow: unknown command {command!r}; see 'safefollow --help'", file=sys.stderr)
