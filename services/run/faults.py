@@ -151,11 +151,14 @@ class StaleTap:
     """Keeps what was said on a key so ``stale`` can replay it later with its old stamps."""
 
     def __init__(self, session: zenoh.Session, key: str) -> None:
-        self.samples: deque[tuple[float, bytes, str]] = deque(maxlen=2000)
+        # (arrival, payload, encoding, attachment): a replay of genuine, signed samples.
+        self.samples: deque[tuple[float, bytes, str, bytes | None]] = deque(maxlen=2000)
         self._sub = session.declare_subscriber(key, self._on)
 
     def _on(self, sample: zenoh.Sample) -> None:
-        self.samples.append((time.monotonic(), sample.payload.to_bytes(), str(sample.encoding)))
+        att = sample.attachment
+        self.samples.append((time.monotonic(), sample.payload.to_bytes(), str(sample.encoding),
+                             att.to_bytes() if att is not None else None))
 
     def close(self) -> None:
         self._sub.undeclare()
@@ -233,8 +236,8 @@ def execute(ctx: FaultContext, record: FaultRecord, taps: dict[str, StaleTap]) -
             cutoff = time.monotonic() - STALE_REPLAY_AGE_S
             old = [s for s in list(tap.samples) if s[0] <= cutoff]
             if old:
-                _t, payload, enc = old[n % len(old)]
-                ctx.session.put(key, payload, encoding=enc)
+                _t, payload, enc, tag = old[n % len(old)]
+                ctx.session.put(key, payload, encoding=enc, attachment=tag)
                 n += 1
             ctx.stop.wait(1.0 / INJECT_RATE_HZ)
         record.detail = f"{n} replayed samples (>= {STALE_REPLAY_AGE_S} s old) on {key}"

@@ -174,6 +174,7 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
         log_sink=sink,
         log_dir=out_dir / "logs",
         only=only,
+        extra_env={"SAFEFOLLOW__RUNTIME__COMMAND_KEY_FILE": str(key_file.resolve())},
     )
     keys = Keys(prefix)
     view = LiveView()
