@@ -242,6 +242,9 @@ def test_mavsdk_offboard_and_loss() -> None:
                 assert time.monotonic() < end, "telemetry never reported armed"
                 await asyncio.sleep(0.1)
             await offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, -1.0, 0.0))
+            # PX4's offboard guide: stream setpoints before switching (the emulation, like
+            # the issue's PX4 observation, needs >= 2 Hz of them before OFFBOARD).
+            await asyncio.sleep(0.5)
             await offboard.start()
             await asyncio.sleep(3.0)
             await offboard.set_velocity_ned(VelocityNedYaw(2.0, 0.0, 0.0, 0.0))
