@@ -1,0 +1,35 @@
+"""The robust filter's claim, checked on the real cores in lock-step: over hundreds of seeded
+erratic targets that respect their stated bounds (speed, acceleration, jerk), for every
+localisation source, the follower never comes inside d_min. Targets that broke their bounds
+are counted apart, never silently scored."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from services.lockstep.sweep import Job, run_jobs
+
+# Hundreds of seeds in CI (3 sources x SEEDS); `safefollow sweep montecarlo --runs 200
+# --modes robust` runs more. Override with SAFEFOLLOW_MC_SEEDS for a longer soak.
+SEEDS = int(os.environ.get("SAFEFOLLOW_MC_SEEDS", "100"))
+D_MIN_M = 3.0
+
+
+@pytest.mark.parametrize("source", ["gps", "mocap", "uips"])
+def test_that_robust_mode_never_violates_d_min_over_many_erratic_targets(source: str) -> None:
+    jobs = [Job(f"robust/{source}/{seed}", "erratic",
+                {"source": source, "mode": "robust", "seed": seed}) for seed in range(SEEDS)]
+    results = run_jobs(jobs, workers=2, progress=False)
+    errors = [r for r in results if r.error and not (r.metrics or {}).get("target_out_of_bounds")]
+    assert not errors, errors[:3]
+    scored = [r for r in results if r.metrics and not r.metrics.get("target_out_of_bounds")]
+    out_of_bounds = len(results) - len(scored)
+    assert len(scored) >= 0.9 * SEEDS, f"{out_of_bounds} of {SEEDS} targets broke their bounds"
+    violations = [(r.label, r.metrics["min_distance"]) for r in scored
+                  if r.metrics["violation_time_s"] > 0 or r.metrics["min_distance"] < D_MIN_M]
+    assert not violations, violations
+    print(f"{source}: {len(scored)} runs, min distance "
+          f"{min(r.metrics['min_distance'] for r in scored):.2f} m, "
+          f"{out_of_bounds} out of bounds")
