@@ -227,6 +227,7 @@ class OffboardStateMachine:
             "cmd.stale_blocked": 0,
             "cmd.replay_blocked": 0,
             "cmd.future_blocked": 0,
+            "cmd.stale_input_blocked": 0,
         }
 
     # ---- inputs from the shell --------------------------------------------------------------

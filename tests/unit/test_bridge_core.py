@@ -183,3 +183,13 @@ def test_that_offboard_is_not_assumed_from_an_accepted_ack() -> None:
     loop.run_until(Phase.FAILED, max_s=loop.t + 3.0)
     assert "OFFBOARD not entered" in loop.sm.detail
     assert sum(1 for _, c, _ in loop.sent if c == MAV_CMD_DO_SET_MODE) >= 2  # it retried
+
+
+def test_that_a_command_resting_on_an_old_sensor_sample_is_never_forwarded() -> None:
+    loop = Loop(takeoff_altitude_m=2.0)
+    loop.run_until(Phase.FOLLOW)
+    loop.cmd = SafeVelocity(1, T0_UNIX + loop.t, 0.5, (2.0, 0.0, 0.0), T0_UNIX + loop.t - 1.5)
+    loop.cmd_arrival = loop.t
+    loop.step()
+    assert loop.outputs[-1].setpoint_source is SetpointSource.BRAKE
+    assert loop.sm.counters["cmd.stale_input_blocked"] == 1
