@@ -376,7 +376,12 @@ def main(argv: Sequence[str]) -> int:
                     bridge.send_heartbeat()
                     bridge.publish_counters()
                     last_heartbeat = tick.now_mono_s
-                bridge.tick(tick.now_mono_s)
+                try:
+                    bridge.tick(tick.now_mono_s)
+                except Exception as exc:  # never die mid-air: brake this tick, report, go on
+                    rt.count("tick_error")
+                    rt.log.error("bridge tick failed: %r; sending zero velocity", exc)
+                    bridge.send_setpoint((0.0, 0.0, 0.0))
         finally:
             # Leave the vehicle in a safe state: PX4 holds position on its own (offboard loss
             # failsafe), but asking for HOLD now avoids the 1 s of dead stream first.

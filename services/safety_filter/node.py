@@ -190,7 +190,7 @@ class FilterNode:
             input_stamp = follower.stamp if follower is not None else now_unix_s
 
         if "track" in stale or "state" in stale:
-            return self._brake(track, follower, u_des, ages, input_stamp, tuple(stale))
+            return self._brake(track, follower, u_des, ages, now_unix_s, tuple(stale))
 
         assert track is not None and follower is not None
         target_ned_m = np.asarray(track.position_ned_m, dtype=float)
@@ -264,6 +264,8 @@ class FilterNode:
             solver_status="not_run:stale_" + "+".join(stale),
             solve_time_us=0.0,
             input_ages_s=ages,
+            # A brake is a fresh decision made because inputs are missing: stamped now, so the
+            # bridge's stale-input gate lets it through (it would brake anyway).
             input_stamp=input_stamp,
             stale_inputs=stale,
         )
