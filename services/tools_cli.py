@@ -77,6 +77,8 @@ def echo_main(argv: Sequence[str]) -> int:
 def alive_main(argv: Sequence[str]) -> int:
     parser = service_parser("safefollow alive", "list live service instances")
     parser.add_argument("--wait", type=float, default=1.0, help="seconds to wait for replies")
+    parser.add_argument("--expect", metavar="SERVICE",
+                        help="exit 1 unless this service is alive (for health checks)")
     args = parser.parse_args(list(argv))
     settings = _settings(args)
     keys = settings.keys()
@@ -90,6 +92,9 @@ def alive_main(argv: Sequence[str]) -> int:
         print(f"{service}\t{instance}")
     if not found:
         print("no live services", file=sys.stderr)
+    if args.expect and args.expect not in {service for service, _ in found}:
+        print(f"safefollow alive: {args.expect!r} is not alive", file=sys.stderr)
+        return 1
     return 0
 
 
