@@ -13,8 +13,17 @@ x-zenoh-env: &zenoh-env
   SAFEFOLLOW__RUNTIME__ZENOH__CONNECT: '["tcp/${ZENOH_HOST:-router}:${ZENOH_PORT:-7461}"]'
   SAFEFOLLOW__RUNTIME__ZENOH__LISTEN: '["tcp/${LISTEN_HOST:-0.0.0.0}:0"]'
 
+# Every service runs the one image of deploy/Containerfile (build context: the repository).
+# `docker compose build` fetches the base image and the wheels from the network; offline (and
+# with Podman) `tools/containers.sh build` makes both locally: see docs/containers.md.
 x-service: &service
   image: "safefollow:${SAFEFOLLOW_TAG:-latest}"
+  build:
+    context: ..
+    dockerfile: deploy/Containerfile
+    args:
+      BASE_IMAGE: "${SAFEFOLLOW_BASE_IMAGE:-docker.io/library/python:3.11-slim}"
+      WHEELS: "${SAFEFOLLOW_WHEELS:-deploy}"
   environment: *zenoh-env
   restart: on-failure
   stop_signal: SIGTERM

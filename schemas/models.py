@@ -24,8 +24,14 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstra
 SCHEMA_NAMESPACE = "safefollow"
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+# Physical quantities are bounded, not only finite: a mutated 1e300 must not reach a filter.
+# 1e7 m is 10 000 km; 1e12 m^2 a 1000 km standard deviation.
+Coordinate = Annotated[float, Field(ge=-1e7, le=1e7, allow_inf_nan=False)]
+CovEntry = Annotated[float, Field(ge=-1e12, le=1e12, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
-Vec3 = Annotated[tuple[FiniteFloat, FiniteFloat, FiniteFloat], Field(description="3-vector")]
+Vec3 = Annotated[
+    tuple[Coordinate, Coordinate, Coordinate], Field(description="3-vector, |each| <= 1e7")
+]
 Name = Annotated[
     str,
     StringConstraints(pattern=r"^[A-Za-z0-9_\-]{1,64}$"),
@@ -35,6 +41,7 @@ Stamp = Annotated[
     float,
     Field(
         ge=0.0,
+        le=1e10,  # year 2286: anything later is garbage
         allow_inf_nan=False,
         description="Unix time (s) when the quantity was true, not when it was sent",
     ),
@@ -56,12 +63,12 @@ def _symmetric_psd_diag(values: tuple[float, ...]) -> tuple[float, ...]:
 
 
 Cov3 = Annotated[
-    tuple[FiniteFloat, ...],
+    tuple[CovEntry, ...],
     Field(min_length=9, max_length=9, description="3x3 covariance, row-major, m^2"),
     AfterValidator(_symmetric_psd_diag),
 ]
 Cov6 = Annotated[
-    tuple[FiniteFloat, ...],
+    tuple[CovEntry, ...],
     Field(
         min_length=36,
         max_length=36,

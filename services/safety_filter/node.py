@@ -235,6 +235,21 @@ class FilterNode:
             state_seq=follower.seq,
         )
 
+    def brake_output(self, now_unix_s: float, reason: str) -> NodeOutput:
+        """Zero velocity when the node itself failed (the shell's last line of defence)."""
+        return NodeOutput(
+            velocity_ned_mps=ZERO,
+            desired_velocity_ned_mps=ZERO,
+            status=FilterStatus.RETREAT_SOLVER_ERROR,
+            h_m=0.0,
+            active_constraints=(),
+            solver_status=reason[:64],
+            solve_time_us=0.0,
+            input_ages_s={},
+            input_stamp=now_unix_s,
+            stale_inputs=(),
+        )
+
     def _brake(
         self,
         track: TrackState | None,

@@ -80,7 +80,12 @@ def main(argv: Sequence[str]) -> int:
         rt.set_state(ServiceState.OK, f"mode={cfg.filter.mode} alpha={cfg.filter.alpha_per_s}")
         for seq, _tick in enumerate(rt.every(cfg.filter.rate_hz), start=1):
             now = time.time()
-            result = node.step(now, track_box.get(), state_box.get(), desired_box.get())
+            try:
+                result = node.step(now, track_box.get(), state_box.get(), desired_box.get())
+            except Exception as exc:  # never an unfiltered command: brake and report
+                rt.count("step_error")
+                rt.log.error("filter step failed: %r; braking", exc)
+                result = node.brake_output(now, f"step error: {type(exc).__name__}")
             out.put(
                 SafeCommand(
                     stamp=now,

@@ -43,6 +43,12 @@ from services.runtime.args import runtime_overrides, service_parser
 from services.tracker.kalman import TrackerConfig, TrackEstimate, VehicleTracker
 from services.tracker.nominal import NominalConfig, nominal_command
 
+# A sample stamped further in the future than this is refused (hosts are NTP-synchronised;
+# more skew than this means a broken clock or a forged stamp).
+MAX_FUTURE_STAMP_S = 1.0
+# Older than this is no measurement of *now* (the Kalman history is 2 s anyway).
+MAX_PAST_STAMP_S = 10.0
+
 
 class TrackerServiceConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -110,6 +116,9 @@ class SourceSwitch:
         self._live_s = live_s
         self.last_change_stamp = time.time()
         self.requested_by = "config"
+
+    def rebind(self, tracker: VehicleTracker) -> None:
+        self._tracker = tracker
 
     def heard(self, source: str) -> None:
         with self._lock:
@@ -215,18 +224,39 @@ def main(argv: Sequence[str]) -> int:
                 if not covariance_is_psd(cov):  # the schema checks symmetry and diagonal only
                     rt.count("rejected.covariance")
                     continue
+                skew_s = pose.stamp - time.time()
+                if skew_s > MAX_FUTURE_STAMP_S:  # a clock is wrong or the stamp is garbage
+                    rt.count("rejected.future_stamp")
+                    continue
+                if -skew_s > MAX_PAST_STAMP_S:  # far older than any latency: garbage or replay
+                    rt.count("rejected.old_stamp")
+                    continue
                 switch.heard(pose.source)
-                with lock:
-                    outcome = tracker.update(
-                        pose.stamp, np.asarray(pose.position_ned_m), cov, pose.source
-                    )
+                try:
+                    with lock:
+                        outcome = tracker.update(
+                            pose.stamp, np.asarray(pose.position_ned_m), cov, pose.source
+                        )
+                except Exception as exc:  # one sample must never end the tracker
+                    rt.count("update.error")
+                    rt.log.error("tracker update failed on %s sample: %r", pose.source, exc)
+                    continue
                 rt.count(f"update.{outcome.name.lower()}")
             now = time.time()
             with lock:
                 est = tracker.predict_to(now)
             if est is None:
                 continue
-            track = track_message(cfg, est, seq)
+            try:
+                track = track_message(cfg, est, seq)
+            except ValueError as exc:  # the estimate diverged: never publish it; start over
+                rt.count("track.invalid")
+                rt.log.error("track estimate invalid (%s); resetting the tracker", str(exc)[:200])
+                with lock:
+                    tracker = VehicleTracker(kalman_cfg, vehicle=cfg.target)
+                    tracker.switch_source(switch.active, now)
+                    switch.rebind(tracker)
+                continue
             track_pub.put(track)
             follower = follower_box.get()
             if follower is None or now - follower.stamp > cfg.state_deadline_s:
