@@ -85,6 +85,7 @@ Failure policy (a defined result, never an exception, never an unfiltered comman
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
@@ -541,6 +542,16 @@ def _barrier_rows_detail(
 
 def limit_rows(config: FilterConfig) -> list[ConstraintRow]:
     """Input-limit rows for the configured shape (empty for ``limit_shape="none"``)."""
+    # The rows depend on the (frozen, hashable) config only: build them once per config.
+    return list(_limit_rows_cached(config))
+
+
+@functools.lru_cache(maxsize=32)
+def _limit_rows_cached(config: FilterConfig) -> tuple[ConstraintRow, ...]:
+    return tuple(_build_limit_rows(config))
+
+
+def _build_limit_rows(config: FilterConfig) -> list[ConstraintRow]:
     if config.limit_shape == "none":
         return []
     rows: list[ConstraintRow] = []
@@ -833,8 +844,14 @@ class SafetyFilter:
         barrier_ok: bool,
     ) -> FilterResult:
         tol = self._config.active_tol
-        active = tuple(r.name for r in rows if abs(r.slack(u)) <= tol)
-        margins = [r.slack(u) for r in rows if r.kind == "barrier"]
+        # One matrix product for every row's slack (per-row Python was most of a tick).
+        if rows:
+            G, h = _stack(rows)
+            slack = h - G @ np.asarray(u, dtype=float).reshape(3)
+        else:
+            slack = np.zeros(0)
+        active = tuple(r.name for r, s_ in zip(rows, slack, strict=True) if abs(s_) <= tol)
+        margins = [float(s_) for r, s_ in zip(rows, slack, strict=True) if r.kind == "barrier"]
         return FilterResult(
             u_safe_ned_mps=np.array(u, dtype=float).reshape(3),
             h_m=float(h_m),
