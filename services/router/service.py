@@ -10,6 +10,7 @@ from collections.abc import Sequence
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from schemas.models import ServiceState
 from services.runtime import RuntimeSettings, ServiceRuntime, load_config
 from services.runtime.args import runtime_overrides, service_parser
 from services.runtime.config import DEFAULT_ZENOH_PORT, ZenohSettings
@@ -29,16 +30,10 @@ class RouterConfig(BaseModel):
 def main(argv: Sequence[str]) -> int:
     parser = service_parser("safefollow service router", __doc__.splitlines()[0])
     args = parser.parse_args(list(argv))
-    overrides = runtime_overrides(args)
-    overrides.setdefault("runtime", {}).setdefault("zenoh", {}).setdefault("mode", "router")
-    base = RouterConfig().runtime.model_dump()
-    from services.runtime.config import deep_merge
-
-    merged = {"runtime": deep_merge(base, overrides["runtime"])}
-    config = load_config(RouterConfig, args.config, section="router", overrides=merged)
+    router_defaults = {"runtime": RouterConfig().runtime.model_dump(mode="json")}
+    config = load_config(RouterConfig, args.config, section="router",
+                         overrides=runtime_overrides(args), defaults=router_defaults)
     with ServiceRuntime("router", config.runtime, scope="system") as rt:
-        from schemas.models import ServiceState
-
         rt.set_state(ServiceState.OK, "listening on " + ", ".join(config.runtime.zenoh.listen))
         while not rt.wait(0.2):
             pass

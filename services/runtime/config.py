@@ -177,8 +177,13 @@ def load_config(
     section: str | None = None,
     env: Mapping[str, str] | None = None,
     overrides: Mapping[str, Any] | None = None,
+    defaults: Mapping[str, Any] | None = None,
 ) -> C:
-    """Build ``model`` from defaults, a TOML file (optionally one ``[section]``), env, overrides."""
+    """Build ``model`` from defaults, a TOML file (optionally one ``[section]``), env, overrides.
+
+    ``defaults`` (a nested dict) sits under the file: a service whose defaults differ from the
+    shared models' (the router listens, in router mode) passes them here, not as overrides.
+    """
     data: dict[str, Any] = {}
     origin = "defaults"
     if path is not None:
@@ -193,6 +198,8 @@ def load_config(
             data = dict(sect)
             if isinstance(shared, dict):
                 data["runtime"] = deep_merge(shared, data.get("runtime", {}))
+    if defaults:
+        data = deep_merge(dict(defaults), data)
     data = deep_merge(data, env_overrides(os.environ if env is None else env))
     if overrides:
         data = deep_merge(data, overrides)

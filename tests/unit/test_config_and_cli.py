@@ -90,3 +90,14 @@ def test_that_bad_command_lines_give_one_clear_line_and_exit_2(args: tuple[str, 
     assert out.returncode == 2, out
     assert "Traceback" not in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1, out.stderr
+
+
+def test_that_service_defaults_sit_under_the_file_not_over_it(tmp_path: Path) -> None:
+    from services.router.service import RouterConfig
+
+    path = tmp_path / "r.toml"
+    path.write_text('[router.runtime.zenoh]\nlease_ms = 2500\nlisten = ["tcp/127.0.0.1:1"]\n')
+    defaults = {"runtime": RouterConfig().runtime.model_dump(mode="json")}
+    cfg = load_config(RouterConfig, path, section="router", env={}, defaults=defaults)
+    assert cfg.runtime.zenoh.mode == "router"  # the router's own default survives the file
+    assert cfg.runtime.zenoh.lease_ms == 2500 and cfg.runtime.zenoh.listen == ("tcp/127.0.0.1:1",)
