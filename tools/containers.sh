@@ -211,6 +211,11 @@ do_down() {
   compose down -t 3 >> "$out/compose.log" 2>&1 || true
 }
 
+container_of() {
+  "$engine" ps -a -q --filter "label=com.docker.compose.project=$project" \
+    --filter "label=com.docker.compose.service=$1"
+}
+
 collect_logs() {
   mkdir -p "$out/logs"
   local id name
@@ -228,16 +233,23 @@ do_run() {
   local services=(router sim "localisation-$SOURCE" tracker safety-filter mavlink-bridge recorder)
   do_down
   log "compose up: ${services[*]} (scenario $SCENARIO, source $SOURCE, mode $MODE)"
-  if ! compose up -d --no-build "${services[@]}" >> "$out/compose.log" 2>&1; then
+  # Create every container, then start them with the sim last: the sim resolves the bridge's
+  # name on every MAVLink send, and while that name does not exist yet the flood of failing
+  # lookups stalled it for ~40 s here (podman's aardvark-dns forwarding them upstream).
+  if ! compose up --no-build --no-start "${services[@]}" >> "$out/compose.log" 2>&1; then
     tail -30 "$out/compose.log" >&2
     collect_logs
     do_down
     die 1 "compose up failed (log: $out/compose.log)"
   fi
-  local rec rc=0
-  rec=$("$engine" ps -a -q --filter "label=com.docker.compose.project=$project" \
-          --filter "label=com.docker.compose.service=recorder")
-  [ -n "$rec" ] || { collect_logs; do_down; die 1 "no recorder container (log: $out/compose.log)"; }
+  local svc id rec rc=0
+  for svc in router tracker safety-filter mavlink-bridge "localisation-$SOURCE" recorder sim; do
+    id=$(container_of "$svc")
+    [ -n "$id" ] || { collect_logs; do_down; die 1 "compose created no '$svc' container"; }
+    "$engine" start "$id" >> "$out/compose.log" 2>&1 \
+      || { collect_logs; do_down; die 1 "cannot start '$svc' (log: $out/compose.log)"; }
+  done
+  rec=$(container_of recorder)
   log "flying; waiting for the recorder (at most $((RECORD_TIMEOUT + 60)) s)"
   local code
   code=$(timeout $((RECORD_TIMEOUT + 60)) "$engine" wait "$rec" 2>>"$out/compose.log") || code=timeout

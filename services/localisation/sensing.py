@@ -368,7 +368,7 @@ class SensingModel:
             # clipped so the sample order never changes
             j = float(self._rng_clock.standard_normal()) * self.config.sample_jitter_std_s
             t += max(-0.45 * self._period_s, min(0.45 * self._period_s, j))
-        return t
+        return max(t, self.t0_s)  # the sensor does not sample before it starts
 
     def next_sample_time_s(self) -> float:
         """When the sensor takes its next sample (on the same clock as ``t_true_s``)."""
