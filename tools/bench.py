@@ -4,9 +4,9 @@
     safefollow bench codec     [--n N] [--repeat R] [--warmup W]
     safefollow bench hop       [--n N] [--repeat R] [--warmup W] [--interval S]
     safefollow bench e2e       [--rates 50,100,250] [--hop-json out/bench-hop/hop.json]
-    safefollow bench scale     [--pairs 1,4] [--duration S]
+    safefollow bench scale     [--pairs 1,2,4,8] [--duration S]
     safefollow bench lockstep  [--scenarios forward,...] [--modes ...] [--repeat R]
-    safefollow bench all       (qp, codec, hop, lockstep, e2e in turn; scale: not done)
+    safefollow bench all       (qp, codec, hop, lockstep, e2e in turn; scale separately)
 
 Each prints a Markdown table and writes ``<what>.json`` (and PNGs where there are figures)
 under ``--out`` (default ``out/bench-<what>``). Numbers are p50/p99/max over every repetition;
@@ -68,7 +68,7 @@ def _parser() -> argparse.ArgumentParser:
     sp.add_argument("--timeout", type=float, default=150.0, help="per run (s)")
     sp = sub.add_parser("scale", help="N follower/target pairs at 50 Hz, CPU per process")
     sp.add_argument("--out", help="output directory (default out/bench-scale)")
-    sp.add_argument("--pairs", type=_csv(int), default=[1, 4])
+    sp.add_argument("--pairs", type=_csv(int), default=[1, 2, 4, 8])
     sp.add_argument("--duration", type=float, default=20.0, help="measured seconds per N")
     sp = sub.add_parser("lockstep", help="simulated s per wall s of the lock-step evaluation")
     common(sp, 1, 3, 1)
@@ -117,9 +117,10 @@ def run_one(what: str, args: argparse.Namespace) -> int:
                       timeout_s=args.timeout)
         extra = mod.summary(doc)
     elif what == "scale":
-        print("bench scale is not implemented yet (see docs/benchmarks.md, 'Not done')",
-              file=sys.stderr)
-        return 2
+        from tools import bench_scale as mod  # type: ignore[no-redef]
+
+        doc = mod.run(pairs=args.pairs, duration_s=args.duration, out_dir=out_dir)
+        extra = mod.summary(doc)
     elif what == "lockstep":
         from tools import bench_lockstep as mod  # type: ignore[no-redef]
 
