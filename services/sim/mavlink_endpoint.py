@@ -66,6 +66,11 @@ class MavlinkUdpEndpoint:
         self.core = core
         self._local = (local_host, local_port)
         self._remote = (remote_host, remote_port)
+        # Name lookups can block for seconds (a container whose peer does not exist yet):
+        # never on the physics thread. A resolver thread fills this in; until then, no sends.
+        self._remote_ip: tuple[str, int] | None = None
+        self._resolver = threading.Thread(target=self._resolve_remote, daemon=True,
+                                          name="mavlink-resolve")
         self._period_s = 1.0 / physics_rate_hz
         self._clock = clock
         self._on_tick = on_tick
@@ -104,6 +109,7 @@ class MavlinkUdpEndpoint:
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="px4-mavlink-endpoint", daemon=True)
         self._thread.start()
+        self._resolver.start()
         log.info(
             "PX4 emulation sysid %d listening on %s:%d, sending to %s:%d",
             self.core.config.system_id,
@@ -205,6 +211,7 @@ class MavlinkUdpEndpoint:
             if addr[:2] != self._remote:
                 log.info("remote address now %s:%d (was %s:%d)", *addr[:2], *self._remote)
                 self._remote = (addr[0], addr[1])
+                self._remote_ip = self._remote  # a packet's source is already numeric
             try:
                 msgs = self._mav.parse_buffer(data) or []
             except Exception as e:
@@ -220,11 +227,27 @@ class MavlinkUdpEndpoint:
                 out = self.core.take_outgoing()
             self._send(sock, out)
 
+    def _resolve_remote(self) -> None:
+        host, port = self._remote
+        while not self._stop.is_set() and self._remote_ip is None:
+            try:
+                info = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
+                if self._remote_ip is None:
+                    self._remote_ip = (info[0][4][0], port)
+                return
+            except OSError as e:
+                log.debug("cannot resolve %s yet: %s", host, e)
+                self._stop.wait(1.0)
+
     def _send(self, sock: socket.socket, msgs: list[Any]) -> None:
+        remote = self._remote_ip
         for msg in msgs:
             try:
                 buf = msg.pack(self._mav)
-                sock.sendto(buf, self._remote)
+                if remote is None:
+                    self._tx_errors += 1  # the remote's name is not resolved yet
+                    continue
+                sock.sendto(buf, remote)
                 self._tx_messages += 1
             except (BlockingIOError, InterruptedError):
                 self._tx_errors += 1
