@@ -52,13 +52,22 @@ class FilterNodeConfig(BaseModel):
         0.5,
         gt=0.0,
         le=5.0,
-        description="robust: oldest track the guarantee covers; older tracks brake (s)",
+        description="robust: oldest track the guarantee covers; older tracks retreat (s)",
+    )
+    stale_retreat_limit_s: float = Field(
+        10.0,
+        gt=0.0,
+        le=120.0,
+        description="robust: a stale track younger than this makes the follower back away "
+        "from where the target may be; older than this it only brakes (s)",
     )
     k_sigma_pos: float = Field(
         2.5, ge=0.0, le=10.0, description="k-sigma of the track position covariance along n"
     )
     k_sigma_vel: float = Field(
-        0.5, ge=0.0, le=10.0, description="k-sigma of the track velocity covariance along n"
+        # 1.5: with 0.5, 7 % of 200 GPS Monte Carlo runs came inside d_min (GPS tracks carry
+        # ~2 m/s of velocity uncertainty); 1.5 cleared every one of them.
+        1.5, ge=0.0, le=10.0, description="k-sigma of the track velocity covariance along n"
     )
     v_follower_err_mps: float = Field(
         0.6, ge=0.0, le=5.0, description="bound on the autopilot's velocity-estimate error"
@@ -80,7 +89,8 @@ class FilterNodeConfig(BaseModel):
     )
     # every mode
     altitude_floor_m: float | None = Field(
-        None, ge=-1000.0, le=10000.0, description="keep altitude (−z, NED) at or above this (m)"
+        # A retreat straight down from a target above must not end in the ground.
+        2.0, ge=-1000.0, le=10000.0, description="keep altitude (−z, NED) at or above this (m)"
     )
     geofence_ned_m: tuple[tuple[float, float, float], tuple[float, float, float]] | None = Field(
         None, description="box geofence ((min n, e, d), (max n, e, d)) in the local NED frame (m)"
@@ -189,6 +199,14 @@ class FilterNode:
         else:
             input_stamp = follower.stamp if follower is not None else now_unix_s
 
+        if (
+            c.mode == "robust"
+            and track is not None
+            and "track" in stale
+            and "state" not in stale
+            and ages["track"] <= c.stale_retreat_limit_s
+        ):
+            return self._stale_track_retreat(now_unix_s, track, follower, ages, tuple(stale))
         if "track" in stale or "state" in stale:
             return self._brake(track, follower, u_des, ages, now_unix_s, tuple(stale))
 
@@ -231,6 +249,62 @@ class FilterNode:
             input_ages_s=ages,
             input_stamp=input_stamp,
             stale_inputs=tuple(stale),
+            track_seq=track.seq,
+            state_seq=follower.seq,
+        )
+
+    def _stale_track_retreat(
+        self,
+        now_unix_s: float,
+        track: TrackState,
+        follower: VehicleState | None,
+        ages: dict[str, float],
+        stale: tuple[str, ...],
+    ) -> NodeOutput:
+        """Robust mode with a track older than ``max_age_s``: braking is not safe against a
+        target that keeps flying (it may be coming). Back away from where it was predicted to
+        be, as fast as it could be coming (|v̂_t| + A·age), through the same QP: the robust
+        row's age margins grow with the age, and floor/geofence rows still hold."""
+        c = self.config
+        assert follower is not None
+        v_t = np.asarray(track.velocity_ned_mps, dtype=float)
+        v_f = np.asarray(follower.velocity_ned_mps, dtype=float)
+        p_t = np.asarray(track.position_ned_m, dtype=float) + v_t * max(
+            0.0, now_unix_s - track.stamp
+        )
+        p_f = np.asarray(follower.position_ned_m, dtype=float) + v_f * max(
+            0.0, now_unix_s - follower.stamp
+        )
+        r = p_t - p_f
+        lam = float(np.linalg.norm(r))
+        n = r / lam if lam > 1e-6 else np.array([0.0, 0.0, 1.0])
+        speed = min(
+            c.v_xy_max_mps, float(np.linalg.norm(v_t)) + c.a_target_max_mps2 * ages["track"] + 0.5
+        )
+        u_retreat = -n * speed
+        result = self.filter.filter(
+            FilterInputs(
+                follower_position_ned_m=p_f,
+                target_position_ned_m=p_t,
+                target_velocity_ned_mps=v_t,
+                u_des_ned_mps=u_retreat,
+                follower_velocity_ned_mps=v_f,
+                target_covariance=np.asarray(track.covariance, dtype=float).reshape(6, 6),
+                target_age_s=ages["track"],
+            )
+        )
+        self.last_result = result
+        return NodeOutput(
+            velocity_ned_mps=_t3(result.u_safe_ned_mps),
+            desired_velocity_ned_mps=_t3(u_retreat),
+            status=FilterStatus.BRAKE_STALE_INPUT,
+            h_m=result.h_m if math.isfinite(result.h_m) else -c.d_min_m,
+            active_constraints=result.active_constraints,
+            solver_status=f"stale_track_retreat:{result.status.value}"[:64],
+            solve_time_us=result.solve_time_us,
+            input_ages_s=ages,
+            input_stamp=now_unix_s,  # a fresh decision, made because the track is old
+            stale_inputs=stale,
             track_seq=track.seq,
             state_seq=follower.seq,
         )
