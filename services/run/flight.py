@@ -408,8 +408,20 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
         },
     }
     if facts.get("faults"):
+        # The autopilot's own failsafe (it left OFFBOARD) is a safe state too: it is what
+        # holds the vehicle while the bridge is dead.
+        autopilot_failsafe = [
+            (m.stamp, "hold")
+            for m in truth["follower"]
+            if m.mode not in (None, "OFFBOARD") and m.stamp >= t0
+        ]
         metrics["faults"] = fault_metrics(
-            facts["faults"], series, t0, commands, bridge_phases, stale_forwarded
+            facts["faults"],
+            series,
+            t0,
+            commands,
+            bridge_phases + autopilot_failsafe,
+            stale_forwarded,
         )
     metrics = summarise(metrics)
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
