@@ -49,6 +49,7 @@ services:
               "--seed", "${SEED:-0}",
               "--mavlink-local-port", "${MAVLINK_SIM_PORT:-14580}",
               "--mavlink-remote", "${MAVLINK_BRIDGE_HOST:-mavlink-bridge}:${MAVLINK_PORT:-14540}",
+              "--com-of-loss-t", "${COM_OF_LOSS_T:-0.5}", "--com-fail-act-t", "${COM_FAIL_ACT_T:-0}",
               "--follower-autopilot", "${FOLLOWER_AUTOPILOT:-internal}",
               "--follower-state", "${FOLLOWER_STATE:-udpin:0.0.0.0:19410}"]
     depends_on:

@@ -50,6 +50,12 @@ class SimConfig(BaseModel):
     mavlink_local_port: int = Field(14580, ge=1, le=65535, description="pair i uses +10*i")
     mavlink_remote: str = Field("127.0.0.1:14540", description="HOST:PORT; pair i uses PORT+i")
     estimator_ready_delay_s: float = Field(2.0, ge=0.0, le=120.0)
+    com_of_loss_t_s: float = Field(
+        1.0, ge=0.0, le=60.0, description="PX4 COM_OF_LOSS_T: offboard loss after this (s)"
+    )
+    com_fail_act_t_s: float = Field(
+        1.0, ge=0.0, le=60.0, description="PX4 failsafe action delay after the loss (s)"
+    )
     start_tolerance_m: float = Field(1.0, gt=0.0)
     start_hold_s: float = Field(1.0, ge=0.0, description="ready this long before the target flies")
     wind_mean_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -285,7 +291,12 @@ def build_pairs(cfg: SimConfig) -> list[Pair]:
         )
         core = Px4AutopilotCore(
             vehicle,
-            AutopilotConfig(system_id=1 + i, estimator_ready_delay_s=cfg.estimator_ready_delay_s),
+            AutopilotConfig(
+                system_id=1 + i,
+                estimator_ready_delay_s=cfg.estimator_ready_delay_s,
+                offboard_loss_timeout_s=cfg.com_of_loss_t_s,
+                failsafe_action_delay_s=cfg.com_fail_act_t_s,
+            ),
             boot_time_s=time.monotonic(),
         )
         endpoint = (
@@ -313,6 +324,8 @@ def main(argv: Sequence[str]) -> int:
     parser.add_argument("--mavlink-local-port", type=int)
     parser.add_argument("--mavlink-remote", metavar="HOST:PORT")
     parser.add_argument("--estimator-ready-delay", type=float)
+    parser.add_argument("--com-of-loss-t", type=float, help="PX4 COM_OF_LOSS_T (s)")
+    parser.add_argument("--com-fail-act-t", type=float, help="PX4 failsafe action delay (s)")
     parser.add_argument(
         "--follower-autopilot",
         choices=["internal", "external"],
@@ -332,6 +345,8 @@ def main(argv: Sequence[str]) -> int:
         ("mavlink_local_port", "mavlink_local_port"),
         ("mavlink_remote", "mavlink_remote"),
         ("estimator_ready_delay", "estimator_ready_delay_s"),
+        ("com_of_loss_t", "com_of_loss_t_s"),
+        ("com_fail_act_t", "com_fail_act_t_s"),
         ("follower_autopilot", "follower_autopilot"),
         ("follower_state", "follower_state"),
     ):
