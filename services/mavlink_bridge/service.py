@@ -89,6 +89,9 @@ def open_connection(cfg: BridgeServiceConfig) -> Any:
         source_component=cfg.component_id,
         dialect="common",
         robust_parsing=True,
+        # udpin sends to every address that ever sent to it; forget silent ones after 2 s so
+        # one stray datagram does not buy a copy of the setpoint stream for ever.
+        udp_timeout=2,
     )
 
 
