@@ -369,6 +369,7 @@ def main(argv: Sequence[str]) -> int:
         BridgeServiceConfig, args.config, section="mavlink_bridge", overrides=overrides
     )
     with ServiceRuntime("mavlink-bridge", cfg.runtime, scope=cfg.follower) as rt:
+        rt.raise_priority()
         bridge = MavlinkBridge(cfg, rt)
         reader = threading.Thread(target=bridge.read_loop, name="mavlink-rx", daemon=True)
         reader.start()

@@ -268,6 +268,15 @@ class ServiceRuntime:
             self._session = None
         self.log.info("stopped")
 
+    def raise_priority(self, nice_delta: int = -10) -> None:
+        """Ask the OS for more CPU priority (the command path must not starve behind a busy
+        companion computer). Needs root or CAP_SYS_NICE; otherwise it says so and goes on."""
+        try:
+            os.nice(nice_delta)
+            self.log.info("scheduling priority raised (nice %+d)", nice_delta)
+        except OSError as exc:
+            self.log.warning("cannot raise scheduling priority (%s): running at normal", exc)
+
     def _on_fault(self, command: FaultCommand, _key: str) -> None:
         try:
             self.faults.add(command)

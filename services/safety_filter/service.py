@@ -71,6 +71,7 @@ def main(argv: Sequence[str]) -> int:
     )
     node = FilterNode(cfg.filter)
     with ServiceRuntime("safety-filter", cfg.runtime, scope=cfg.follower) as rt:
+        rt.raise_priority()
         keys = rt.keys
         track_box = rt.mailbox(keys.track(cfg.follower, cfg.target), TrackState)
         state_box = rt.mailbox(keys.telemetry(cfg.follower), VehicleState)
