@@ -124,6 +124,16 @@ def _subscribe_view(
     ]
 
 
+def request_land(
+    session: zenoh.Session, keys: Keys, signer: CommandSigner | None, requested_by: str
+) -> None:
+    """Ask the follower's bridge to land (signed when a command key is in use)."""
+    request = encode(OperatorRequest(stamp=time.time(), follower="follower", action="land",
+                                     requested_by=requested_by))
+    session.put(keys.operator("follower"), request, encoding=encoding_for(OperatorRequest),
+                attachment=signer.tag(OperatorRequest.schema_id(), request) if signer else None)
+
+
 def _bridge_phase(view: LiveView) -> str:
     detail = view.bridge_detail
     return detail.split()[0].removeprefix("phase=") if detail.startswith("phase=") else "?"
@@ -243,20 +253,7 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
         scheduler.close()
         facts["faults"] = scheduler.summary()
         if args.land and "error" not in facts:
-            request = encode(
-                OperatorRequest(
-                    stamp=time.time(),
-                    follower="follower",
-                    action="land",
-                    requested_by="safefollow run",
-                )
-            )
-            session.put(
-                keys.operator("follower"),
-                request,
-                encoding=encoding_for(OperatorRequest),
-                attachment=signer.tag(OperatorRequest.schema_id(), request),
-            )
+            request_land(session, keys, signer, "safefollow run")
             land_deadline = time.monotonic() + LAND_DEADLINE_S
             while time.monotonic() < land_deadline and not stop.is_set():
                 with view.lock:

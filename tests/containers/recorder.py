@@ -26,7 +26,7 @@ from typing import Any
 import zenoh
 from pydantic import BaseModel, ConfigDict
 
-from schemas import OperatorRequest, ServiceStatus, VehicleState, encode, encoding_for
+from schemas import ServiceStatus, VehicleState
 from schemas.keys import Keys
 from services.run.flight import (
     LAND_DEADLINE_S,
@@ -35,6 +35,7 @@ from services.run.flight import (
     _bridge_phase,
     _subscribe_view,
     analyse,
+    request_land,
 )
 from services.run.recorder import McapRecorder, read_recording
 from services.runtime import RuntimeSettings, load_config
@@ -112,20 +113,7 @@ def fly(args: argparse.Namespace, out: Path, settings: RuntimeSettings) -> dict[
             facts["error"] = "stopped by signal"
         facts["follow_end_unix"] = time.time()
         if args.land and "error" not in facts:
-            request = encode(
-                OperatorRequest(
-                    stamp=time.time(),
-                    follower="follower",
-                    action="land",
-                    requested_by="container recorder",
-                )
-            )
-            session.put(
-                keys.operator("follower"),
-                request,
-                encoding=encoding_for(OperatorRequest),
-                attachment=signer.tag(OperatorRequest.schema_id(), request) if signer else None,
-            )
+            request_land(session, keys, signer, "container recorder")
             land_deadline = time.monotonic() + LAND_DEADLINE_S
             while time.monotonic() < land_deadline and not stop.is_set():
                 with view.lock:
