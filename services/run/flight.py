@@ -134,6 +134,26 @@ def request_land(
                 attachment=signer.tag(OperatorRequest.schema_id(), request) if signer else None)
 
 
+def land_and_wait(
+    session: zenoh.Session,
+    keys: Keys,
+    signer: CommandSigner | None,
+    view: LiveView,
+    stop: threading.Event,
+    requested_by: str,
+) -> bool:
+    """Ask the bridge to land; True once it reports ``landed`` (within LAND_DEADLINE_S)."""
+    request_land(session, keys, signer, requested_by)
+    deadline = time.monotonic() + LAND_DEADLINE_S
+    while time.monotonic() < deadline and not stop.is_set():
+        with view.lock:
+            if _bridge_phase(view) == "landed":
+                return True
+        stop.wait(0.2)
+    with view.lock:
+        return _bridge_phase(view) == "landed"
+
+
 def _bridge_phase(view: LiveView) -> str:
     detail = view.bridge_detail
     return detail.split()[0].removeprefix("phase=") if detail.startswith("phase=") else "?"
@@ -253,15 +273,7 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
         scheduler.close()
         facts["faults"] = scheduler.summary()
         if args.land and "error" not in facts:
-            request_land(session, keys, signer, "safefollow run")
-            land_deadline = time.monotonic() + LAND_DEADLINE_S
-            while time.monotonic() < land_deadline and not stop.is_set():
-                with view.lock:
-                    if _bridge_phase(view) == "landed":
-                        break
-                stop.wait(0.2)
-            with view.lock:
-                facts["landed"] = _bridge_phase(view) == "landed"
+            facts["landed"] = land_and_wait(session, keys, signer, view, stop, "safefollow run")
         with view.lock:
             facts["statuses"] = {k: v.model_dump(mode="json") for k, v in view.statuses.items()}
             facts["first_flying_unix"] = view.first_flying_unix

@@ -29,13 +29,12 @@ from pydantic import BaseModel, ConfigDict
 from schemas import ServiceStatus, VehicleState
 from schemas.keys import Keys
 from services.run.flight import (
-    LAND_DEADLINE_S,
     SETTLE_S,
     LiveView,
     _bridge_phase,
     _subscribe_view,
     analyse,
-    request_land,
+    land_and_wait,
 )
 from services.run.recorder import McapRecorder, read_recording
 from services.runtime import RuntimeSettings, load_config
@@ -113,15 +112,8 @@ def fly(args: argparse.Namespace, out: Path, settings: RuntimeSettings) -> dict[
             facts["error"] = "stopped by signal"
         facts["follow_end_unix"] = time.time()
         if args.land and "error" not in facts:
-            request_land(session, keys, signer, "container recorder")
-            land_deadline = time.monotonic() + LAND_DEADLINE_S
-            while time.monotonic() < land_deadline and not stop.is_set():
-                with view.lock:
-                    if _bridge_phase(view) == "landed":
-                        break
-                stop.wait(0.2)
-            with view.lock:
-                facts["landed"] = _bridge_phase(view) == "landed"
+            facts["landed"] = land_and_wait(session, keys, signer, view, stop,
+                                            "container recorder")
             log(f"landed: {facts['landed']}")
         with view.lock:
             facts["statuses"] = {k: v.model_dump(mode="json") for k, v in view.statuses.items()}
