@@ -24,6 +24,7 @@ from pymavlink import mavutil
 
 from schemas import OperatorRequest, SafeCommand, ServiceState, StateSource, VehicleState
 from schemas.keys import check_chunk
+from services.mavlink_bridge.clock import BootClock
 from services.mavlink_bridge.core import (
     HOLD,
     LANDED_IN_AIR,
@@ -93,28 +94,6 @@ def open_connection(cfg: BridgeServiceConfig) -> Any:
         # one stray datagram does not buy a copy of the setpoint stream for ever.
         udp_timeout=2,
     )
-
-
-class BootClock:
-    """Maps the autopilot's ``time_boot_ms`` to Unix time.
-
-    The offset is the smallest (receive time - boot time) seen: the link's latency floor, so
-    a stamp says when the autopilot measured, not when we heard it. Reset when PX4 reboots.
-    """
-
-    def __init__(self) -> None:
-        self._offset_s: float | None = None
-        self._last_boot_s = -1.0
-
-    def to_unix(self, time_boot_ms: int, received_unix_s: float) -> float:
-        boot_s = time_boot_ms / 1000.0
-        if boot_s + 1.0 < self._last_boot_s:  # the autopilot rebooted
-            self._offset_s = None
-        self._last_boot_s = boot_s
-        offset = received_unix_s - boot_s
-        if self._offset_s is None or offset < self._offset_s:
-            self._offset_s = offset
-        return boot_s + self._offset_s
 
 
 class MavlinkBridge:
@@ -346,6 +325,7 @@ class MavlinkBridge:
             {f"e2e_latency_{name}_us": v for name, v in self.latency.summary_us().items()}
         )
         gauges["setpoint_max_gap_ms"] = int(self._max_gap_s * 1000)
+        gauges.update(self._boot_clock.status())
         self.rt.set_gauges(gauges)
 
     def close(self) -> None:
