@@ -112,3 +112,14 @@ services:
     depends_on:
       safety-filter: {condition: service_healthy}
       sim: {condition: service_healthy}
+
+  # Live view for Foxglove (read-only: subscribes, publishes nothing). Off by default:
+  # `docker compose --profile view up`, or `COMPOSE_PROFILES=view safefollow up`. Then open
+  # ws://localhost:${VIEW_PORT:-8765} in Foxglove with deploy/foxglove/safefollow-layout.json.
+  view:
+    <<: *service
+    profiles: ["view"]
+    command: ["safefollow", "view", "--host", "${VIEW_HOST:-0.0.0.0}", "--port", "${VIEW_PORT:-8765}"]
+    ports: ["${VIEW_PORT:-8765}:${VIEW_PORT:-8765}"]
+    depends_on:
+      router: {condition: service_healthy}

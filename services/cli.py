@@ -38,12 +38,17 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("services.run.flight:run_main", "fly a scenario with every service as a process"),
     "up": ("services.run.flight:up_main", "start the stack (deploy/compose.yaml) as processes"),
     "sweep": ("services.lockstep.sweep:main", "lock-step evaluation: alpha, latency, montecarlo"),
+    "falsify": (
+        "services.lockstep.falsify:main",
+        "CMA-ES adversary: the target track that brings the follower closest",
+    ),
     "keys": ("services.tools_cli:keys_main", "make a command-signing key for a deployment"),
     "fault": ("services.run.faults:fault_main", "inject a fault into a running stack"),
     "bench": ("tools.bench:main", "benchmarks: qp, codec, hop, e2e, scale, lockstep"),
     "source": ("services.tools_cli:source_main", "get or set a follower's localisation source"),
     "echo": ("services.tools_cli:echo_main", "print decoded messages under a key expression"),
     "alive": ("services.tools_cli:alive_main", "list live service instances (liveliness)"),
+    "view": ("services.view.service:main", "serve the running stack to Foxglove (read-only)"),
 }
 
 

@@ -99,8 +99,14 @@ def load_stack(path: Path, env: Mapping[str, str]) -> list[ServiceSpec]:
     if not isinstance(raw, dict) or not isinstance(raw.get("services"), dict):
         raise ConfigError(f"compose file {str(path)!r} has no 'services' mapping")
     full_env = {**LOCAL_DEFAULTS, **env}
+    # Compose profiles as docker compose reads them: a service with profiles runs only when
+    # one is active (COMPOSE_PROFILES), so optional services (the view) are off by default.
+    active = set(filter(None, full_env.get("COMPOSE_PROFILES",
+                                           os.environ.get("COMPOSE_PROFILES", "")).split(",")))
     specs = []
     for name, svc in raw["services"].items():
+        if isinstance(svc, dict) and svc.get("profiles") and not active & set(svc["profiles"]):
+            continue
         svc = interpolate(svc, full_env)
         command = svc.get("command")
         if not isinstance(command, list) or not command:

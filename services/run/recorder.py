@@ -3,6 +3,11 @@ opens it), and read a recording back for metrics.
 
 Payloads that do not decode are recorded too, on ``/rejected`` as raw bytes, so a recording
 shows what was refused as well as what was used.
+
+The recording carries the live view's scene too: every decoded message also goes through the
+view's pure core (``services.view.core``) and what it returns is written beside the messages
+(``/view/scene``, ``/view/tf`` as Foxglove protobuf, ``/view/filter``, ``/view/source`` as
+JSON), so a recording opened in Foxglove shows what ``safefollow view`` showed.
 """
 
 from __future__ import annotations
@@ -23,6 +28,15 @@ from mcap.writer import CompressionType, Writer
 from schemas.codec import PayloadError, decode_any
 from schemas.export import render
 from schemas.models import ALL_MESSAGES, Message
+from services.view.core import (
+    ViewConfig,
+    ViewCore,
+    ViewOutput,
+    ViewTopic,
+    encode_output,
+    foxglove_schema_name,
+    json_schema,
+)
 
 _BY_ID = {m.schema_id(): m for m in ALL_MESSAGES}
 
@@ -30,8 +44,16 @@ _BY_ID = {m.schema_id(): m for m in ALL_MESSAGES}
 class McapRecorder:
     """Subscribe to ``key_expr`` and write every sample to ``path`` (thread-safe)."""
 
-    def __init__(self, path: Path, session: zenoh.Session, key_expr: str) -> None:
+    def __init__(
+        self,
+        path: Path,
+        session: zenoh.Session,
+        key_expr: str,
+        view: ViewConfig | None = None,
+    ) -> None:
         self.path = path
+        self.view = ViewCore(view or ViewConfig(prefix=key_expr.removesuffix("/**")))
+        self._view_channels: dict[ViewTopic, int] = {}
         self._fh = path.open("wb")
         self._writer = Writer(self._fh, compression=CompressionType.NONE)
         self._writer.start(profile="", library="safefollow")
@@ -57,6 +79,32 @@ class McapRecorder:
             )
         return self._channels[(key, sid)]
 
+    def _view_channel(self, topic: ViewTopic, sample: object) -> int:
+        if topic not in self._view_channels:
+            schema = json_schema(topic)
+            if schema is not None:
+                sid = self._writer.register_schema(
+                    foxglove_schema_name(topic), "jsonschema", json.dumps(schema).encode()
+                )
+                encoding = "json"
+            else:
+                fx = type(sample).get_schema()  # type: ignore[attr-defined]
+                sid = self._writer.register_schema(fx.name, fx.encoding, bytes(fx.data))
+                encoding = "protobuf"
+            self._view_channels[topic] = self._writer.register_channel(
+                topic.value, encoding, sid
+            )
+        return self._view_channels[topic]
+
+    def _write_view(self, outputs: list[ViewOutput], now_ns: int) -> None:
+        for out in outputs:
+            ch = self._view_channel(out.topic, out.message)
+            self._seq[ch] += 1
+            self._writer.add_message(
+                ch, now_ns, encode_output(out), int(out.stamp_s * 1e9), self._seq[ch]
+            )
+            self.counts[out.topic.value] += 1
+
     def _on_sample(self, sample: zenoh.Sample) -> None:
         now_ns = time.time_ns()
         payload = sample.payload.to_bytes()
@@ -78,6 +126,10 @@ class McapRecorder:
             stamp_ns = int(message.stamp * 1e9)
             self._writer.add_message(ch, now_ns, data, stamp_ns, self._seq[ch])
             self.counts[message.SCHEMA_NAME] += 1
+            try:
+                self._write_view(self.view.on_message(key, message), now_ns)
+            except Exception:  # the scene is for people; the record of messages must go on
+                self.counts["view_errors"] += 1
 
     def close(self) -> None:
         self._sub.undeclare()
