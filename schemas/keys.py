@@ -10,6 +10,8 @@ No other file spells a key by hand: services, tools and tests call :class:`Keys`
 | ``<p>/<follower>/cmd/desired`` | VelocityCommand |
 | ``<p>/<follower>/cmd/safe`` | SafeCommand |
 | ``<p>/<follower>/telemetry`` | VehicleState from the autopilot |
+| ``<p>/<follower>/origin`` | GeoOrigin of the autopilot's local frame |
+| ``<p>/<follower>/autopilot/params`` | AutopilotParams read from the autopilot |
 | ``<p>/<follower>/status/<service>`` | ServiceStatus |
 | ``<p>/config/<follower>/localisation`` | SourceSelection (put / query) |
 | ``<p>/<follower>/operator`` | OperatorRequest (land / follow / hold, to the bridge) |
@@ -83,6 +85,12 @@ class Keys:
 
     def telemetry(self, follower: str) -> str:
         return f"{self.prefix}/{_vehicle(follower, allow_wildcard=True)}/telemetry"
+
+    def origin(self, follower: str) -> str:
+        return f"{self.prefix}/{_vehicle(follower, allow_wildcard=True)}/origin"
+
+    def autopilot_params(self, follower: str) -> str:
+        return f"{self.prefix}/{_vehicle(follower, allow_wildcard=True)}/autopilot/params"
 
     def status(self, follower: str, service: str) -> str:
         f = _vehicle(follower, allow_wildcard=True)

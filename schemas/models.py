@@ -255,6 +255,46 @@ class FaultCommand(Message):
     jitter_s: NonNegFloat = Field(default=0.0, le=60.0, description="random extra delay")
 
 
+class OriginSource(StrEnum):
+    GPS_GLOBAL_ORIGIN = "gps_global_origin"  # the estimator's local-frame origin
+    HOME_POSITION = "home_position"  # home minus its local position: the same origin
+
+
+class GeoOrigin(Message):
+    """Where the autopilot's local NED frame is on the Earth, as the autopilot reports it
+    (published by the MAVLink bridge; the simulator converts true states against it)."""
+
+    SCHEMA_NAME: ClassVar[str] = "GeoOrigin"
+
+    vehicle: Name
+    latitude_deg: float = Field(ge=-90.0, le=90.0, allow_inf_nan=False)
+    longitude_deg: float = Field(ge=-180.0, le=180.0, allow_inf_nan=False)
+    altitude_amsl_m: float = Field(ge=-1000.0, le=20000.0, allow_inf_nan=False)
+    source: OriginSource
+    home_ned_m: Vec3 | None = Field(default=None, description="home in the local frame, if known")
+
+
+class ParamPolicy(StrEnum):
+    SET = "set"  # set the required values, then verify by reading back
+    WARN = "warn"  # report a difference, fly anyway
+    REFUSE = "refuse"  # do not take off while a required value differs
+
+
+class AutopilotParams(Message):
+    """The autopilot's safety-relevant parameters as read back over MAVLink (bridge)."""
+
+    SCHEMA_NAME: ClassVar[str] = "AutopilotParams"
+
+    vehicle: Name
+    values: dict[Name, FiniteFloat] = Field(default_factory=dict, max_length=64)
+    policy: ParamPolicy
+    complete: bool = Field(description="every parameter asked for was read")
+    verified: bool = Field(description="every required value is what the autopilot holds")
+    problems: tuple[Annotated[str, StringConstraints(max_length=128)], ...] = Field(
+        default=(), max_length=64
+    )
+
+
 ALL_MESSAGES: tuple[type[Message], ...] = (
     VehicleState,
     PoseEstimate,
@@ -265,4 +305,6 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     SourceSelection,
     OperatorRequest,
     FaultCommand,
+    GeoOrigin,
+    AutopilotParams,
 )

@@ -24,6 +24,7 @@ from pymavlink import mavutil
 
 from schemas import OperatorRequest, SafeCommand, ServiceState, StateSource, VehicleState
 from schemas.keys import check_chunk
+from schemas.models import GeoOrigin
 from services.mavlink_bridge.clock import BootClock
 from services.mavlink_bridge.core import (
     HOLD,
@@ -38,6 +39,11 @@ from services.mavlink_bridge.core import (
     SafeVelocity,
     decode_px4_custom_mode,
 )
+from services.mavlink_bridge.frame import (
+    Origin,
+    origin_from_gps_global_origin,
+    origin_from_home_position,
+)
 from services.runtime import RuntimeSettings, ServiceRuntime, load_config
 from services.runtime.args import runtime_overrides, service_parser
 from services.runtime.stats import LatencyStats
@@ -48,6 +54,11 @@ mavlink = mavutil.mavlink
 TYPE_MASK_VELOCITY_ONLY = 0x0DC7
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 STATUSTEXT_KEEP = 20
+MAV_CMD_REQUEST_MESSAGE = 512
+MSG_ID_GPS_GLOBAL_ORIGIN = 49
+MSG_ID_HOME_POSITION = 242
+# PX4 sends GPS_GLOBAL_ORIGIN only on request; ask again this often (it moves on an EKF reset).
+ORIGIN_REQUEST_EVERY_S = 5.0
 
 _LANDED_NAMES = {
     LANDED_ON_GROUND: "on_ground",
@@ -117,6 +128,10 @@ class MavlinkBridge:
         self._last_setpoint_mono: float | None = None
         keys = rt.keys
         self._telemetry = rt.publisher(keys.telemetry(cfg.follower), VehicleState)
+        self._origin_pub = rt.publisher(keys.origin(cfg.follower), GeoOrigin)
+        self._origin: Origin | None = None
+        self._origin_seq = 0
+        self._origin_requested_mono = -math.inf
         # Only the safety filter may steer: with a command key configured, anything on
         # cmd/safe or operator without a valid tag is refused and counted.
         self._cmd = rt.mailbox(keys.cmd_safe(cfg.follower), SafeCommand, authenticated=True)
@@ -228,9 +243,34 @@ class MavlinkBridge:
                 self._attitude = values
         elif kind == "LOCAL_POSITION_NED":
             self._on_local_position(msg)
+        elif kind == "GPS_GLOBAL_ORIGIN":
+            origin = origin_from_gps_global_origin(msg.latitude, msg.longitude, msg.altitude)
+            if origin is not None:
+                self._set_origin(origin)
+        elif kind == "HOME_POSITION":
+            home = self._origin.home_ned_m if self._origin is not None else None
+            origin = origin_from_home_position(
+                msg.latitude, msg.longitude, msg.altitude, msg.x, msg.y, msg.z
+            )
+            if origin is not None and (
+                self._origin is None or self._origin.source is origin.source
+            ):
+                self._set_origin(origin)
+            elif origin is not None and home != origin.home_ned_m:
+                self._set_origin(
+                    Origin(
+                        self._origin.latitude_deg,
+                        self._origin.longitude_deg,
+                        self._origin.altitude_amsl_m,
+                        self._origin.source,
+                        origin.home_ned_m,
+                    )
+                )
         elif kind == "COMMAND_ACK":
             self.sm.on_ack(int(msg.command), int(msg.result))
-            if msg.result not in (mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_IN_PROGRESS):
+            if msg.command == MAV_CMD_REQUEST_MESSAGE:
+                self.rt.count(f"request_message.result{int(msg.result)}")
+            elif msg.result not in (mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_IN_PROGRESS):
                 self.rt.log.warning("command %d refused: result %d", msg.command, msg.result)
         elif kind == "STATUSTEXT":
             text = str(msg.text).rstrip("\x00")
@@ -239,6 +279,51 @@ class MavlinkBridge:
             with self._view_lock:
                 self.view.statustexts.append(text)
                 del self.view.statustexts[:-STATUSTEXT_KEEP]
+
+    def _set_origin(self, origin: Origin) -> None:
+        old = self._origin
+        if old is None or (old.latitude_deg, old.longitude_deg, old.altitude_amsl_m) != (
+            origin.latitude_deg,
+            origin.longitude_deg,
+            origin.altitude_amsl_m,
+        ):
+            self.rt.log.info(
+                "autopilot's local origin %.7f %.7f %.2f m AMSL (%s)",
+                origin.latitude_deg,
+                origin.longitude_deg,
+                origin.altitude_amsl_m,
+                origin.source.value,
+            )
+            self.rt.count("origin.changes")
+        self._origin = origin
+        self.publish_origin()
+
+    def publish_origin(self) -> None:
+        o = self._origin
+        if o is None:
+            return
+        self._origin_seq += 1
+        self._origin_pub.put(
+            GeoOrigin(
+                stamp=time.time(),
+                seq=self._origin_seq,
+                vehicle=self.cfg.follower,
+                latitude_deg=o.latitude_deg,
+                longitude_deg=o.longitude_deg,
+                altitude_amsl_m=o.altitude_amsl_m,
+                source=o.source,
+                home_ned_m=o.home_ned_m,
+            )
+        )
+
+    def request_origin(self, now_mono: float) -> None:
+        """Ask for GPS_GLOBAL_ORIGIN (and HOME_POSITION until either came)."""
+        if now_mono - self._origin_requested_mono < ORIGIN_REQUEST_EVERY_S:
+            return
+        self._origin_requested_mono = now_mono
+        self.send_command(MAV_CMD_REQUEST_MESSAGE, (MSG_ID_GPS_GLOBAL_ORIGIN, 0, 0, 0, 0, 0, 0))
+        if self._origin is None:
+            self.send_command(MAV_CMD_REQUEST_MESSAGE, (MSG_ID_HOME_POSITION, 0, 0, 0, 0, 0, 0))
 
     def _on_local_position(self, msg: Any) -> None:
         position = (msg.x, msg.y, msg.z)
@@ -359,6 +444,9 @@ def main(argv: Sequence[str]) -> int:
                 if tick.now_mono_s - last_heartbeat >= 1.0:
                     bridge.send_heartbeat()
                     bridge.publish_counters()
+                    bridge.publish_origin()
+                    if bridge.view.heartbeat_mono_s > -math.inf:
+                        bridge.request_origin(tick.now_mono_s)
                     last_heartbeat = tick.now_mono_s
                 try:
                     bridge.tick(tick.now_mono_s)

@@ -5,10 +5,21 @@ follower's vehicle model behind a PX4-faithful MAVLink endpoint (separate system
 ports per pair), and publishes ``truth`` of both vehicles on zenoh at ``truth_rate_hz``.
 
 The trajectory clock starts when the follower is ready to follow — armed, in the air, in
-OFFBOARD and within ``start_tolerance_m`` of the scenario's follow altitude — so every run
-scores the same manoeuvre however long arming and take-off took. Until then the target hovers
-at its start point; after the trajectory ends it holds its last state. The target's
-``VehicleState.mode`` says which: ``waiting``, ``flying``, ``finished``.
+OFFBOARD and at the scenario's follow altitude above its take-off point *by the autopilot's own
+estimate* (within ``start_tolerance_m``: the bridge climbs by that estimate, which differs from
+the truth by metres on real PX4) — so every run scores the same manoeuvre however long arming
+and take-off took. Until then the target hovers at its start point; after the trajectory ends
+it holds its last state. The target's ``VehicleState.mode`` says which: ``waiting``,
+``flying``, ``finished``.
+
+The target is placed relative to where the follower really is: the trajectory's frame is
+anchored so the scenario's follower start point is the follower's true position (horizontally
+while it climbs, in 3-D once it is ready), and frozen when the target starts to fly.
+
+With an external autopilot the follower's true state (HIL_STATE_QUATERNION, geodetic) is
+converted to NED against the origin of the autopilot's own local frame, as the MAVLink bridge
+reads it from the autopilot (GPS_GLOBAL_ORIGIN or HOME_POSITION, key ``origin``): never a
+constant home.
 """
 
 from __future__ import annotations
@@ -28,11 +39,17 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from schemas import ServiceState, StateSource, VehicleState
 from schemas.keys import check_chunk
+from schemas.models import GeoOrigin
 from services.runtime import Mailbox, RuntimeSettings, ServiceRuntime, load_config
 from services.runtime.args import runtime_overrides, service_parser
 from services.sim.autopilot import AutopilotConfig, FlightMode, Px4AutopilotCore
 from services.sim.mavlink_endpoint import MavlinkUdpEndpoint
-from services.sim.trajectories import SCENARIOS, Trajectory, make_trajectory
+from services.sim.trajectories import (
+    FOLLOWER_START_NED_M,
+    SCENARIOS,
+    Trajectory,
+    make_trajectory,
+)
 from services.sim.vehicle import MulticopterModel, WindModel
 
 log = logging.getLogger("safefollow.sim")
@@ -71,9 +88,9 @@ class SimConfig(BaseModel):
         description="external mode: MAVLink link carrying the follower's true state as "
         "HIL_STATE_QUATERNION (PX4 SIH's display port); without it, telemetry is used",
     )
-    home_lat_deg: float = Field(47.397742, ge=-90, le=90, description="PX4 SITL default home")
-    home_lon_deg: float = Field(8.545594, ge=-180, le=180)
-    home_alt_amsl_m: float = Field(488.0)
+    telemetry_fresh_s: float = Field(
+        0.5, gt=0.0, le=10.0, description="autopilot telemetry older than this is not used"
+    )
     runtime: RuntimeSettings = RuntimeSettings()
 
     @field_validator("scenario")
@@ -122,6 +139,7 @@ class TargetClock:
         self.t0_mono: float | None = None
 
     def update(self, now_mono: float, follower_ready: bool, altitude_m: float) -> None:
+        """``altitude_m``: above the follower's take-off point, as the bridge measures it."""
         if self.t0_mono is not None:
             return
         if follower_ready and abs(altitude_m - self._alt) <= self._tol:
@@ -146,6 +164,29 @@ class Pair:
     endpoint: MavlinkUdpEndpoint | None  # None: the follower is flown by an external autopilot
     clock: TargetClock
     offset_ned_m: np.ndarray  # the pair's home in the world frame
+    # The trajectory's frame in the world: FOLLOWER_START_NED_M + anchor is where the follower
+    # is; follows the follower until the target flies, then frozen.
+    anchor_ned_m: np.ndarray | None = None
+    takeoff_altitude_m: float | None = None  # estimate (or truth) altitude while on the ground
+
+    def update_anchor(self, f: FollowerReading, ready: bool) -> None:
+        if self.clock.t0_mono is not None:
+            return
+        anchor = np.asarray(f.position_ned_m, float) - np.asarray(FOLLOWER_START_NED_M)
+        if not ready:  # climbing: follow horizontally, keep the scenario's altitude
+            anchor[2] = self.offset_ned_m[2]
+        self.anchor_ned_m = anchor
+
+    def target_offset_ned_m(self) -> np.ndarray:
+        return self.offset_ned_m if self.anchor_ned_m is None else self.anchor_ned_m
+
+    def altitude_above_takeoff_m(self, f: FollowerReading) -> float:
+        """The follower's height above where it took off, by the autopilot's estimate when
+        there is one (what the bridge climbs by), else by the truth."""
+        alt = f.estimate_altitude_m if f.estimate_altitude_m is not None else f.true_altitude_m
+        if f.landed and not f.armed:
+            self.takeoff_altitude_m = alt
+        return alt - (self.takeoff_altitude_m if self.takeoff_altitude_m is not None else 0.0)
 
 
 @dataclass(frozen=True)
@@ -161,9 +202,27 @@ class FollowerReading:
     offboard: bool
     landed: bool
     source: StateSource
+    estimate_altitude_m: float | None = None  # the autopilot's own (telemetry), if fresh
+
+    @property
+    def true_altitude_m(self) -> float:
+        return -float(self.position_ned_m[2])
 
 
-def read_internal(endpoint: MavlinkUdpEndpoint) -> FollowerReading:
+def fresh_estimate_altitude(
+    telemetry: Mailbox[VehicleState] | None, fresh_s: float
+) -> float | None:
+    if telemetry is None:
+        return None
+    tel, arrival = telemetry.get_with_arrival()
+    if tel is None or time.monotonic() - arrival > fresh_s:
+        return None
+    return -float(tel.position_ned_m[2])
+
+
+def read_internal(
+    endpoint: MavlinkUdpEndpoint, estimate_altitude_m: float | None = None
+) -> FollowerReading:
     truth, status = endpoint.call_locked(lambda core: (core.vehicle.state, core.status()))
     return FollowerReading(
         truth.position_ned_m,
@@ -175,6 +234,7 @@ def read_internal(endpoint: MavlinkUdpEndpoint) -> FollowerReading:
         status.mode is FlightMode.OFFBOARD,
         truth.landed,
         StateSource.SIM,
+        estimate_altitude_m,
     )
 
 
@@ -182,37 +242,56 @@ class ExternalFollower:
     """Target-only mode: the follower is flown by an external autopilot.
 
     Its true state comes from HIL_STATE_QUATERNION on ``follower_state`` when present (PX4's
-    SIH sends it on UDP 19410); otherwise from the autopilot's own telemetry on zenoh, marked
-    ``source=autopilot`` so nobody mistakes it for ground truth.
+    SIH sends it on UDP 19410), converted to NED against the autopilot's own local-frame
+    origin (``origin``, from the bridge); until that origin is known, and without HIL state,
+    from the autopilot's own telemetry on zenoh, marked ``source=autopilot`` so nobody
+    mistakes it for ground truth.
     """
 
-    def __init__(self, cfg: SimConfig, telemetry: Mailbox[VehicleState]) -> None:
+    def __init__(
+        self,
+        cfg: SimConfig,
+        telemetry: Mailbox[VehicleState],
+        origin: Mailbox[GeoOrigin],
+    ) -> None:
         os.environ.setdefault("MAVLINK20", "1")
         from pymavlink import mavutil
 
         self._cfg = cfg
         self._telemetry = telemetry
+        self._origin = origin
         self._conn = mavutil.mavlink_connection(cfg.follower_state, robust_parsing=True)
         self._lock = threading.Lock()
         self._hil: tuple[float, np.ndarray, np.ndarray, np.ndarray, tuple[float, ...]] | None = None
+        self.counters = {"hil.rx": 0, "hil.without_origin": 0, "hil.bad": 0, "origin.changes": 0}
+        self._origin_used: tuple[float, float, float] | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._read, name="hil-state", daemon=True)
         self._thread.start()
 
+    def origin(self) -> tuple[float, float, float] | None:
+        o = self._origin.get()
+        if o is None or o.vehicle != self._cfg.follower:
+            return None
+        return (o.latitude_deg, o.longitude_deg, o.altitude_amsl_m)
+
     def _read(self) -> None:
-        cfg = self._cfg
         while not self._stop.is_set():
             try:
                 msg = self._conn.recv_match(type="HIL_STATE_QUATERNION", blocking=True, timeout=0.1)
                 if msg is None:
                     continue
+                self.counters["hil.rx"] += 1
+                origin = self.origin()
+                if origin is None:
+                    self.counters["hil.without_origin"] += 1
+                    continue
+                if origin != self._origin_used:
+                    log.info("follower truth converted against the autopilot's origin %s", origin)
+                    self.counters["origin.changes"] += 1
+                    self._origin_used = origin
                 n, e, d = pymap3d.geodetic2ned(
-                    msg.lat / 1e7,
-                    msg.lon / 1e7,
-                    msg.alt / 1000.0,
-                    cfg.home_lat_deg,
-                    cfg.home_lon_deg,
-                    cfg.home_alt_amsl_m,
+                    msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1000.0, *origin
                 )
                 w, x, y, z = msg.attitude_quaternion
                 rpy = (
@@ -229,11 +308,18 @@ class ExternalFollower:
                 if all(np.all(np.isfinite(v)) for v in values):
                     with self._lock:
                         self._hil = (time.monotonic(), *values, rpy)
+                else:
+                    self.counters["hil.bad"] += 1
             except Exception as exc:  # a bad datagram must not end the world
+                self.counters["hil.bad"] += 1
                 log.warning("bad HIL state: %r", exc)
 
     def read(self) -> FollowerReading | None:
-        tel = self._telemetry.get()
+        tel, arrival = self._telemetry.get_with_arrival()
+        if tel is not None and time.monotonic() - arrival > self._cfg.telemetry_fresh_s:
+            estimate = None
+        else:
+            estimate = -float(tel.position_ned_m[2]) if tel is not None else None
         armed = bool(tel.armed) if tel is not None else False
         mode = (tel.mode or "unknown") if tel is not None else "unknown"
         landed = tel.landed_state != "in_air" if tel is not None else True
@@ -242,7 +328,7 @@ class ExternalFollower:
         if hil is not None and time.monotonic() - hil[0] < 0.5:
             _t, p, v, a, rpy = hil
             return FollowerReading(
-                p, v, a, rpy, armed, mode, mode == "OFFBOARD", landed, StateSource.SIM
+                p, v, a, rpy, armed, mode, mode == "OFFBOARD", landed, StateSource.SIM, estimate
             )
         if tel is None:
             return None
@@ -256,6 +342,7 @@ class ExternalFollower:
             mode == "OFFBOARD",
             landed,
             StateSource.AUTOPILOT,
+            estimate,
         )
 
     def close(self) -> None:
@@ -365,8 +452,11 @@ def main(argv: Sequence[str]) -> int:
         ]
         started: list[MavlinkUdpEndpoint] = []
         external = None
+        telemetry = [rt.mailbox(keys.telemetry(p.follower), VehicleState) for p in pairs]
         if cfg.follower_autopilot == "external":
-            external = ExternalFollower(cfg, rt.mailbox(keys.telemetry(cfg.follower), VehicleState))
+            external = ExternalFollower(
+                cfg, telemetry[0], rt.mailbox(keys.origin(cfg.follower), GeoOrigin)
+            )
         try:
             for p in pairs:
                 if p.endpoint is not None:
@@ -376,15 +466,17 @@ def main(argv: Sequence[str]) -> int:
             for seq, tick in enumerate(rt.every(cfg.truth_rate_hz), start=1):
                 now_unix = time.time()
                 phases = []
-                for p, (pub_f, pub_t) in zip(pairs, pubs, strict=True):
+                for p, (pub_f, pub_t), tel in zip(pairs, pubs, telemetry, strict=True):
+                    estimate = fresh_estimate_altitude(tel, cfg.telemetry_fresh_s)
                     f = (
-                        read_internal(p.endpoint)
+                        read_internal(p.endpoint, estimate)
                         if p.endpoint is not None
                         else (external.read() if external is not None else None)
                     )
                     if f is not None:
                         ready = f.armed and not f.landed and f.offboard
-                        p.clock.update(tick.now_mono_s, ready, -float(f.position_ned_m[2]))
+                        p.update_anchor(f, ready)
+                        p.clock.update(tick.now_mono_s, ready, p.altitude_above_takeoff_m(f))
                         pub_f.put(
                             VehicleState(
                                 stamp=now_unix,
@@ -409,7 +501,7 @@ def main(argv: Sequence[str]) -> int:
                             seq=seq,
                             vehicle=p.target,
                             source=StateSource.SIM,
-                            position_ned_m=_vec(sample.position_ned_m + p.offset_ned_m),
+                            position_ned_m=_vec(sample.position_ned_m + p.target_offset_ned_m()),
                             velocity_ned_mps=_vec(sample.velocity_ned_mps),
                             acceleration_ned_mps2=_vec(sample.acceleration_ned_mps2),
                             mode=phase,
@@ -417,7 +509,12 @@ def main(argv: Sequence[str]) -> int:
                         )
                     )
                 if seq % int(cfg.truth_rate_hz) == 0:
-                    rt.set_state(ServiceState.OK, "targets " + " ".join(phases[:8]))
+                    detail = "targets " + " ".join(phases[:8])
+                    if external is not None:
+                        rt.set_gauges(dict(external.counters))
+                        if external.origin() is None:
+                            detail += " (follower truth waits for the autopilot's origin)"
+                    rt.set_state(ServiceState.OK, detail)
         finally:
             for endpoint in started:
                 endpoint.stop(timeout_s=0.5)

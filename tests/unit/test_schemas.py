@@ -15,6 +15,8 @@ from hypothesis import strategies as st
 from schemas import (
     ALL_MESSAGES,
     FaultCommand,
+    FilterMode,
+    FilterParameters,
     FilterStatus,
     Keys,
     OperatorRequest,
@@ -35,6 +37,7 @@ from schemas import (
     encoding_for,
 )
 from schemas.export import JSON_DIR, expected_files
+from schemas.models import AutopilotParams, GeoOrigin, OriginSource, ParamPolicy
 from schemas.keys import InvalidKeyError
 
 finite = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False, allow_infinity=False)
@@ -87,7 +90,8 @@ STRATEGIES = {
     SafeCommand: st.builds(
         SafeCommand,
         stamp=stamps, seq=seqs, follower=names, velocity_ned_mps=vec3,
-        desired_velocity_ned_mps=vec3, filter_mode=names, status=st.sampled_from(FilterStatus),
+        desired_velocity_ned_mps=vec3, filter_mode=st.sampled_from(FilterMode), status=st.sampled_from(FilterStatus),
+        target_out_of_bounds=st.booleans(),
         h_m=finite, active_constraints=st.lists(st.text(max_size=64), max_size=8).map(tuple),
         solver_status=st.text(max_size=64), solve_time_us=nonneg,
         input_ages_s=st.dictionaries(names, nonneg, max_size=4), input_stamp=stamps,
@@ -98,6 +102,15 @@ STRATEGIES = {
         stamp=stamps, seq=seqs, service=names, instance=names,
         state=st.sampled_from(ServiceState), detail=st.text(max_size=100), uptime_s=nonneg,
         counters=st.dictionaries(st.text(max_size=20), st.integers(-(2**40), 2**40), max_size=5),
+        filter_parameters=st.none() | st.builds(
+            FilterParameters, mode=st.sampled_from(FilterMode),
+            d_min_m=st.floats(0.1, 100.0), alpha_per_s=st.floats(0.1, 10.0),
+            robust_alpha_per_s=st.floats(0.1, 10.0), k_sigma_pos=nonneg, k_sigma_vel=nonneg,
+            v_target_max_mps=st.floats(0.1, 50.0), a_target_max_mps2=st.floats(0.1, 50.0),
+            j_target_max_mps3=st.floats(0.1, 50.0), a_target_used_mps2=st.floats(0.1, 50.0),
+            target_out_of_bounds=st.booleans(), out_of_bounds_ticks=st.integers(0, 2**31),
+            v_target_seen_mps=nonneg, a_target_seen_mps2=nonneg,
+        ),
     ),
     FaultCommand: st.builds(
         FaultCommand, stamp=stamps, seq=seqs, service=names,
@@ -111,6 +124,18 @@ STRATEGIES = {
     SourceSelection: st.builds(
         SourceSelection, stamp=stamps, seq=seqs, follower=names, source=names,
         requested_by=st.text(max_size=128),
+    ),
+    GeoOrigin: st.builds(
+        GeoOrigin, stamp=stamps, seq=seqs, vehicle=names,
+        latitude_deg=st.floats(-90, 90), longitude_deg=st.floats(-180, 180),
+        altitude_amsl_m=st.floats(-1000, 20000), source=st.sampled_from(OriginSource),
+        home_ned_m=st.none() | vec3,
+    ),
+    AutopilotParams: st.builds(
+        AutopilotParams, stamp=stamps, seq=seqs, vehicle=names,
+        values=st.dictionaries(names, finite, max_size=12), policy=st.sampled_from(ParamPolicy),
+        complete=st.booleans(), verified=st.booleans(),
+        problems=st.lists(st.text(max_size=128), max_size=4).map(tuple),
     ),
 }
 
