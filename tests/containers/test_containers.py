@@ -64,7 +64,6 @@ def test_recorder_is_an_override_not_a_stack_service() -> None:
     assert "recorder" not in {s.name for s in load_stack(DEFAULT_COMPOSE, {})}
 
 
-@pytest.mark.e2e
 @pytest.mark.timeout(900)
 def test_compose_flies_a_scenario_in_containers(tmp_path: Path) -> None:
     out = tmp_path / "run"
@@ -83,7 +82,7 @@ def test_compose_flies_a_scenario_in_containers(tmp_path: Path) -> None:
     wall = time.monotonic() - t0
     tail = "\n".join(proc.stderr.splitlines()[-40:])
     if proc.returncode == EXIT_CANNOT_INSTALL:
-        pytest.skip(f"container engine cannot be installed here (apt-get failed):\n{tail}")
+        pytest.fail(f"container engine cannot be installed here (apt-get failed):\n{tail}")
     assert proc.returncode == 0, f"tools/containers.sh exited {proc.returncode}:\n{tail}"
     print(f"tools/containers.sh: {wall:.0f} s\n{(out / 'timings.txt').read_text()}")
 

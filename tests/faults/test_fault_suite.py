@@ -15,8 +15,6 @@ import pytest
 
 from tests.support import REPO
 
-pytestmark = pytest.mark.e2e
-
 D_MIN_M = 3.0
 # Recovery bounds (s after the fault ends). A killed service is restarted by the launcher
 # after 0.5 s and a Python service needs ~1.5-3 s to import and join zenoh on a loaded 2-core

@@ -43,8 +43,6 @@ from schemas import (
 )
 from tests.support import ServiceProcess, free_port, wait_for
 
-pytestmark = pytest.mark.e2e
-
 KEYS = Keys()
 M = TypeVar("M", bound=Message)
 

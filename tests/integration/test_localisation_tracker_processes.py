@@ -56,7 +56,7 @@ from services.localisation.service import MAX_SLEEP_S
 from services.tracker.kalman import TrackerConfig
 from tests.support import REPO, Collector, ServiceProcess, wait_for
 
-pytestmark = [pytest.mark.e2e, pytest.mark.timeout(90)]
+pytestmark = pytest.mark.timeout(90)
 
 KEYS = Keys()
 TARGET = "target"

@@ -14,13 +14,9 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-import pytest
-
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
-
-pytestmark = pytest.mark.e2e
 
 REPO = Path(__file__).resolve().parents[2]
 VEL_ONLY_MASK = 0x0DC7
@@ -211,7 +207,7 @@ def test_sigterm_exits_zero_within_one_second() -> None:
 
 
 def test_mavsdk_offboard_and_loss() -> None:
-    mavsdk = pytest.importorskip("mavsdk")
+    import mavsdk
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityNedYaw

@@ -29,8 +29,6 @@ from pymavlink.dialects.v20 import common as mavlink2
 from schemas import Keys, VehicleState, decode
 from tests.support import ServiceProcess, free_port, wait_for
 
-pytestmark = pytest.mark.e2e
-
 KEYS = Keys()
 MAIN_OFFBOARD = 6
 
@@ -194,7 +192,6 @@ def test_sim_publishes_truth_of_both_vehicles_at_100_hz(
 def test_mavsdk_flies_the_sim_and_offboard_loss_fails_safe(
     tmp_path: Path, zenoh_endpoint: str, truth: TruthWatch
 ) -> None:
-    pytest.importorskip("mavsdk")
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityNedYaw

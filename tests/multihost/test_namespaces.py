@@ -44,7 +44,7 @@ from tests.multihost.netns import (
     check_available,
 )
 
-pytestmark = [pytest.mark.e2e, pytest.mark.timeout(240)]
+pytestmark = pytest.mark.timeout(240)
 
 CONFIG = REPO / "deploy" / "zenoh" / "clients-via-router.toml"
 HOSTS = {"ground": 10, "vehicle": 20, "sensing": 30}
@@ -194,7 +194,7 @@ def network() -> Any:
     try:
         check_available()
     except NetnsUnavailableError as exc:
-        pytest.skip(f"multi-host test needs network namespaces: {exc}")
+        pytest.fail(f"multi-host test needs network namespaces (root, iproute2): {exc}")
     net = Network(HOSTS)
     try:
         net.create()

@@ -17,6 +17,9 @@ SEEDS = int(os.environ.get("SAFEFOLLOW_MC_SEEDS", "100"))
 D_MIN_M = 3.0
 
 
+pytestmark = pytest.mark.montecarlo
+
+
 @pytest.mark.parametrize("source", ["gps", "mocap", "uips"])
 def test_that_robust_mode_never_violates_d_min_over_many_erratic_targets(source: str) -> None:
     jobs = [Job(f"robust/{source}/{seed}", "erratic",
