@@ -16,5 +16,14 @@ fi
 cd "$repo"
 echo "== ruff check" >&2
 ruff check .
+if [ -z "${SAFEFOLLOW_PX4_SITL:-}" ]; then
+  {
+    echo "!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!"
+    echo "!!! SAFEFOLLOW_PX4_SITL is not set: the PX4 tier (tests/px4, real PX4 SITL) cannot"
+    echo "!!! run, and pytest will stop with an error while it is selected. Point it at the"
+    echo "!!! px4-sitl folder (start.sh, bin/px4), or pass -m \"not px4\" to run without it."
+    echo "!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!"
+  } >&2
+fi
 echo "== pytest" >&2
 exec python -m pytest "$@"
