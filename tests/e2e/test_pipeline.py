@@ -86,29 +86,26 @@ def test_that_the_full_flight_lands_at_the_end(landed_run: tuple[Path, dict]) ->
 def test_that_the_html_report_renders_with_every_image_in_a_real_browser(
     landed_run: tuple[Path, dict],
 ) -> None:
-    from selenium import webdriver
-    from selenium.webdriver.chrome.options import Options
-    from selenium.webdriver.chrome.service import Service
+    """The report of a real flight in headless Chromium: every image loads, the first line is
+    the verdict (recomputed here from metrics.json), and there is no raw JSON."""
+    from tests.support.browser import chromium
 
-    out, _ = landed_run
-    options = Options()
-    options.binary_location = "/usr/bin/chromium"
-    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
-                 "--no-first-run", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync"):
-        options.add_argument(flag)
-    driver = webdriver.Chrome(service=Service("/usr/bin/chromedriver"), options=options)
-    try:
-        driver.set_page_load_timeout(30)
+    out, metrics = landed_run
+    with chromium() as driver:
         driver.get((out / "report.html").as_uri())
         images = driver.execute_script(
             "return Array.from(document.images).map(i => [i.src, i.complete, i.naturalWidth]);"
         )
-        assert len(images) == 4, images
-        assert all(complete and width > 100 for _src, complete, width in images), images
-        assert "min_distance" in driver.page_source
-    finally:
-        driver.quit()
+        text = driver.execute_script("return document.body.innerText;")
+        shown = driver.find_element("id", "verdict").text
+    assert len(images) == 5, images
+    assert all(complete and width > 100 for _src, complete, width in images), images
+    assert text.split("\n")[0] == shown
+    kept = metrics["violation_time_s"] == 0 and metrics["min_distance"] >= 3.0
+    d_min = metrics["config"]["d_min_m"]
+    assert shown.startswith(f"KEPT d_min = {d_min:g} m" if kept else f"BROKE d_min = {d_min:g} m")
+    assert f"closest {metrics['min_distance']:.2f} m at t = " in shown
+    assert "{" not in text and '":' not in text, "raw JSON on the page"
 
 
 def test_that_an_external_autopilot_is_flown_unchanged_with_the_sim_target_only(

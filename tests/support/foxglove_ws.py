@@ -1,6 +1,10 @@
 """A small, real Foxglove WebSocket client (protocol ``foxglove.websocket.v1``) for tests, and
 protobuf decoding of Foxglove messages from the schema the producer advertises.
 
+The foxglove-sdk server names the protocol ``foxglove.sdk.v1`` in the handshake and refuses
+the old name; the messages are those of ``foxglove.websocket.v1`` (Foxglove's stated position:
+the same protocol under a new name). The client offers both names, as the Foxglove app does.
+
 Only what a viewer does: read ``serverInfo`` and ``advertise``, ``subscribe`` to channels,
 decode binary Message Data frames (opcode 0x01: u32 subscription id, u64 log time ns, payload).
 """
@@ -18,7 +22,7 @@ from typing import Any
 
 from google.protobuf import descriptor_pb2, descriptor_pool, json_format, message_factory
 
-SUBPROTOCOL = "foxglove.websocket.v1"
+SUBPROTOCOLS = ("foxglove.sdk.v1", "foxglove.websocket.v1")
 OP_MESSAGE_DATA = 0x01
 
 
@@ -41,6 +45,7 @@ def protobuf_decoder(schema_name: str, file_descriptor_set: bytes) -> Any:
 @dataclass
 class Received:
     server_info: dict[str, Any] | None = None
+    subprotocol: str | None = None
     channels: dict[int, dict[str, Any]] = field(default_factory=dict)  # id -> advertisement
     messages: dict[str, list[tuple[int, dict[str, Any]]]] = field(
         default_factory=lambda: defaultdict(list)
@@ -68,14 +73,15 @@ async def _collect(url: str, topics: set[str], duration_s: float, connect_timeou
     deadline_connect = time.monotonic() + connect_timeout_s
     while True:
         try:
-            ws = await websockets.connect(url, subprotocols=[SUBPROTOCOL], max_size=None)
+            ws = await websockets.connect(url, subprotocols=list(SUBPROTOCOLS), max_size=None)
             break
         except OSError:
             if time.monotonic() > deadline_connect:
                 raise
             await asyncio.sleep(0.2)
     async with ws:
-        assert ws.subprotocol == SUBPROTOCOL, ws.subprotocol
+        assert ws.subprotocol in SUBPROTOCOLS, ws.subprotocol
+        got.subprotocol = ws.subprotocol
         subscribed: dict[int, dict[str, Any]] = {}  # subscription id -> channel
         decoders: dict[int, Any] = {}
         next_sub = 1
