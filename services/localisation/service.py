@@ -33,6 +33,7 @@ from services.localisation.sensing import (
 )
 from services.runtime import RuntimeSettings, ServiceRuntime, load_config
 from services.runtime.args import runtime_overrides, service_parser
+from services.runtime.service import stamp_is_from_the_future
 
 # Wake at least this often to deliver due samples: well under mocap's 5 ms latency.
 MAX_SLEEP_S = 0.002
@@ -100,10 +101,16 @@ class Adapter:
         }
         self.delay = DelayLine()
         self.lock = threading.Lock()
+        self.future_stamps_refused = 0
 
     def on_truth(self, state: VehicleState, _key: str) -> None:
         buf = self.truth.get(state.vehicle)
         if buf is None:
+            return
+        if stamp_is_from_the_future(state.stamp):
+            # The buffer keeps only newer samples: one garbage stamp from the future would
+            # stop every later truth sample, and with it this source, for good.
+            self.future_stamps_refused += 1
             return
         with self.lock:
             buf.push(
@@ -180,5 +187,6 @@ def main(argv: Sequence[str]) -> int:
                 for v, model in adapter.models.items():
                     stats = model.stats
                     rt.set_gauges({f"{v}.{k}": int(x) for k, x in asdict(stats).items()})
+                rt.set_gauges({"rejected.future_stamp": adapter.future_stamps_refused})
             rt.wait(min(MAX_SLEEP_S, max(0.0, next_event - time.time())))
     return 0

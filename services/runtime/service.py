@@ -24,13 +24,14 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from types import FrameType, TracebackType
-from typing import Any, Generic, TypeVar
+from typing import Any, Generic, TypeVar, overload
 
 import zenoh
 
 from schemas.codec import PayloadError, decode, encode, encoding_for
 from schemas.keys import Keys
 from schemas.models import FaultCommand, Message, ServiceState, ServiceStatus
+from schemas.topics import Topic, Topics
 from services.runtime.auth import CommandSigner, load_key
 from services.runtime.config import RuntimeSettings, ZenohSettings
 from services.runtime.faults import FaultState
@@ -39,6 +40,17 @@ from services.runtime.logs import RateLimitedLog, setup_logging
 M = TypeVar("M", bound=Message)
 
 log = logging.getLogger("safefollow.runtime")
+
+
+def _key_and_model(key: str | Topic[M], model: type[M] | None) -> tuple[str, type[M]]:
+    """The key and model of either call form: ``(topic)`` or the older ``(key, model)``."""
+    if isinstance(key, Topic):
+        if model is not None and model is not key.model:
+            raise TypeError(f"{key.key} carries {key.model.__name__}, not {model.__name__}")
+        return key.key, key.model
+    if model is None:
+        raise TypeError(f"{key!r}: a bare key needs its model (or pass a Topic)")
+    return key, model
 
 
 def build_zenoh_config(settings: ZenohSettings) -> zenoh.Config:
@@ -56,12 +68,23 @@ def build_zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     return conf
 
 
+# A sample stamped further in the future than this is refused (hosts are NTP-synchronised;
+# more skew than this means a broken clock or a garbage stamp, and one such sample held as
+# "newest" would shut out every genuine sample after it).
+MAX_FUTURE_STAMP_S = 1.0
+
+
+def stamp_is_from_the_future(stamp_s: float) -> bool:
+    return stamp_s - time.time() > MAX_FUTURE_STAMP_S
+
+
 class Mailbox(Generic[M]):
     """Newest value of one key *by stamp*, with its arrival time (monotonic) and an event.
 
     A sample stamped older than (or as old as) the one held is dropped and counted: after a
-    partition zenoh
-    delivers its backlog, and a replay repeats old samples; neither may displace newer data.
+    partition zenoh delivers its backlog, and a replay repeats old samples; neither may
+    displace newer data. A sample stamped in the future (beyond ``MAX_FUTURE_STAMP_S``) is
+    dropped and counted too, or it would displace everything after it.
     """
 
     def __init__(self) -> None:
@@ -70,9 +93,14 @@ class Mailbox(Generic[M]):
         self._received_mono_s = 0.0
         self.count = 0
         self.older_dropped = 0
+        self.future_dropped = 0
         self.changed = threading.Event()
 
     def put(self, value: M) -> None:
+        if stamp_is_from_the_future(value.stamp):
+            with self._lock:
+                self.future_dropped += 1
+            return
         with self._lock:
             if self._value is not None and value.stamp <= self._value.stamp:
                 self.older_dropped += 1
@@ -185,6 +213,8 @@ class ServiceRuntime:
         self.instance = settings.instance or f"{service}-{os.getpid()}"
         self.scope = scope
         self.keys: Keys = settings.keys()
+        self.topics: Topics = Topics(self.keys)  # typed keys: rt.publish(rt.topics.x(...), m)
+        self._topic_publishers: dict[tuple[str, bool], TypedPublisher[Any]] = {}
         self.stop_event = threading.Event()
         self.state = ServiceState.STARTING
         self.detail = ""
@@ -195,6 +225,8 @@ class ServiceRuntime:
         self._started_mono_s = time.monotonic()
         self._status_seq = 0
         self._status_thread: threading.Thread | None = None
+        # Service-specific typed fields of every status (e.g. the filter's parameters).
+        self.status_fields: dict[str, Any] = {}
         self._session: zenoh.Session | None = None
         self._bad_payload_log = RateLimitedLog(log, period_s=1.0)
         self.faults = FaultState()
@@ -334,6 +366,7 @@ class ServiceRuntime:
                     detail=self.detail[:1024],
                     uptime_s=time.monotonic() - self._started_mono_s,
                     counters=self.counters(),
+                    **self.status_fields,
                 )
             )
         except Exception as exc:  # status is best effort; the service goes on
@@ -349,11 +382,39 @@ class ServiceRuntime:
         self._declared.append(entity)
         return entity
 
-    def publisher(self, key: str, model: type[M], *, signed: bool = False) -> TypedPublisher[M]:
-        """``signed``: tag every sample with the command key (when one is configured)."""
-        signer = self.signer if signed else None
-        return self._track(TypedPublisher(self.session, key, model, self.faults, signer))
+    @overload
+    def publisher(self, key: Topic[M], *, signed: bool = False) -> TypedPublisher[M]: ...
+    @overload
+    def publisher(self, key: str, model: type[M], *, signed: bool = False) -> TypedPublisher[M]: ...
+    def publisher(
+        self, key: str | Topic[M], model: type[M] | None = None, *, signed: bool = False
+    ) -> TypedPublisher[M]:
+        """A publisher of one topic (or of ``key`` with ``model``, the older form).
 
+        ``signed``: tag every sample with the command key (when one is configured)."""
+        key_s, model_t = _key_and_model(key, model)
+        signer = self.signer if signed else None
+        return self._track(TypedPublisher(self.session, key_s, model_t, self.faults, signer))
+
+    def publish(self, topic: Topic[M], message: M, *, signed: bool = False) -> None:
+        """Put ``message`` on ``topic`` (its publisher is declared on first use and kept)."""
+        topic.check(message)
+        publisher = self._topic_publishers.get((topic.key, signed))
+        if publisher is None:
+            publisher = self.publisher(topic, signed=signed)
+            self._topic_publishers[(topic.key, signed)] = publisher
+        publisher.put(message)
+
+    @overload
+    def subscribe(
+        self,
+        key: Topic[M],
+        model: Callable[[M, str], None],
+        /,
+        *,
+        authenticated: bool = False,
+    ) -> None: ...
+    @overload
     def subscribe(
         self,
         key: str,
@@ -361,12 +422,39 @@ class ServiceRuntime:
         on_message: Callable[[M, str], None],
         *,
         authenticated: bool = False,
+    ) -> None: ...
+    def subscribe(
+        self,
+        key: str | Topic[M],
+        model: type[M] | Callable[[M, str], None],
+        on_message: Callable[[M, str], None] | None = None,
+        *,
+        authenticated: bool = False,
     ) -> None:
-        """Decode samples on ``key`` as ``model`` and hand each good one to ``on_message``.
+        """Decode samples on a topic (or ``key`` as ``model``) and hand each good one to
+        ``on_message``: ``subscribe(topic, on_message)`` or ``subscribe(key, model, on_message)``.
 
         ``on_message(message, key)`` runs on a zenoh thread: it must be quick (store, signal).
         ``authenticated``: with a command key configured, refuse samples without a valid tag.
         """
+        if isinstance(key, Topic):
+            if on_message is not None:
+                raise TypeError("subscribe(topic, on_message): the topic names the model")
+            on_message = model  # type: ignore[assignment]
+            key, model = key.key, key.model
+        elif on_message is None:
+            raise TypeError(f"subscribe({key!r}, model, on_message): on_message missing")
+        assert isinstance(model, type)
+        self._subscribe(key, model, on_message, authenticated=authenticated)
+
+    def _subscribe(
+        self,
+        key: str,
+        model: type[M],
+        on_message: Callable[[M, str], None],
+        *,
+        authenticated: bool,
+    ) -> None:
         counter_prefix = f"rx.{model.SCHEMA_NAME}"
 
         signer = self.signer if authenticated else None
@@ -406,14 +494,30 @@ class ServiceRuntime:
 
         self._track(self.session.declare_subscriber(key, _callback))
 
-    def mailbox(self, key: str, model: type[M], *, authenticated: bool = False) -> Mailbox[M]:
+    @overload
+    def mailbox(self, key: Topic[M], *, authenticated: bool = False) -> Mailbox[M]: ...
+    @overload
+    def mailbox(self, key: str, model: type[M], *, authenticated: bool = False) -> Mailbox[M]: ...
+    def mailbox(
+        self, key: str | Topic[M], model: type[M] | None = None, *, authenticated: bool = False
+    ) -> Mailbox[M]:
+        """Newest sample of a topic (or of ``key`` as ``model``), by stamp."""
+        key_s, model_t = _key_and_model(key, model)
         box: Mailbox[M] = Mailbox()
-        self.subscribe(key, model, lambda msg, _key: box.put(msg), authenticated=authenticated)
+        self._subscribe(key_s, model_t, lambda msg, _key: box.put(msg), authenticated=authenticated)
         return box
 
-    def inbox(self, key: str, model: type[M], maxlen: int = 1024) -> Inbox[M]:
+    @overload
+    def inbox(self, key: Topic[M], *, maxlen: int = 1024) -> Inbox[M]: ...
+    @overload
+    def inbox(self, key: str, model: type[M], maxlen: int = 1024) -> Inbox[M]: ...
+    def inbox(
+        self, key: str | Topic[M], model: type[M] | None = None, maxlen: int = 1024
+    ) -> Inbox[M]:
+        """Every sample of a topic (or of ``key`` as ``model``) in a bounded FIFO."""
+        key_s, model_t = _key_and_model(key, model)
         box: Inbox[M] = Inbox(maxlen)
-        self.subscribe(key, model, lambda msg, _key: box.put(msg))
+        self._subscribe(key_s, model_t, lambda msg, _key: box.put(msg), authenticated=False)
         return box
 
     def queryable(self, key: str, handler: Callable[[zenoh.Query], None]) -> None:
