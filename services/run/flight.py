@@ -5,19 +5,26 @@ and MAVLink ports, so runs do not collide), records every message under the pref
 waits while the bridge arms, takes off and follows and the target flies its trajectory, asks
 the bridge to land, tears down, then computes ``metrics.json`` from the recording (truth, never
 a service's claim) and writes the report (PNGs + HTML).
+
+Every way a run ends — success, a failed bridge, a timeout, Ctrl-C/SIGTERM, an exception, a
+dead bridge — goes through :class:`LandOnExit`: it asks the bridge to land (or, with the bridge
+dead, sends MAV_CMD_NAV_LAND to the autopilot itself), waits for landed and disarmed within
+``LAND_DEADLINE_S`` and records which :class:`LandingOutcome` it got in ``metrics.json``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import socket
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -64,7 +71,19 @@ SOURCES = ("gps", "mocap", "uips")
 SETTLE_S = 2.0
 # After the last fault ends, keep flying this long so recovery can be measured.
 FAULT_RECOVERY_S = 6.0
-LAND_DEADLINE_S = 40.0
+# Landing from the 10 m follow altitude at PX4's MPC_LAND_SPEED (0.7 m/s) takes ~15 s, then
+# COM_DISARM_LAND 2 s; the rest is margin for a loaded 2-core machine.
+LAND_DEADLINE_S = 45.0
+# The bridge had this long to start landing before the run talks to the autopilot itself.
+BRIDGE_LAND_GRACE_S = 5.0
+# A bridge without a process this long is dead, not restarting (launcher back-off 0.5 s).
+BRIDGE_DEAD_S = 2.0
+# Resend the land request this often while the bridge has not acted on it (lost sample).
+LAND_REQUEST_EVERY_S = 2.0
+# An autopilot silent this long on a direct link is not there.
+DIRECT_HEARTBEAT_S = 3.0
+MAV_CMD_NAV_LAND = 21
+LANDED_ON_GROUND = 1
 
 
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
@@ -86,6 +105,12 @@ class LiveView:
     first_flying_unix: float | None = None
     finished_unix: float | None = None
     statuses: dict[str, ServiceStatus] = field(default_factory=dict)
+    # The autopilot's own word (bridge telemetry): armed, landed state, mode, when heard.
+    follower_armed: bool | None = None
+    follower_landed_state: str = "unknown"
+    follower_mode: str = ""
+    telemetry_mono: float = -float("inf")
+    ever_armed: bool = False
 
     def distance(self) -> float | None:
         if self.target_position is None or self.follower_position is None:
@@ -115,6 +140,18 @@ def _subscribe_view(
             if d is not None and view.first_flying_unix is not None:
                 view.min_distance = min(view.min_distance, d)
 
+    def on_telemetry(sample: zenoh.Sample) -> None:
+        try:
+            st = decode(sample.payload.to_bytes(), VehicleState)
+        except PayloadError:
+            return
+        with view.lock:
+            view.follower_armed = st.armed
+            view.ever_armed = view.ever_armed or bool(st.armed)
+            view.follower_landed_state = st.landed_state
+            view.follower_mode = st.mode or ""
+            view.telemetry_mono = time.monotonic()
+
     def on_status(sample: zenoh.Sample) -> None:
         try:
             st = decode(sample.payload.to_bytes(), ServiceStatus)
@@ -128,6 +165,7 @@ def _subscribe_view(
     return [
         session.declare_subscriber(keys.truth("*"), on_truth),
         session.declare_subscriber(keys.status("*", "*"), on_status),
+        session.declare_subscriber(keys.telemetry(follower), on_telemetry),
     ]
 
 
@@ -141,6 +179,218 @@ def request_land(
                 attachment=signer.tag(OperatorRequest.schema_id(), request) if signer else None)
 
 
+class LandingOutcome(StrEnum):
+    LANDED = "landed"  # on the ground and disarmed, confirmed by the autopilot
+    LANDING = "landing"  # the autopilot is landing (AUTO.LAND) at the deadline
+    NOT_FLYING = "not_flying"  # disarmed on the ground: it never took off, or landed itself
+    UNCONFIRMED = "unconfirmed"  # landing was asked for; nothing confirmed it
+    SKIPPED = "skipped"  # --no-land on a successful run: left as it was, as asked
+
+
+def _landed(view: LiveView, fresh_s: float = 2.0) -> bool | None:
+    """True: disarmed on the ground (bridge LANDED, or fresh telemetry says so); None:
+    unknown. Call with the view locked."""
+    if _bridge_phase(view) == "landed":
+        return True
+    if time.monotonic() - view.telemetry_mono > fresh_s or view.follower_armed is None:
+        return None
+    return not view.follower_armed and view.follower_landed_state in ("on_ground", "unknown")
+
+
+def take_over_bridge(launcher: Launcher, name: str = "mavlink-bridge") -> None:
+    """Stop the bridge for good (no restart) so the run may use its MAVLink address."""
+    for _ in range(2):  # twice: a restart may have been in its back-off the first time
+        run = launcher.running.pop(name, None)
+        if run is not None and run.proc.poll() is None:
+            os.kill(run.proc.pid, signal.SIGCONT)  # a frozen process cannot die cleanly
+            run.proc.kill()
+            run.proc.wait(5)
+            launcher.event(f"{name} killed: the run lands the vehicle itself")
+        time.sleep(1.0)
+
+
+class DirectLander:
+    """MAV_CMD_NAV_LAND straight to the autopilot when the bridge is dead (the run binds the
+    bridge's own MAVLink address, free once the bridge is gone)."""
+
+    def __init__(self, url: str) -> None:
+        os.environ.setdefault("MAVLINK20", "1")
+        from pymavlink import mavutil
+
+        self.mavlink = mavutil.mavlink
+        self.conn = mavutil.mavlink_connection(
+            url, source_system=1, source_component=191, dialect="common", robust_parsing=True
+        )
+        self.armed: bool | None = None
+        self.landed_state = 0
+        self.mode = (0, 0)
+        self.heard_mono = -float("inf")
+        self.sysid = 0
+
+    def poll(self, duration_s: float) -> None:
+        end = time.monotonic() + duration_s
+        while (left := end - time.monotonic()) > 0:
+            msg = self.conn.recv_match(blocking=True, timeout=min(left, 0.1))
+            if msg is None:
+                continue
+            kind = msg.get_type()
+            if kind == "HEARTBEAT" and msg.autopilot == self.mavlink.MAV_AUTOPILOT_PX4:
+                self.sysid = msg.get_srcSystem()
+                self.armed = bool(msg.base_mode & self.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+                self.mode = ((msg.custom_mode >> 16) & 0xFF, (msg.custom_mode >> 24) & 0xFF)
+                self.heard_mono = time.monotonic()
+            elif kind == "EXTENDED_SYS_STATE":
+                self.landed_state = int(msg.landed_state)
+
+    def alive(self) -> bool:
+        return time.monotonic() - self.heard_mono < DIRECT_HEARTBEAT_S
+
+    def landing(self) -> bool:
+        return self.mode == (4, 6)  # AUTO.LAND
+
+    def land(self) -> None:
+        self.conn.mav.command_long_send(self.sysid or 1, 1, MAV_CMD_NAV_LAND, 0, 0, 0, 0,
+                                        float("nan"), float("nan"), float("nan"), float("nan"))
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+class LandOnExit:
+    """Context manager: however the block ends, leave the vehicle landing or landed and say
+    which (``report``). Exceptions are not swallowed."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        signer: CommandSigner | None,
+        view: LiveView,
+        requested_by: str,
+        *,
+        skip_if_ok: bool = False,
+        autopilot_url: str | None = None,
+        bridge_running: Callable[[], bool] = lambda: True,
+        take_over: Callable[[], None] | None = None,
+        before: Callable[[], None] | None = None,
+        abort: threading.Event | None = None,
+        deadline_s: float = LAND_DEADLINE_S,
+    ) -> None:
+        self.session, self.keys, self.signer, self.view = session, keys, signer, view
+        self.requested_by = requested_by
+        self.skip_if_ok = skip_if_ok
+        self.autopilot_url = autopilot_url
+        self.bridge_running = bridge_running
+        self.take_over = take_over
+        self.before = before
+        self.abort = abort or threading.Event()
+        self.deadline_s = deadline_s
+        self.outcome: LandingOutcome | None = None
+        self.via: str | None = None
+        self.detail = ""
+        self.seconds = 0.0
+        self.error: str | None = None  # set by the block when the run failed
+
+    def __enter__(self) -> LandOnExit:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 _tb: object) -> bool:
+        if exc is not None and self.error is None:
+            self.error = f"{exc_type.__name__ if exc_type else 'error'}: {exc}"
+        if self.before is not None:
+            try:
+                self.before()
+            except Exception as before_exc:  # never skip the landing for it
+                self.detail = f"before landing: {before_exc!r}; "
+        t0 = time.monotonic()
+        try:
+            if self.skip_if_ok and self.error is None:
+                self.outcome = LandingOutcome.SKIPPED
+            else:
+                self.outcome = self._land()
+        except Exception as land_exc:
+            self.outcome = LandingOutcome.UNCONFIRMED
+            self.detail += f"landing failed: {land_exc!r}"
+        self.seconds = time.monotonic() - t0
+        if not self.abort.is_set():
+            print(f"\nsafefollow run: vehicle {self.outcome.value}"
+                  f"{f' (via {self.via})' if self.via else ''} {self.detail}".rstrip(),
+                  file=sys.stderr)
+        return False
+
+    def report(self) -> dict[str, Any]:
+        return {
+            "outcome": self.outcome.value if self.outcome else None,
+            "via": self.via,
+            "seconds": round(self.seconds, 2),
+            "detail": self.detail.strip(),
+        }
+
+    def _land(self) -> LandingOutcome:
+        t0 = time.monotonic()
+        deadline = t0 + self.deadline_s
+        asked = -float("inf")
+        dead_since: float | None = None
+        while time.monotonic() < deadline and not self.abort.is_set():
+            now = time.monotonic()
+            with self.view.lock:
+                landed, phase = _landed(self.view), _bridge_phase(self.view)
+                ever_armed = self.view.ever_armed
+            if landed:
+                self.via = self.via or "bridge"
+                return LandingOutcome.LANDED if ever_armed else LandingOutcome.NOT_FLYING
+            if self.bridge_running():
+                dead_since = None
+            elif dead_since is None:
+                dead_since = now
+            bridge_dead = dead_since is not None and now - dead_since > BRIDGE_DEAD_S
+            stuck = phase not in ("landing", "landed") and now - t0 > BRIDGE_LAND_GRACE_S
+            if (bridge_dead or stuck) and self.take_over is not None:
+                self.detail += "bridge dead; " if bridge_dead else f"bridge stuck in {phase}; "
+                self.take_over()
+                return self._land_direct(deadline)
+            if phase not in ("landing", "landed") and now - asked >= LAND_REQUEST_EVERY_S:
+                request_land(self.session, self.keys, self.signer, self.requested_by)
+                asked = now
+                self.via = "bridge"
+            time.sleep(0.1)
+        with self.view.lock:
+            mode, landed = self.view.follower_mode, _landed(self.view)
+        if landed:
+            return LandingOutcome.LANDED
+        self.detail += "abandoned by a signal; " if self.abort.is_set() else "deadline passed; "
+        if mode in ("AUTO.LAND", "LAND"):
+            return LandingOutcome.LANDING
+        return LandingOutcome.UNCONFIRMED
+
+    def _land_direct(self, deadline: float) -> LandingOutcome:
+        """The bridge is gone: talk to the autopilot on the bridge's own address."""
+        self.via = "mavlink"
+        if self.autopilot_url is None:
+            self.detail += "bridge dead and no autopilot address; "
+            return LandingOutcome.UNCONFIRMED
+        lander = DirectLander(self.autopilot_url)
+        try:
+            lander.poll(DIRECT_HEARTBEAT_S)
+            if not lander.alive():
+                self.detail += "bridge dead and the autopilot silent; "
+                return LandingOutcome.UNCONFIRMED
+            if not lander.armed:
+                return LandingOutcome.NOT_FLYING
+            while time.monotonic() < deadline and not self.abort.is_set():
+                if not lander.armed and lander.landed_state == LANDED_ON_GROUND:
+                    return LandingOutcome.LANDED
+                if not lander.landing():
+                    lander.land()
+                lander.poll(0.5)
+            if not lander.armed:
+                return LandingOutcome.LANDED
+            return LandingOutcome.LANDING if lander.landing() else LandingOutcome.UNCONFIRMED
+        finally:
+            lander.close()
+
+
 def land_and_wait(
     session: zenoh.Session,
     keys: Keys,
@@ -149,16 +399,11 @@ def land_and_wait(
     stop: threading.Event,
     requested_by: str,
 ) -> bool:
-    """Ask the bridge to land; True once it reports ``landed`` (within LAND_DEADLINE_S)."""
-    request_land(session, keys, signer, requested_by)
-    deadline = time.monotonic() + LAND_DEADLINE_S
-    while time.monotonic() < deadline and not stop.is_set():
-        with view.lock:
-            if _bridge_phase(view) == "landed":
-                return True
-        stop.wait(0.2)
-    with view.lock:
-        return _bridge_phase(view) == "landed"
+    """Ask the bridge to land; True once it reports landed (within LAND_DEADLINE_S)."""
+    lander = LandOnExit(session, keys, signer, view, requested_by)
+    with lander:
+        pass
+    return lander.outcome in (LandingOutcome.LANDED, LandingOutcome.NOT_FLYING)
 
 
 def _bridge_phase(view: LiveView) -> str:
@@ -219,7 +464,12 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
         "ports": {"zenoh": zenoh_port, "mavlink_bridge": bridge_port, "mavlink_sim": sim_port}
     }
     stop = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    abort = threading.Event()  # a second signal: stop waiting for the landing too
+
+    def on_signal(*_: object) -> None:
+        (abort if stop.is_set() else stop).set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     session = zenoh.open(
         build_zenoh_config(ZenohSettings(connect=(f"tcp/127.0.0.1:{zenoh_port}",)))
     )
@@ -227,63 +477,89 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
     subs: list[Any] = []
     scheduler = FaultScheduler(FaultContext(session, keys, [], launcher.signal), [])
     t_start = time.monotonic()
+    closed: list[bool] = []
+
+    def close_faults() -> None:
+        if not closed:
+            closed.append(True)
+            scheduler.close()
+            facts["faults"] = scheduler.summary()
+
+    landing = LandOnExit(
+        session,
+        keys,
+        signer,
+        view,
+        "safefollow run",
+        skip_if_ok=not args.land,
+        autopilot_url=env["AUTOPILOT"],
+        bridge_running=lambda: launcher.pid("mavlink-bridge") is not None,
+        take_over=lambda: take_over_bridge(launcher),
+        before=close_faults,
+        abort=abort,
+    )
     try:
-        launcher.start()
-        recorder = McapRecorder(
-            out_dir / "recording.mcap", session, keys.everything(),
-            ViewConfig(prefix=prefix, d_min_m=args.d_min),
-        )
-        subs = _subscribe_view(session, keys, "follower", "target", view)
-        services = [s.alive_name for s in launcher.specs if s.alive_name]
-        scheduler = FaultScheduler(
-            FaultContext(session, keys, services, launcher.signal), args.faults
-        )
-        deadline = t_start + args.timeout
-        last_print = 0.0
-        while not stop.is_set():
-            now = time.monotonic()
-            with view.lock:
-                finished_at = view.finished_unix
-                phase, mode, d, dmin = (
-                    _bridge_phase(view),
-                    view.target_mode,
-                    view.distance(),
-                    view.min_distance,
-                )
-            if now - last_print >= 1.0 and not args.quiet:
-                last_print = now
-                dist = f"{d:5.2f} m" if d is not None else "  -   "
-                mins = f"{dmin:5.2f} m" if np.isfinite(dmin) else "  -  "
-                print(
-                    f"\r[{now - t_start:5.1f} s] bridge={phase:<10} target={mode:<9} "
-                    f"distance={dist} min={mins}",
-                    end="",
-                    file=sys.stderr,
-                    flush=True,
-                )
-            with view.lock:
-                flying_since = view.first_flying_unix
-            if flying_since is not None:
-                scheduler.start(now - (time.time() - flying_since))
-            faults_done = flying_since is None or (
-                time.time() > flying_since + scheduler.last_end_s() + FAULT_RECOVERY_S
-                if args.faults
-                else True
+        with landing:
+            subs = _subscribe_view(session, keys, "follower", "target", view)
+            launcher.start()
+            recorder = McapRecorder(
+                out_dir / "recording.mcap", session, keys.everything(),
+                ViewConfig(prefix=prefix, d_min_m=args.d_min),
             )
-            if finished_at is not None and time.time() > finished_at + SETTLE_S and faults_done:
-                break
-            if phase == "failed":
-                facts["error"] = f"bridge failed: {view.bridge_detail}"
-                break
-            if now > deadline:
-                facts["error"] = f"timed out after {args.timeout} s (bridge {phase}, target {mode})"
-                break
-            stop.wait(0.1)
-        facts["follow_end_unix"] = time.time()
-        scheduler.close()
-        facts["faults"] = scheduler.summary()
-        if args.land and "error" not in facts:
-            facts["landed"] = land_and_wait(session, keys, signer, view, stop, "safefollow run")
+            services = [s.alive_name for s in launcher.specs if s.alive_name]
+            scheduler = FaultScheduler(
+                FaultContext(session, keys, services, launcher.signal), args.faults
+            )
+            deadline = t_start + args.timeout
+            last_print = 0.0
+            while not stop.is_set():
+                now = time.monotonic()
+                with view.lock:
+                    finished_at = view.finished_unix
+                    phase, mode, d, dmin = (
+                        _bridge_phase(view),
+                        view.target_mode,
+                        view.distance(),
+                        view.min_distance,
+                    )
+                if now - last_print >= 1.0 and not args.quiet:
+                    last_print = now
+                    dist = f"{d:5.2f} m" if d is not None else "  -   "
+                    mins = f"{dmin:5.2f} m" if np.isfinite(dmin) else "  -  "
+                    print(
+                        f"\r[{now - t_start:5.1f} s] bridge={phase:<10} target={mode:<9} "
+                        f"distance={dist} min={mins}",
+                        end="",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+                with view.lock:
+                    flying_since = view.first_flying_unix
+                if flying_since is not None:
+                    scheduler.start(now - (time.time() - flying_since))
+                faults_done = flying_since is None or (
+                    time.time() > flying_since + scheduler.last_end_s() + FAULT_RECOVERY_S
+                    if args.faults
+                    else True
+                )
+                if finished_at is not None and time.time() > finished_at + SETTLE_S and faults_done:
+                    break
+                if phase == "failed":
+                    facts["error"] = f"bridge failed: {view.bridge_detail}"
+                    break
+                if now > deadline:
+                    facts["error"] = (
+                        f"timed out after {args.timeout} s (bridge {phase}, target {mode})"
+                    )
+                    break
+                stop.wait(0.1)
+            if stop.is_set() and "error" not in facts:
+                facts["error"] = "interrupted by a signal"
+            facts["follow_end_unix"] = time.time()
+            landing.error = facts.get("error")
+        facts.setdefault("follow_end_unix", time.time())
+        facts["landing"] = landing.report()
+        facts["landed"] = landing.outcome in (LandingOutcome.LANDED, LandingOutcome.NOT_FLYING)
         with view.lock:
             facts["statuses"] = {k: v.model_dump(mode="json") for k, v in view.statuses.items()}
             facts["first_flying_unix"] = view.first_flying_unix
@@ -412,7 +688,7 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
         },
         "run": {
             k: facts.get(k)
-            for k in ("wall_s", "landed", "error", "recorded", "exit_codes", "ports")
+            for k in ("wall_s", "landed", "landing", "error", "recorded", "exit_codes", "ports")
         },
         "config": {
             "scenario": args.scenario,
