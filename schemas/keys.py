@@ -1,22 +1,9 @@
-"""Every zenoh key expression of DESIGN.md, built from one configurable prefix.
+"""Every zenoh key expression, built from one configurable prefix.
 
-No other file spells a key by hand: services, tools and tests call :class:`Keys`.
-
-| key | payload |
-|---|---|
-| ``<p>/<vehicle>/truth`` | VehicleState (sim ground truth) |
-| ``<p>/<vehicle>/pose/<source>`` | PoseEstimate |
-| ``<p>/<follower>/track/<target>`` | TrackState |
-| ``<p>/<follower>/cmd/desired`` | VelocityCommand |
-| ``<p>/<follower>/cmd/safe`` | SafeCommand |
-| ``<p>/<follower>/telemetry`` | VehicleState from the autopilot |
-| ``<p>/<follower>/origin`` | GeoOrigin of the autopilot's local frame |
-| ``<p>/<follower>/autopilot/params`` | AutopilotParams read from the autopilot |
-| ``<p>/<follower>/status/<service>`` | ServiceStatus |
-| ``<p>/config/<follower>/localisation`` | SourceSelection (put / query) |
-| ``<p>/<follower>/operator`` | OperatorRequest (land / follow / hold, to the bridge) |
-| ``<p>/fault/<service>`` | FaultCommand (fault injection, tests and drills) |
-| ``<p>/alive/<service>/<instance>`` | liveliness token |
+No other file spells a key by hand: services, tools and tests call :class:`Keys`, or better
+:class:`schemas.topics.Topics`, which binds each key to the one model that travels on it
+(the key/model table is there, and in docs/architecture.md). Liveliness tokens
+(``<p>/alive/<service>/<instance>``) carry no payload, so they have no topic.
 """
 
 from __future__ import annotations

@@ -1,0 +1,23 @@
+"""The MAVLink bridge's node in the dataflow (schemas/dataflow.py)."""
+
+from schemas.dataflow import Port, ServiceDataflow
+from schemas.topics import AUTOPILOT_PARAMS, OPERATOR, ORIGIN, SAFE_COMMAND, TELEMETRY
+
+DATAFLOW = ServiceDataflow(
+    service="mavlink-bridge",
+    summary="the only link to the autopilot: offboard state machine, command gate, telemetry",
+    inputs=(
+        Port(SAFE_COMMAND, "newest kept, read each setpoint tick", "authenticated"),
+        Port(OPERATOR, "on request", "authenticated; land / follow / hold"),
+    ),
+    outputs=(
+        Port(TELEMETRY, "each LOCAL_POSITION_NED (PX4 streams ~30-50 Hz)", "boot clock mapped"),
+        Port(ORIGIN, "on change and 1 Hz", "from GPS_GLOBAL_ORIGIN or HOME_POSITION"),
+        Port(
+            AUTOPILOT_PARAMS,
+            "once the parameter check ends, then 1 Hz",
+            "PX4's safety parameters as read back (and set, by policy)",
+        ),
+    ),
+    links=("MAVLink 2 (UDP or serial): setpoints 20 Hz, commands, HEARTBEAT 1 Hz",),
+)

@@ -1,0 +1,21 @@
+"""The safety filter's node in the dataflow (schemas/dataflow.py)."""
+
+from schemas.dataflow import Port, ServiceDataflow
+from schemas.topics import DESIRED_COMMAND, SAFE_COMMAND, TELEMETRY, TRACK
+
+DATAFLOW = ServiceDataflow(
+    service="safety-filter",
+    summary="CBF-QP (piqp) on every tick; the only producer of cmd/safe",
+    inputs=(
+        Port(TRACK, "newest kept"),
+        Port(TELEMETRY, "newest kept", "follower state"),
+        Port(DESIRED_COMMAND, "newest kept"),
+    ),
+    outputs=(
+        Port(
+            SAFE_COMMAND,
+            "50 Hz tick (rate_hz), always: brake when an input is stale",
+            "signed when a command key is configured",
+        ),
+    ),
+)
