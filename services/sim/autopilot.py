@@ -14,10 +14,12 @@ docs of each handler; the summary lives in ``Px4AutopilotCore``'s docstring.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import logging
 import math
 import os
+import struct
 from collections import Counter, deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -180,6 +182,61 @@ _STREAM_MSG_IDS: dict[str, int] = {
 }
 
 
+# PX4 parameters the emulation models, by PX4 name: the AutopilotConfig field holding the
+# value (the config is the only copy of the defaults) and whether PX4 stores it as INT32.
+_CONFIG_PARAMS: dict[str, tuple[str, bool]] = {
+    "MAV_SYS_ID": ("system_id", True),
+    "COM_OF_LOSS_T": ("offboard_loss_timeout_s", False),
+    "COM_OBL_RC_ACT": ("offboard_loss_action", True),
+    "COM_FAIL_ACT_T": ("failsafe_action_delay_s", False),
+    "COM_DISARM_LAND": ("disarm_land_delay_s", False),
+    "COM_DISARM_PRFLT": ("disarm_preflight_s", False),
+    "MIS_TAKEOFF_ALT": ("takeoff_alt_m", False),
+    "MPC_XY_CRUISE": ("xy_cruise_mps", False),
+    "MPC_TKO_SPEED": ("takeoff_speed_mps", False),
+    "MPC_LAND_SPEED": ("land_speed_mps", False),
+    "MPC_Z_VEL_MAX_UP": ("z_vel_max_up_mps", False),
+    "MPC_Z_VEL_MAX_DN": ("z_vel_max_down_mps", False),
+    "MPC_XY_P": ("xy_p_gain", False),
+    "MPC_Z_P": ("z_p_gain", False),
+}
+# Read at boot only (PX4: reboot required); PARAM_SET stores them without effect.
+_READ_ONLY_PARAMS = frozenset({"MAV_SYS_ID"})
+# Limits of the vehicle model (services.sim.vehicle.Px4MulticopterParams), same PX4 names.
+_VEHICLE_PARAMS = ("MPC_XY_VEL_MAX", "MPC_TILTMAX_AIR", "MPC_Z_VEL_MAX_UP", "MPC_Z_VEL_MAX_DN")
+# SIH's home: INT32 degrees x 1e7 and REAL32 metres, applied by SIH at boot only.
+_SIH_HOME_PARAMS = ("SIH_LOC_LAT0", "SIH_LOC_LON0", "SIH_LOC_H0")
+# Further PX4 v1.15.4 defaults a companion reads (read from SITL with PARAM_REQUEST_READ);
+# the emulation's behaviour does not depend on them.
+_PX4_EXTRA_PARAMS: dict[str, tuple[float, bool]] = {
+    "MPC_ACC_HOR": (3.0, False),
+    "MPC_ACC_HOR_MAX": (5.0, False),
+    "MPC_ACC_UP_MAX": (4.0, False),
+    "MPC_ACC_DOWN_MAX": (3.0, False),
+    "MPC_JERK_AUTO": (4.0, False),
+    "MPC_JERK_MAX": (8.0, False),
+    "NAV_DLL_ACT": (0.0, True),
+    "COM_RC_IN_MODE": (1.0, True),
+    "COM_ARM_WO_GPS": (1.0, True),
+    "EKF2_HGT_REF": (1.0, True),
+}
+
+
+def encode_param_value(value: float, is_int: bool) -> float:
+    """PX4's PARAM_VALUE encoding: INT32 parameters travel bytewise in the float field
+    (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE: MAV_SYS_ID 1 arrives as 1.4e-45)."""
+    if not is_int:
+        return float(value)
+    return struct.unpack("<f", struct.pack("<i", round(value)))[0]
+
+
+def decode_param_value(raw: float, param_type: int) -> float:
+    """Inverse of :func:`encode_param_value` for MAV_PARAM_TYPE_INT32 / REAL32."""
+    if param_type == mavlink2.MAV_PARAM_TYPE_INT32:
+        return float(struct.unpack("<i", struct.pack("<f", raw))[0])
+    return float(raw)
+
+
 @dataclass(frozen=True)
 class AutopilotConfig:
     """Emulated PX4 parameters. Names in comments are the PX4 parameters they stand for."""
@@ -189,7 +246,7 @@ class AutopilotConfig:
     estimator_ready_delay_s: float = 2.0  # real SITL: ~45 s until EKF2 lets you arm
     offboard_loss_timeout_s: float = 1.0  # COM_OF_LOSS_T
     offboard_loss_action: OffboardLossAction = OffboardLossAction.POSITION  # COM_OBL_RC_ACT
-    failsafe_action_delay_s: float = 1.0  # COM_FAIL_ACT_T-like (observed 1.0 s on SITL)
+    failsafe_action_delay_s: float = 5.0  # COM_FAIL_ACT_T (v1.15.4 default, read from SITL)
     # True: heartbeat shows AUTO_LOITER (Hold) during the failsafe delay, as PX4 >= 1.14's
     # failsafe framework does; False: still OFFBOARD until the action (what was observed).
     failsafe_hold_mode_during_delay: bool = False
@@ -208,19 +265,61 @@ class AutopilotConfig:
     xy_p_gain: float = 0.95  # MPC_XY_P
     z_p_gain: float = 1.0  # MPC_Z_P
     takeoff_acceptance_m: float = 0.3
-    home_lat_deg: float = 47.397742  # PX4 SITL default home (Zurich)
-    home_lon_deg: float = 8.545594
-    home_alt_amsl_m: float = 488.0
+    # PX4 v1.15.4 SIH's default home (SIH_LOC_LAT0/LON0/H0 when no parameter is set)
+    home_lat_deg: float = 45.467116
+    home_lon_deg: float = -73.757837
+    home_alt_amsl_m: float = 32.34
+    # --- PX4's realities, measured on v1.15.4 SITL (SIH) on a 2-core machine (docs/px4.md).
+    # PX4 boot-clock seconds per wall second: SIH's lock-step loop ran 1.3-1.9 % slow, so
+    # time_boot_ms (and TIMESYNC) fall behind wall time by 13-19 ms every second.
+    clock_rate: float = 0.985
+    # The estimate PX4 reports and flies (LOCAL_POSITION_NED, GLOBAL_POSITION_INT) differs
+    # from the truth by a slowly varying error of these amplitudes (measured in flight:
+    # altitude -1.1..+1.8 m). Periods near estimate_error_period_s, phases from the seed.
+    estimate_error_xy_m: float = 0.5
+    estimate_error_z_m: float = 1.0
+    estimate_error_period_s: float = 40.0
+    estimate_seed: int = 0
+    # Before the estimator is ready (no GPS fix yet) the position dead-reckons away at this
+    # speed and resets when it becomes ready (measured: 60-80 m drift, then a reset).
+    prefix_drift_mps: float = 1.0
+    # PX4 >= 1.13 reports health/arming failures as events (MAVLink EVENT), not STATUSTEXT:
+    # on the offboard link a refused ARM is only a COMMAND_ACK TEMPORARILY_REJECTED.
+    arming_denied_statustext: bool = False
+    # PX4 answers TIMESYNC requests (tc1 = 0) with its boot clock in ns.
+    answer_timesync: bool = True
+    # Parameters that exist but do not change what this emulation does (value, is_int).
+    extra_params: Mapping[str, tuple[float, bool]] = field(
+        default_factory=lambda: dict(_PX4_EXTRA_PARAMS)
+    )
     stream_rates_hz: Mapping[str, float] = field(
         default_factory=lambda: dict(_DEFAULT_STREAM_RATES_HZ)
     )
     max_physics_dt_s: float = 0.01  # longer steps are subdivided
     max_catchup_s: float = 0.5  # longer gaps are treated as a pause, not simulated
 
+    @classmethod
+    def ideal(cls, **overrides: Any) -> AutopilotConfig:
+        """PX4's realities switched off (clock exact, estimate = truth, no pre-fix drift), for
+        tests that check one exact behaviour; every other value is the default."""
+        values: dict[str, Any] = {
+            "clock_rate": 1.0,
+            "estimate_error_xy_m": 0.0,
+            "estimate_error_z_m": 0.0,
+            "prefix_drift_mps": 0.0,
+        }
+        return cls(**{**values, **overrides})
+
     def __post_init__(self) -> None:
         if not 1 <= self.system_id <= 255:
             raise ValueError("system_id must be 1..255")
         OffboardLossAction(self.offboard_loss_action)  # raises for unmodelled actions
+        if not 0.5 <= self.clock_rate <= 2.0:
+            raise ValueError("clock_rate must be in [0.5, 2]")
+        if min(self.estimate_error_xy_m, self.estimate_error_z_m, self.prefix_drift_mps) < 0:
+            raise ValueError("estimate errors and drift must be >= 0")
+        if self.estimate_error_period_s <= 0:
+            raise ValueError("estimate_error_period_s must be > 0")
         unknown = set(self.stream_rates_hz) - set(_STREAM_MSG_IDS)
         if unknown:
             raise ValueError(f"unknown streams: {sorted(unknown)}")
@@ -345,6 +444,16 @@ class Px4AutopilotCore:
         self._failsafe_action_done = False
 
         self._estimator_ready_announced = False
+        # Estimator error: three slow sinusoids (periods ~ estimate_error_period_s) with
+        # seeded phases, and a pre-fix dead-reckoning drift in a seeded horizontal direction.
+        err_rng = np.random.default_rng([self.config.estimate_seed, self.config.system_id])
+        self._err_phase = err_rng.uniform(0.0, 2.0 * math.pi, size=3)
+        self._err_w = (2.0 * math.pi / self.config.estimate_error_period_s) * np.array(
+            [1.0, 0.77, 1.29]
+        )
+        heading = err_rng.uniform(0.0, 2.0 * math.pi)
+        self._drift_dir = np.array([math.cos(heading), math.sin(heading), 0.0])
+        self._param_store: dict[str, float] = {}  # extra/SIH parameters set at run time
         self._statustext_id = 0
         self._streams: dict[int, _Stream] = {}
         builders: dict[str, Callable[[float], Any]] = {
@@ -470,8 +579,31 @@ class Px4AutopilotCore:
     def _truth_yaw(self) -> float:
         return float(self.vehicle.state.yaw_rad)
 
+    def estimate_error_ned_m(self, t_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(position error, its rate) of PX4's estimate against the truth at ``t_s``."""
+        cfg = self.config
+        t = self._t_s if t_s is None else t_s
+        tb = t - self._boot_s
+        amp = np.array([cfg.estimate_error_xy_m, cfg.estimate_error_xy_m, cfg.estimate_error_z_m])
+        arg = self._err_w * tb + self._err_phase
+        err = amp * np.sin(arg)
+        rate = amp * self._err_w * np.cos(arg)
+        if not self.estimator_ready(t):
+            err = err + self._drift_dir * (cfg.prefix_drift_mps * tb)
+            rate = rate + self._drift_dir * cfg.prefix_drift_mps
+        return err, rate
+
+    def _estimate(self) -> tuple[np.ndarray, np.ndarray]:
+        """PX4's estimate (position, velocity) in its local NED frame: what it reports and flies."""
+        est = self.vehicle.estimate()
+        err, rate = self.estimate_error_ned_m()
+        return (
+            np.asarray(est.position_ned_m, dtype=float) + err,
+            np.asarray(est.velocity_ned_mps, dtype=float) + rate,
+        )
+
     def _est_position(self) -> np.ndarray:
-        return np.asarray(self.vehicle.estimate().position_ned_m, dtype=float)
+        return self._estimate()[0]
 
     def _landed(self) -> bool:
         return bool(self.vehicle.state.landed)
@@ -865,12 +997,139 @@ class Px4AutopilotCore:
     def _rx_heartbeat(self, msg: Any) -> None:
         self.counters["rx_heartbeat"] += 1
 
+    def _rx_timesync(self, msg: Any) -> None:
+        """PX4's mavlink_timesync: a request (tc1 == 0) is answered with tc1 = its boot clock
+        in ns and ts1 echoed; replies to requests of others are not ours."""
+        self.counters["rx_timesync"] += 1
+        if int(msg.tc1) != 0 or not self.config.answer_timesync:
+            return
+        now_ns = int(self.boot_clock_s() * 1e9)
+        self._outbox.append(mavlink2.MAVLink_timesync_message(now_ns, int(msg.ts1)))
+        self.counters["tx_timesync"] += 1
+
+    # ---------------------------------------------------------------- parameters
+    def param_names(self) -> list[str]:
+        names = (
+            set(_CONFIG_PARAMS)
+            | set(_VEHICLE_PARAMS)
+            | set(_SIH_HOME_PARAMS)
+            | set(self.config.extra_params)
+        )
+        return sorted(names)
+
+    def param_value(self, name: str) -> tuple[float, bool] | None:
+        """(value, is INT32) of a PX4 parameter as this emulated PX4 holds it; None: unknown."""
+        cfg = self.config
+        if name in _CONFIG_PARAMS:
+            attr, is_int = _CONFIG_PARAMS[name]
+            return float(getattr(cfg, attr)), is_int
+        if name in _VEHICLE_PARAMS:
+            return float(getattr(self.vehicle.params, name)), False
+        if name in _SIH_HOME_PARAMS:
+            home = {
+                "SIH_LOC_LAT0": (float(round(cfg.home_lat_deg * 1e7)), True),
+                "SIH_LOC_LON0": (float(round(cfg.home_lon_deg * 1e7)), True),
+                "SIH_LOC_H0": (float(cfg.home_alt_amsl_m), False),
+            }[name]
+            return self._param_store.get(name, home[0]), home[1]
+        if name in cfg.extra_params:
+            value, is_int = cfg.extra_params[name]
+            return self._param_store.get(name, float(value)), bool(is_int)
+        return None
+
+    def set_param(self, name: str, value: float) -> bool:
+        """PARAM_SET semantics: True if stored. Behaviour follows the new value at once,
+        except boot-time parameters (MAV_SYS_ID, SIH_LOC_*), which are stored only."""
+        current = self.param_value(name)
+        if current is None or not math.isfinite(value):
+            return False
+        _, is_int = current
+        if is_int:
+            value = float(round(value))
+        if name in _READ_ONLY_PARAMS:
+            return False
+        if name in _SIH_HOME_PARAMS or (
+            name in self.config.extra_params and name not in _CONFIG_PARAMS
+        ):
+            self._param_store[name] = value
+            return True
+        try:
+            if name in _CONFIG_PARAMS:
+                attr, _ = _CONFIG_PARAMS[name]
+                if attr == "offboard_loss_action":
+                    new: Any = OffboardLossAction(int(value))  # unmodelled actions: refused
+                elif value < 0:
+                    return False
+                else:
+                    new = value
+                self.config = dataclasses.replace(self.config, **{attr: new})
+            if name in _VEHICLE_PARAMS:
+                self.vehicle.params = dataclasses.replace(self.vehicle.params, **{name: value})
+        except (ValueError, TypeError) as exc:
+            log.info("PARAM_SET %s=%r refused: %s", name, value, exc)
+            return False
+        self.counters["params_set"] += 1
+        return True
+
+    def _param_value_msg(self, name: str) -> Any:
+        value, is_int = self.param_value(name) or (math.nan, False)
+        names = self.param_names()
+        return mavlink2.MAVLink_param_value_message(
+            name.encode("ascii"),
+            encode_param_value(value, is_int),
+            mavlink2.MAV_PARAM_TYPE_INT32 if is_int else mavlink2.MAV_PARAM_TYPE_REAL32,
+            len(names),
+            names.index(name),
+        )
+
+    @staticmethod
+    def _param_id(raw: Any) -> str:
+        if isinstance(raw, bytes):
+            raw = raw.decode("ascii", "replace")
+        return str(raw).split("\x00", 1)[0].strip()
+
+    def _rx_param_request_read(self, msg: Any) -> None:
+        if msg.target_system not in (0, self.config.system_id):
+            return
+        names = self.param_names()
+        index = int(msg.param_index)
+        name = self._param_id(msg.param_id) if index < 0 else (
+            names[index] if index < len(names) else ""
+        )
+        if name not in names:
+            self.counters["rx_param_unknown"] += 1  # PX4 1.15 does not answer unknown names
+            return
+        self._outbox.append(self._param_value_msg(name))
+
+    def _rx_param_request_list(self, msg: Any) -> None:
+        if msg.target_system not in (0, self.config.system_id):
+            return
+        for name in self.param_names():
+            self._outbox.append(self._param_value_msg(name))
+
+    def _rx_param_set(self, msg: Any) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        name = self._param_id(msg.param_id)
+        if name not in self.param_names():
+            self.counters["rx_param_unknown"] += 1
+            return
+        value = decode_param_value(float(msg.param_value), int(msg.param_type))
+        if not self.set_param(name, value):
+            self.counters["param_set_refused"] += 1
+        # PX4 answers every PARAM_SET with the value it now holds (the old one if refused)
+        self._outbox.append(self._param_value_msg(name))
+
     _rx_handlers: ClassVar[dict[str, Callable[[Px4AutopilotCore, Any], None]]] = {
         "SET_POSITION_TARGET_LOCAL_NED": _rx_set_position_target_local_ned,
         "COMMAND_LONG": _rx_command_long,
         "COMMAND_INT": _rx_command_int,
         "SET_MODE": _rx_set_mode,
         "HEARTBEAT": _rx_heartbeat,
+        "TIMESYNC": _rx_timesync,
+        "PARAM_REQUEST_READ": _rx_param_request_read,
+        "PARAM_REQUEST_LIST": _rx_param_request_list,
+        "PARAM_SET": _rx_param_set,
     }
 
     # ------------------------------------------------------------------ commands
@@ -936,7 +1195,8 @@ class Px4AutopilotCore:
             reason = self._arming_denied_reason(now_s)
             if reason is not None:
                 self.counters["arm_denied"] += 1
-                self._statustext(mavlink2.MAV_SEVERITY_CRITICAL, f"Arming denied: {reason}")
+                if self.config.arming_denied_statustext:
+                    self._statustext(mavlink2.MAV_SEVERITY_CRITICAL, f"Arming denied: {reason}")
                 return mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
             self._armed = True
             self._armed_at_s = now_s
@@ -963,7 +1223,7 @@ class Px4AutopilotCore:
 
     def _arming_denied_reason(self, now_s: float) -> str | None:
         if not self.estimator_ready(now_s):
-            return "Resolve system health failures first (estimator not ready: EKF2 aligning)"
+            return "Resolve system health failures first"
         if not self._landed():
             return "vehicle not landed"
         if self._intended_mode is FlightMode.OFFBOARD and not self.offboard_stream_ready(now_s):
@@ -1068,8 +1328,13 @@ class Px4AutopilotCore:
             if s.next_due_s <= now_s:
                 s.next_due_s = now_s + s.period_s
 
+    def boot_clock_s(self, now_s: float | None = None) -> float:
+        """PX4's own clock (time since boot, s) at host time ``now_s``: runs at clock_rate."""
+        t = self._t_s if now_s is None else now_s
+        return max(0.0, t - self._boot_s) * self.config.clock_rate
+
     def _boot_ms(self, now_s: float) -> int:
-        return int(max(0.0, now_s - self._boot_s) * 1000.0) & 0xFFFFFFFF
+        return int(self.boot_clock_s(now_s) * 1000.0) & 0xFFFFFFFF
 
     def _msg_heartbeat(self, now_s: float) -> Any:
         base = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
@@ -1132,9 +1397,7 @@ class Px4AutopilotCore:
         )
 
     def _msg_local_position_ned(self, now_s: float) -> Any:
-        est = self.vehicle.estimate()
-        p = np.asarray(est.position_ned_m, dtype=float)
-        v = np.asarray(est.velocity_ned_mps, dtype=float)
+        p, v = self._estimate()
         return mavlink2.MAVLink_local_position_ned_message(
             self._boot_ms(now_s), p[0], p[1], p[2], v[0], v[1], v[2]
         )
@@ -1153,9 +1416,7 @@ class Px4AutopilotCore:
 
     def _msg_global_position_int(self, now_s: float) -> Any:
         cfg = self.config
-        est = self.vehicle.estimate()
-        p = np.asarray(est.position_ned_m, dtype=float)
-        v = np.asarray(est.velocity_ned_mps, dtype=float)
+        p, v = self._estimate()
         lat, lon, alt = ned_to_geodetic(cfg.home_lat_deg, cfg.home_lon_deg, cfg.home_alt_amsl_m, p)
         hdg = math.degrees(self._truth_yaw()) % 360.0
         return mavlink2.MAVLink_global_position_int_message(
@@ -1183,13 +1444,13 @@ class Px4AutopilotCore:
             0.0,
             0.0,
             0.0,
-            int(max(0.0, now_s - self._boot_s) * 1e6),
+            int(self.boot_clock_s(now_s) * 1e6),
         )
 
     def _msg_autopilot_version(self, now_s: float) -> Any:
         caps = (
             mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
-            | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+            | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
             | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT
             | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
             | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED

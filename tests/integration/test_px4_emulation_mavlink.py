@@ -45,6 +45,10 @@ def px4_process(
             str(remote_port),
             "--local-host",
             "127.0.0.1",
+            # exact behaviours are checked here: PX4's realities off, a 1 s failsafe delay
+            "--ideal",
+            "--failsafe-delay",
+            "1.0",
             *extra,
         ],
         cwd=REPO,

@@ -35,7 +35,7 @@ class Harness:
 
     def __init__(self, config: AutopilotConfig | None = None, **vehicle_kw: Any) -> None:
         self.vehicle = MulticopterModel(**vehicle_kw)
-        self.core = Px4AutopilotCore(self.vehicle, config or AutopilotConfig())
+        self.core = Px4AutopilotCore(self.vehicle, config or AutopilotConfig.ideal())
         self.t_s = 0.0
         self._tx = mavlink2.MAVLink(None, srcSystem=245, srcComponent=190)
         self._rx = mavlink2.MAVLink(None)
@@ -151,7 +151,7 @@ def test_custom_mode_packing() -> None:
 
 
 def test_heartbeat_contents_and_rate() -> None:
-    h = Harness(AutopilotConfig(system_id=7))
+    h = Harness(AutopilotConfig.ideal(system_id=7))
     h.run(3.0)
     hbs = [m for m in h.out if m.get_type() == "HEARTBEAT"]
     assert len(hbs) in (3, 4)
@@ -179,11 +179,12 @@ def test_stream_rates() -> None:
 
 
 def test_arming_refused_until_estimator_ready() -> None:
-    h = Harness(AutopilotConfig(estimator_ready_delay_s=2.0))
+    h = Harness(AutopilotConfig.ideal(estimator_ready_delay_s=2.0))
     h.run(1.0)
     assert h.arm() == mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
     assert not h.core.armed
-    assert any(t.startswith("Arming denied") for t in h.statustexts())
+    # PX4 1.15 sends the reason as an EVENT, not STATUSTEXT, on the offboard link (measured)
+    assert not any(t.startswith("Arming denied") for t in h.statustexts())
     h.run(1.1)
     assert h.arm() == mavlink2.MAV_RESULT_ACCEPTED
     assert h.core.armed
@@ -193,7 +194,7 @@ def test_arming_refused_until_estimator_ready() -> None:
 
 
 def test_preflight_auto_disarm() -> None:
-    h = Harness(AutopilotConfig(disarm_preflight_s=3.0))
+    h = Harness(AutopilotConfig.ideal(disarm_preflight_s=3.0))
     h.run(2.1)
     assert h.arm() == mavlink2.MAV_RESULT_ACCEPTED
     h.run(3.1)
@@ -209,7 +210,7 @@ def test_set_mode_offboard_without_stream_accepted_but_unchanged() -> None:
     assert decode_px4_custom_mode(h.last("HEARTBEAT").custom_mode) == (4, 3)
     # arming into the latched OFFBOARD intention without a signal is denied
     assert h.arm() == mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
-    assert any("No offboard signal" in t for t in h.statustexts())
+    assert h.core.counters["arm_denied"] == 1
 
 
 def test_set_mode_reads_params_not_packed_value() -> None:
@@ -266,7 +267,7 @@ def test_slow_stream_below_2hz_does_not_enable_offboard() -> None:
     ],
 )
 def test_offboard_loss_failsafe(action: OffboardLossAction, expected: FlightMode) -> None:
-    h = Harness(AutopilotConfig(offboard_loss_action=action, failsafe_action_delay_s=1.0))
+    h = Harness(AutopilotConfig.ideal(offboard_loss_action=action, failsafe_action_delay_s=1.0))
     _offboard_flying(h)
     t_stop = h.t_s
     h.run(0.9)
@@ -297,7 +298,7 @@ def test_offboard_loss_failsafe(action: OffboardLossAction, expected: FlightMode
 
 
 def test_failsafe_hold_shown_during_delay_when_configured() -> None:
-    h = Harness(AutopilotConfig(failsafe_hold_mode_during_delay=True, failsafe_action_delay_s=1.0))
+    h = Harness(AutopilotConfig.ideal(failsafe_hold_mode_during_delay=True, failsafe_action_delay_s=1.0))
     _offboard_flying(h)
     h.run(1.2)
     assert h.core.mode is FlightMode.AUTO_LOITER
@@ -306,7 +307,7 @@ def test_failsafe_hold_shown_during_delay_when_configured() -> None:
 
 
 def test_stream_back_within_delay_cancels_failsafe() -> None:
-    h = Harness(AutopilotConfig(failsafe_action_delay_s=1.0))
+    h = Harness(AutopilotConfig.ideal(failsafe_action_delay_s=1.0))
     _offboard_flying(h)
     h.run(1.3)
     assert h.core.status().failsafe_active
@@ -405,7 +406,7 @@ def test_takeoff_hold_land_and_auto_disarm() -> None:
 
 
 def test_takeoff_altitude_is_amsl() -> None:
-    cfg = AutopilotConfig()
+    cfg = AutopilotConfig.ideal()
     h = Harness(cfg)
     h.run(2.1)
     h.command(mavlink2.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 6), cfg.home_alt_amsl_m + 4.0)
@@ -460,7 +461,7 @@ def test_malformed_message_counted_not_raised() -> None:
 
 
 def test_global_position_about_home() -> None:
-    cfg = AutopilotConfig()
+    cfg = AutopilotConfig.ideal()
     lat, _lon, alt = ned_to_geodetic(
         cfg.home_lat_deg, cfg.home_lon_deg, cfg.home_alt_amsl_m, np.array([111.0, 0.0, -10.0])
     )
