@@ -5,6 +5,8 @@ from schemas.keys import Keys
 from schemas.models import (
     ALL_MESSAGES,
     FaultCommand,
+    FilterMode,
+    FilterParameters,
     FilterStatus,
     Message,
     OperatorRequest,
@@ -22,6 +24,8 @@ from schemas.models import (
 __all__ = [
     "ALL_MESSAGES",
     "FaultCommand",
+    "FilterMode",
+    "FilterParameters",
     "FilterStatus",
     "Keys",
     "Message",

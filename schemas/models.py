@@ -172,6 +172,46 @@ class FilterStatus(StrEnum):
     BRAKE_STALE_INPUT = "brake_stale_input"  # an input is older than its deadline
 
 
+class FilterMode(StrEnum):
+    """Which barrier row the safety filter keeps (services/safety_filter/cbf.py)."""
+
+    PAPER = "paper"  # the paper's row: the target treated as fixed
+    AWARE = "aware"  # the target's estimated velocity in the row
+    ROBUST = "robust"  # margins for lag, estimate error, target bounds (docs/robust-cbf.md)
+
+
+PositiveFloat = Annotated[float, Field(gt=0.0, le=1e6, allow_inf_nan=False)]
+
+
+class FilterParameters(BaseModel):
+    """The safety parameters a filter instance is using, as it reports them (in its
+    ``ServiceStatus``): what a run records as the configuration, never the launcher's intent."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    mode: FilterMode
+    d_min_m: PositiveFloat
+    alpha_per_s: PositiveFloat
+    robust_alpha_per_s: PositiveFloat
+    k_sigma_pos: NonNegFloat
+    k_sigma_vel: NonNegFloat
+    v_target_max_mps: PositiveFloat = Field(description="configured bound on |target velocity|")
+    a_target_max_mps2: PositiveFloat = Field(description="configured bound on |target accel|")
+    j_target_max_mps3: PositiveFloat = Field(description="configured bound on |target jerk|")
+    a_target_used_mps2: PositiveFloat = Field(
+        description="acceleration bound the barrier plans with now (widened when the track "
+        "breaks the configured one)"
+    )
+    target_out_of_bounds: bool = Field(description="the track breaks a configured bound now")
+    out_of_bounds_ticks: int = Field(ge=0, description="ticks with the track out of bounds")
+    v_target_seen_mps: NonNegFloat = Field(
+        description="largest target speed the track has shown with confidence (lower bound)"
+    )
+    a_target_seen_mps2: NonNegFloat = Field(
+        description="largest target acceleration the track has shown with confidence"
+    )
+
+
 class SafeCommand(Message):
     """The only command the MAVLink bridge acts on: the safety filter's output."""
 
@@ -180,7 +220,10 @@ class SafeCommand(Message):
     follower: Name
     velocity_ned_mps: Vec3
     desired_velocity_ned_mps: Vec3 = Field(description="u_des the filter started from")
-    filter_mode: Name = Field(description="paper, aware or robust")
+    filter_mode: FilterMode
+    target_out_of_bounds: bool = Field(
+        default=False, description="the track breaks the filter's configured target bounds"
+    )
     status: FilterStatus
     h_m: FiniteFloat = Field(description="barrier value lambda - d_min (m)")
     active_constraints: tuple[Annotated[str, StringConstraints(max_length=64)], ...] = Field(
@@ -218,6 +261,9 @@ class ServiceStatus(Message):
     detail: str = Field(default="", max_length=1024)
     uptime_s: NonNegFloat = 0.0
     counters: dict[str, int] = Field(default_factory=dict, max_length=256)
+    filter_parameters: FilterParameters | None = Field(
+        default=None, description="safety filter only: the parameters it is using"
+    )
 
 
 class SourceSelection(Message):

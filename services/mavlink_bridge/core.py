@@ -72,6 +72,14 @@ def decode_px4_custom_mode(custom_mode: int) -> tuple[int, int]:
     return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
 
 
+# Stock PX4 v1.15.4 SITL refuses to arm for 12-50 s after boot on a 2-core machine ("Arming
+# denied: Resolve system health failures first") until its estimator converges; a real
+# vehicle waiting for a GPS fix can take longer. 120 s is 2.4 times the slowest seen.
+ARM_DEADLINE_S = 120.0
+# Keywords of the STATUSTEXTs that say why PX4 will not arm (Commander's preflight checks).
+ARM_REFUSAL_WORDS = ("arm", "denied", "preflight", "fail", "not ready", "health", "reject")
+
+
 class BridgeConfig(BaseModel):
     """Bridge behaviour; every deadline is named with the reason it exists."""
 
@@ -103,7 +111,8 @@ class BridgeConfig(BaseModel):
     ack_timeout_s: float = Field(1.5, gt=0.0, le=10.0, description="per COMMAND_LONG attempt")
     mode_switch_timeout_s: float = Field(5.0, gt=0.0, le=60.0)
     arm_timeout_s: float = Field(
-        120.0, gt=0.0, le=600.0, description="real PX4 refuses to arm ~45 s after boot"
+        ARM_DEADLINE_S, gt=0.0, le=600.0, description="see ARM_DEADLINE_S: PX4 refuses to arm "
+        "until its estimator converges"
     )
     arm_retry_s: float = Field(1.0, gt=0.0, le=30.0)
     heartbeat_timeout_s: float = Field(3.0, gt=0.0, le=30.0, description="autopilot lost after")
@@ -220,6 +229,12 @@ class OffboardStateMachine:
         self._land_requested = False
         self._last_arm_attempt_mono_s = -math.inf
         self.arm_refusals: list[str] = []
+        self.arm_attempts = 0
+        self.arm_last_result: int | None = None
+        self.arm_wait_s: float | None = None  # how long PX4 took to accept arming
+        # The parameter check (services/mavlink_bridge/params.py): None while it runs, then
+        # "" to fly or the reason not to. The shell sets None at start; without a check, fly.
+        self.params_block: str | None = ""
         self.counters: dict[str, int] = {
             "setpoints.filter": 0,
             "setpoints.brake": 0,
@@ -324,8 +339,16 @@ class OffboardStateMachine:
             if ap_alive:
                 self._enter(Phase.PRESTREAM, now_mono_s, "autopilot heartbeat seen")
         elif ph is Phase.PRESTREAM:
-            if c.auto_takeoff and self._in_phase_s(now_mono_s) >= c.prestream_s:
+            if self.params_block and not ap.armed:
+                self._enter(Phase.FAILED, now_mono_s, f"not taking off: {self.params_block}")
+            elif (
+                c.auto_takeoff
+                and self._in_phase_s(now_mono_s) >= c.prestream_s
+                and (self.params_block == "" or ap.armed)  # airborne: resume, check later
+            ):
                 self._enter(Phase.OFFBOARD_REQUEST, now_mono_s)
+            elif self.params_block is None:
+                self.detail = "reading the autopilot's parameters"
         elif ph is Phase.OFFBOARD_REQUEST:
             if ap.in_mode(PX4_MAIN_OFFBOARD):
                 self._enter(Phase.ARMING, now_mono_s, "in OFFBOARD")
@@ -345,16 +368,39 @@ class OffboardStateMachine:
                 self._stale_since_mono_s = None
             elif ap.armed:
                 self._start_altitude_m = ap.altitude_m or 0.0
-                self._enter(Phase.TAKEOFF, now_mono_s, "armed")
+                self.arm_wait_s = self._in_phase_s(now_mono_s)
+                self._enter(
+                    Phase.TAKEOFF,
+                    now_mono_s,
+                    f"armed after {self.arm_wait_s:.0f} s, {self.arm_attempts} attempts",
+                )
             elif self._in_phase_s(now_mono_s) > c.arm_timeout_s:
-                reasons = "; ".join(self.arm_refusals[-3:]) or "no reason given"
-                self._enter(Phase.FAILED, now_mono_s, f"arming refused until timeout: {reasons}")
+                reasons = "; ".join(dict.fromkeys(self.arm_refusals[-5:])) or "no reason given"
+                self._enter(
+                    Phase.FAILED,
+                    now_mono_s,
+                    f"PX4 refused to arm for {c.arm_timeout_s:.0f} s "
+                    f"({self.arm_attempts} attempts): {reasons}",
+                )
             elif not ap.in_mode(PX4_MAIN_OFFBOARD):
                 self._enter(Phase.OFFBOARD_REQUEST, now_mono_s, "left OFFBOARD while arming")
-            elif now_mono_s - self._last_arm_attempt_mono_s >= c.arm_retry_s:
-                self._last_arm_attempt_mono_s = now_mono_s
-                self._pending = None
-                commands += self._command(ARM, now_mono_s)
+            else:
+                if now_mono_s - self._last_arm_attempt_mono_s >= c.arm_retry_s:
+                    self._last_arm_attempt_mono_s = now_mono_s
+                    self._pending = None
+                    self.arm_attempts += 1
+                    commands += self._command(ARM, now_mono_s)
+                why = (
+                    self.arm_refusals[-1]
+                    if self.arm_refusals
+                    else f"ARM refused, MAV_RESULT {self.arm_last_result}"
+                    if self.arm_last_result is not None
+                    else "no answer yet"
+                )
+                self.detail = (
+                    f"waiting for PX4 to allow arming {self._in_phase_s(now_mono_s):.0f}/"
+                    f"{c.arm_timeout_s:.0f} s: {why}"
+                )
         elif ph is Phase.TAKEOFF:
             target = (self._start_altitude_m or 0.0) + c.takeoff_altitude_m
             alt = ap.altitude_m if ap.altitude_m is not None else 0.0
@@ -426,6 +472,14 @@ class OffboardStateMachine:
         )
 
     def on_statustext(self, text: str) -> None:
-        if self.phase is Phase.ARMING and ("arm" in text.lower() or "denied" in text.lower()):
-            self.arm_refusals.append(text)
+        lower = text.lower()
+        if self.phase in (Phase.ARMING, Phase.OFFBOARD_REQUEST) and any(
+            w in lower for w in ARM_REFUSAL_WORDS
+        ):
+            self.arm_refusals.append(text[:120])
             del self.arm_refusals[:-10]
+
+    def on_arm_refused(self, result: int) -> None:
+        """A COMMAND_ACK refusing ARM: the reason when PX4 sends no STATUSTEXT."""
+        if self.phase is Phase.ARMING:
+            self.arm_last_result = result

@@ -24,7 +24,7 @@ from pymavlink import mavutil
 
 from schemas import OperatorRequest, SafeCommand, ServiceState, StateSource, VehicleState
 from schemas.keys import check_chunk
-from schemas.models import GeoOrigin
+from schemas.models import AutopilotParams, GeoOrigin, ParamPolicy
 from services.mavlink_bridge.clock import BootClock
 from services.mavlink_bridge.core import (
     HOLD,
@@ -43,6 +43,12 @@ from services.mavlink_bridge.frame import (
     Origin,
     origin_from_gps_global_origin,
     origin_from_home_position,
+)
+from services.mavlink_bridge.params import (
+    ParamCheck,
+    ParamCheckConfig,
+    ParamCheckState,
+    ParamRequest,
 )
 from services.runtime import RuntimeSettings, ServiceRuntime, load_config
 from services.runtime.args import runtime_overrides, service_parser
@@ -81,6 +87,7 @@ class BridgeServiceConfig(BaseModel):
     system_id: int = Field(1, ge=1, le=255, description="ours; PX4 companions share the sysid")
     component_id: int = Field(191, ge=1, le=255, description="MAV_COMP_ID_ONBOARD_COMPUTER")
     bridge: BridgeConfig = BridgeConfig()
+    params: ParamCheckConfig = ParamCheckConfig()
     runtime: RuntimeSettings = RuntimeSettings()
 
     @field_validator("follower")
@@ -132,6 +139,12 @@ class MavlinkBridge:
         self._origin: Origin | None = None
         self._origin_seq = 0
         self._origin_requested_mono = -math.inf
+        self.params = ParamCheck(cfg.params)
+        self._params_lock = threading.Lock()
+        self._params_reported = False
+        self._params_seq = 0
+        self._params_pub = rt.publisher(keys.autopilot_params(cfg.follower), AutopilotParams)
+        self.sm.params_block = None  # no take-off before the check has run
         # Only the safety filter may steer: with a command key configured, anything on
         # cmd/safe or operator without a valid tag is refused and counted.
         self._cmd = rt.mailbox(keys.cmd_safe(cfg.follower), SafeCommand, authenticated=True)
@@ -243,6 +256,9 @@ class MavlinkBridge:
                 self._attitude = values
         elif kind == "LOCAL_POSITION_NED":
             self._on_local_position(msg)
+        elif kind == "PARAM_VALUE":
+            with self._params_lock:
+                self.params.on_value(str(msg.param_id), float(msg.param_value), msg.param_type)
         elif kind == "GPS_GLOBAL_ORIGIN":
             origin = origin_from_gps_global_origin(msg.latitude, msg.longitude, msg.altitude)
             if origin is not None:
@@ -270,6 +286,12 @@ class MavlinkBridge:
             self.sm.on_ack(int(msg.command), int(msg.result))
             if msg.command == MAV_CMD_REQUEST_MESSAGE:
                 self.rt.count(f"request_message.result{int(msg.result)}")
+            elif msg.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and msg.result not in (
+                mavlink.MAV_RESULT_ACCEPTED,
+                mavlink.MAV_RESULT_IN_PROGRESS,
+            ):
+                self.sm.on_arm_refused(int(msg.result))
+                self.rt.count("arm.refused")
             elif msg.result not in (mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_IN_PROGRESS):
                 self.rt.log.warning("command %d refused: result %d", msg.command, msg.result)
         elif kind == "STATUSTEXT":
@@ -325,6 +347,73 @@ class MavlinkBridge:
         if self._origin is None:
             self.send_command(MAV_CMD_REQUEST_MESSAGE, (MSG_ID_HOME_POSITION, 0, 0, 0, 0, 0, 0))
 
+    # ---- parameters ---------------------------------------------------------------------------
+
+    def params_tick(self, now_mono: float) -> None:
+        """Drive the parameter check; once finished, let the state machine fly or refuse."""
+        with self._params_lock:
+            requests = [] if self.params.finished else self.params.tick(now_mono)
+            finished = self.params.finished
+        for req in requests:
+            self.send_param(req)
+        if finished and not self._params_reported:
+            self._params_reported = True
+            summary = self.params.summary()
+            refused = self.params.state is ParamCheckState.REFUSED
+            self.sm.params_block = summary if refused else ""
+            log = self.rt.log.error if refused else (
+                self.rt.log.warning if self.params.problems else self.rt.log.info
+            )
+            log("autopilot %s; values %s", summary, self.params.values)
+            self.publish_params()
+
+    def send_param(self, req: ParamRequest) -> None:
+        name = req.name.encode()
+        with self._send_lock:
+            if req.value is None:
+                self.conn.mav.param_request_read_send(self._target_sysid or 1, 1, name, -1)
+                self.rt.count("params.read_requests")
+            else:
+                self.rt.log.info("setting autopilot parameter %s = %g", req.name,
+                                 self.cfg.params.required[req.name])
+                self.conn.mav.param_set_send(
+                    self._target_sysid or 1, 1, name, req.value, req.param_type
+                )
+                self.rt.count("params.set_requests")
+
+    def publish_params(self) -> None:
+        if not self._params_reported:
+            return
+        with self._params_lock:
+            p = self.params
+            msg = AutopilotParams(
+                stamp=time.time(),
+                seq=self._params_seq + 1,
+                vehicle=self.cfg.follower,
+                values=dict(p.values),
+                policy=p.config.policy,
+                complete=p.complete,
+                verified=p.verified,
+                problems=tuple(x[:128] for x in p.problems[:64]),
+            )
+        self._params_seq += 1
+        self._params_pub.put(msg)
+
+    def params_gauges(self) -> dict[str, int]:
+        with self._params_lock:
+            p = self.params
+            gauges = {f"param.{n}_x1000": round(v * 1000) for n, v in p.values.items()}
+            gauges.update(
+                {
+                    "params.read": len(p.values),
+                    "params.changed": len(p.changed),
+                    "params.verified": int(p.verified),
+                    "params.refused": int(p.state is ParamCheckState.REFUSED),
+                    "params.problems": len(p.problems),
+                }
+            )
+        return gauges
+
     def _on_local_position(self, msg: Any) -> None:
         position = (msg.x, msg.y, msg.z)
         velocity = (msg.vx, msg.vy, msg.vz)
@@ -368,6 +457,8 @@ class MavlinkBridge:
             )
 
     def tick(self, now_mono: float) -> None:
+        if self.view.heartbeat_mono_s > -math.inf:
+            self.params_tick(now_mono)
         cmd_msg, arrival = self._cmd.get_with_arrival()
         cmd = None
         if cmd_msg is not None:
@@ -411,6 +502,10 @@ class MavlinkBridge:
         )
         gauges["setpoint_max_gap_ms"] = int(self._max_gap_s * 1000)
         gauges.update(self._boot_clock.status())
+        gauges.update(self.params_gauges())
+        if self.sm.arm_wait_s is not None:
+            gauges["arm_wait_ms"] = round(self.sm.arm_wait_s * 1000)
+        gauges["arm.attempts"] = self.sm.arm_attempts
         self.rt.set_gauges(gauges)
 
     def close(self) -> None:
@@ -424,12 +519,19 @@ def main(argv: Sequence[str]) -> int:
     parser = service_parser("safefollow service mavlink-bridge", "the only link to the autopilot")
     parser.add_argument("--follower", help="follower vehicle name")
     parser.add_argument("--autopilot", help="connection, e.g. udpin:0.0.0.0:14540")
+    parser.add_argument(
+        "--param-policy",
+        choices=[p.value for p in ParamPolicy],
+        help="PX4 safety parameters: set (default, then verify), warn, or refuse to fly",
+    )
     args = parser.parse_args(list(argv))
     overrides = runtime_overrides(args)
     if args.follower:
         overrides["follower"] = args.follower
     if args.autopilot:
         overrides["autopilot"] = args.autopilot
+    if args.param_policy:
+        overrides["params"] = {"policy": args.param_policy}
     cfg = load_config(
         BridgeServiceConfig, args.config, section="mavlink_bridge", overrides=overrides
     )
@@ -445,6 +547,7 @@ def main(argv: Sequence[str]) -> int:
                     bridge.send_heartbeat()
                     bridge.publish_counters()
                     bridge.publish_origin()
+                    bridge.publish_params()
                     if bridge.view.heartbeat_mono_s > -math.inf:
                         bridge.request_origin(tick.now_mono_s)
                     last_heartbeat = tick.now_mono_s

@@ -526,9 +526,12 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
                     last_print = now
                     dist = f"{d:5.2f} m" if d is not None else "  -   "
                     mins = f"{dmin:5.2f} m" if np.isfinite(dmin) else "  -  "
+                    with view.lock:
+                        why = view.bridge_detail.partition(" ")[2][:70]
+                    extra = f" {why}" if phase in ("prestream", "arming") else ""
                     print(
                         f"\r[{now - t_start:5.1f} s] bridge={phase:<10} target={mode:<9} "
-                        f"distance={dist} min={mins}",
+                        f"distance={dist} min={mins}{extra}\x1b[K",
                         end="",
                         file=sys.stderr,
                         flush=True,

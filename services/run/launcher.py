@@ -46,6 +46,12 @@ LOCAL_DEFAULTS = {
     "MAVLINK_BRIDGE_HOST": "127.0.0.1",
 }
 
+def stack_environment(variables: Mapping[str, str]) -> dict[str, str]:
+    """The variables a compose file is read with: the caller's environment (compose's own
+    rule, so ``D_MIN=6 safefollow up`` works) under the ones the command sets."""
+    return {**os.environ, **variables}
+
+
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::?-([^}]*))?\}|\$\$")
 
 

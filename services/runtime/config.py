@@ -130,7 +130,8 @@ def _set_path(tree: dict[str, Any], path: list[str], value: Any) -> None:
 def env_overrides(env: Mapping[str, str]) -> dict[str, Any]:
     tree: dict[str, Any] = {}
     for name, raw in env.items():
-        if name.startswith(ENV_PREFIX) and len(name) > len(ENV_PREFIX):
+        # Empty means unset (what compose's ``${VAR:-}`` gives for a variable nobody set).
+        if name.startswith(ENV_PREFIX) and len(name) > len(ENV_PREFIX) and raw != "":
             path = [p.lower() for p in name[len(ENV_PREFIX) :].split("__")]
             if any(not p for p in path):
                 raise ConfigError(f"environment variable {name!r}: empty path element")
@@ -186,7 +187,7 @@ def load_config(
     """
     data: dict[str, Any] = {}
     origin = "defaults"
-    if path is not None:
+    if path is not None and str(path) != "":  # "" (compose ``${CONFIG:-}``): no file
         data = read_toml(Path(path))
         origin = str(path)
         if section is not None:

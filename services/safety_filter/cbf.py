@@ -97,115 +97,16 @@ from typing import Literal
 import numpy as np
 import piqp
 
+# The one configuration (its defaults and validation): services/safety_filter/config.py.
+from services.safety_filter.config import FilterConfig, FilterMode, LimitShape  # noqa: F401 (re-exported)
+
 _log = logging.getLogger(__name__)
 
-FilterMode = Literal["paper", "aware", "robust"]
-LimitShape = Literal["norm", "box", "none"]
 RowKind = Literal["barrier", "limit"]
-
-_MODES: tuple[str, ...] = ("paper", "aware", "robust")
-_LIMIT_SHAPES: tuple[str, ...] = ("norm", "box", "none")
 # Direction used as n when the vehicles coincide: "other vehicle directly below" -> climb.
 _COINCIDENT_N_NED = np.array([0.0, 0.0, 1.0])
 # u_des counts as satisfying a row up to this slack (m/s); far below the 1e-6 check.
 _UNCHANGED_TOL = 1e-12
-
-
-def _check_non_negative(name: str, value: float) -> None:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    if not math.isfinite(value) or value < 0.0:
-        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-
-
-def _check_positive(name: str, value: float) -> None:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    if not math.isfinite(value) or value <= 0.0:
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
-
-
-@dataclass(frozen=True)
-class FilterConfig:
-    """Safety-filter parameters. Defaults follow the paper (d_min 3 m, α 1/s) and PX4
-    (MPC_XY_VEL_MAX 12 m/s, MPC_Z_VEL_MAX_UP 3 m/s, MPC_Z_VEL_MAX_DN 1.5 m/s)."""
-
-    mode: FilterMode = "paper"
-    alpha_per_s: float = 1.0
-    d_min_m: float = 3.0
-    v_xy_max_mps: float = 12.0
-    v_z_up_max_mps: float = 3.0
-    v_z_dn_max_mps: float = 1.5
-    limit_shape: LimitShape = "norm"
-    polygon_sides: int = 16
-    retreat_speed_mps: float = 2.0
-    coincident_tol_m: float = 1e-3
-    active_tol: float = 1e-6
-    barrier_tol: float = 1e-6
-    # --- robust mode (docs/robust-cbf.md); ignored by paper/aware ---------------------------
-    a_target_max_mps2: float = 3.5  # bound on |target acceleration| (erratic: 3 m/s²)
-    max_age_s: float = 0.5  # the guarantee assumes track age ≤ this; older: node brakes
-    k_sigma_pos: float = 2.5  # k-sigma of the position covariance projected on n
-    k_sigma_vel: float = 0.5  # k-sigma of the velocity covariance projected on n
-    v_follower_err_mps: float = 0.6  # bound on the autopilot's velocity-estimate error
-    follower_gain_per_s: float = 1.8  # PX4 MPC_XY_VEL_P_ACC: a ≈ K(u − v_f) + δ
-    follower_accel_err_mps2: float = 2.0  # |δ|: integrator, drag, D-term, axis mismatch
-    a_brake_mps2: float = 3.0  # relative braking the barrier plans with
-    dead_time_s: float = 0.3  # tick + hold (≤ 50 ms) + PX4 loop latency + attitude lag
-    robust_alpha_per_s: float = 8.0  # class-K gain of the robust barrier
-    # --- extra safety rows, every mode ------------------------------------------------------
-    altitude_floor_m: float | None = None  # keep altitude −z ≥ floor (NED)
-    geofence_ned_m: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
-
-    def __post_init__(self) -> None:
-        if self.mode not in _MODES:
-            raise ValueError(f"mode must be one of {_MODES}, got {self.mode!r}")
-        if self.limit_shape not in _LIMIT_SHAPES:
-            raise ValueError(
-                f"limit_shape must be one of {_LIMIT_SHAPES}, got {self.limit_shape!r}"
-            )
-        for name in (
-            "alpha_per_s",
-            "d_min_m",
-            "v_xy_max_mps",
-            "v_z_up_max_mps",
-            "v_z_dn_max_mps",
-            "coincident_tol_m",
-            "active_tol",
-            "barrier_tol",
-            "a_target_max_mps2",
-            "max_age_s",
-            "follower_gain_per_s",
-            "a_brake_mps2",
-            "robust_alpha_per_s",
-            "dead_time_s",
-        ):
-            _check_positive(name, getattr(self, name))
-        for name in ("k_sigma_pos", "k_sigma_vel", "v_follower_err_mps", "follower_accel_err_mps2"):
-            _check_non_negative(name, getattr(self, name))
-        if self.altitude_floor_m is not None:
-            fl = self.altitude_floor_m
-            if isinstance(fl, bool) or not isinstance(fl, int | float) or not math.isfinite(fl):
-                raise ValueError(f"altitude_floor_m must be a finite number or None, got {fl!r}")
-        if self.geofence_ned_m is not None:
-            try:
-                lo, hi = (np.array(x, dtype=float).reshape(3) for x in self.geofence_ned_m)
-            except (TypeError, ValueError):
-                raise ValueError(
-                    f"geofence_ned_m must be ((min x, y, z), (max x, y, z)), "
-                    f"got {self.geofence_ned_m!r}"
-                ) from None
-            if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
-                raise ValueError(
-                    f"geofence_ned_m needs finite min < max, got {self.geofence_ned_m!r}"
-                )
-        rs = self.retreat_speed_mps
-        rs_ok = isinstance(rs, int | float) and not isinstance(rs, bool)
-        if not rs_ok or not math.isfinite(rs) or rs < 0:
-            raise ValueError(f"retreat_speed_mps must be a finite number >= 0, got {rs!r}")
-        ps = self.polygon_sides
-        if isinstance(ps, bool) or not isinstance(ps, int) or ps < 3:
-            raise ValueError(f"polygon_sides must be an int >= 3, got {ps!r}")
 
 
 @dataclass(frozen=True, eq=False)

@@ -14,128 +14,87 @@ partition is stale however recently it arrived), and returns the command to publ
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from schemas.models import FilterStatus, TrackState, VehicleState, VelocityCommand
-from services.safety_filter.cbf import FilterConfig, FilterInputs, FilterResult, SafetyFilter
+from schemas.models import (
+    FilterMode,
+    FilterParameters,
+    FilterStatus,
+    TrackState,
+    VehicleState,
+    VelocityCommand,
+)
+from services.safety_filter.cbf import FilterInputs, FilterResult, SafetyFilter, barrier_rows
+from services.safety_filter.config import FilterConfig
+
+# The node and the core share one configuration (services/safety_filter/config.py); the old
+# name stays for callers not yet moved.
+FilterNodeConfig = FilterConfig
 
 
-class FilterNodeConfig(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+class BoundsMonitor:
+    """Live check of the target track against the configured target bounds.
 
-    mode: str = Field("aware", pattern="^(paper|aware|robust)$")
-    alpha_per_s: float = Field(1.0, gt=0.0, le=100.0)
-    d_min_m: float = Field(3.0, gt=0.0, le=1000.0)
-    v_xy_max_mps: float = Field(12.0, gt=0.0, le=50.0, description="PX4 MPC_XY_VEL_MAX")
-    v_z_up_max_mps: float = Field(3.0, gt=0.0, le=20.0, description="PX4 MPC_Z_VEL_MAX_UP")
-    v_z_dn_max_mps: float = Field(1.5, gt=0.0, le=20.0, description="PX4 MPC_Z_VEL_MAX_DN")
-    limit_shape: str = Field("norm", pattern="^(norm|box)$")
-    retreat_speed_mps: float = Field(2.0, ge=0.0, le=20.0)
-    rate_hz: float = Field(50.0, ge=1.0, le=1000.0)
-    track_deadline_s: float = Field(
-        0.5, gt=0.0, le=5.0, description="oldest target measurement the filter will act on"
-    )
-    state_deadline_s: float = Field(0.3, gt=0.0, le=5.0, description="oldest follower state")
-    desired_deadline_s: float = Field(0.3, gt=0.0, le=5.0, description="oldest nominal command")
-    valid_for_s: float = Field(
-        0.3, gt=0.0, le=5.0, description="how long the bridge may use a published command"
-    )
-    # robust mode (docs/robust-cbf.md); paper/aware ignore these
-    a_target_max_mps2: float = Field(
-        3.5, gt=0.0, le=50.0, description="assumed bound on |target acceleration| (m/s²)"
-    )
-    max_age_s: float = Field(
-        0.5,
-        gt=0.0,
-        le=5.0,
-        description="robust: oldest track the guarantee covers; older tracks retreat (s)",
-    )
-    stale_retreat_limit_s: float = Field(
-        10.0,
-        gt=0.0,
-        le=120.0,
-        description="robust: a stale track younger than this makes the follower back away "
-        "from where the target may be; older than this it only brakes (s)",
-    )
-    k_sigma_pos: float = Field(
-        2.5, ge=0.0, le=10.0, description="k-sigma of the track position covariance along n"
-    )
-    k_sigma_vel: float = Field(
-        # 1.5: with 0.5, 7 % of 200 GPS Monte Carlo runs came inside d_min (GPS tracks carry
-        # ~2 m/s of velocity uncertainty); 1.5 cleared every one of them.
-        1.5, ge=0.0, le=10.0, description="k-sigma of the track velocity covariance along n"
-    )
-    v_follower_err_mps: float = Field(
-        0.6, ge=0.0, le=5.0, description="bound on the autopilot's velocity-estimate error"
-    )
-    follower_gain_per_s: float = Field(
-        1.8, gt=0.0, le=20.0, description="velocity-loop gain K: a ≈ K(u − v_f) (MPC_XY_VEL_P_ACC)"
-    )
-    follower_accel_err_mps2: float = Field(
-        2.0, ge=0.0, le=20.0, description="bound on the loop's deviation from a = K(u − v_f)"
-    )
-    a_brake_mps2: float = Field(
-        3.0, gt=0.0, le=20.0, description="relative braking deceleration the barrier plans with"
-    )
-    dead_time_s: float = Field(
-        0.3, gt=0.0, le=2.0, description="tick + bridge hold + PX4 loop latency + attitude lag"
-    )
-    robust_alpha_per_s: float = Field(
-        8.0, gt=0.0, le=100.0, description="class-K gain of the robust barrier (1/s)"
-    )
-    # every mode
-    altitude_floor_m: float | None = Field(
-        # A retreat straight down from a target above must not end in the ground.
-        2.0, ge=-1000.0, le=10000.0, description="keep altitude (−z, NED) at or above this (m)"
-    )
-    geofence_ned_m: tuple[tuple[float, float, float], tuple[float, float, float]] | None = Field(
-        None, description="box geofence ((min n, e, d), (max n, e, d)) in the local NED frame (m)"
-    )
+    The track is an estimate: a bound counts as broken only when the estimate breaks it by
+    more than ``bounds_k_sigma`` of its own velocity uncertainty (speed: |v̂| − k·σ_v;
+    acceleration: the velocity change over ``bounds_window_s``, less k·σ of both ends). The
+    figures are lower bounds on what the target did, so a breach is a fact, not noise. On a
+    breach the barrier plans with ``max(bound, seen) × bounds_widen_factor`` for
+    ``bounds_hold_s`` after the last breach (never less than the configured bound). Jerk is
+    not observable from a velocity estimate at these rates; it is checked against the truth
+    only (services/evaluation/bounds.py).
+    """
 
-    @model_validator(mode="after")
-    def _fence_ordered(self) -> FilterNodeConfig:
-        if self.geofence_ned_m is not None:
-            lo, hi = self.geofence_ned_m
-            if not all(a < b for a, b in zip(lo, hi, strict=True)):
-                raise ValueError(
-                    f"geofence_ned_m needs min < max per axis, got {self.geofence_ned_m}"
-                )
-        return self
+    def __init__(self, config: FilterConfig) -> None:
+        self.config = config
+        self._history: deque[tuple[float, np.ndarray, float]] = deque()
+        self._last_seq: int | None = None
+        self._last_breach_s = -math.inf
+        self.out_of_bounds = False
+        self.out_of_bounds_ticks = 0
+        self.v_seen_mps = 0.0
+        self.a_seen_mps2 = 0.0
+        self.a_used_mps2 = config.a_target_max_mps2
 
-    @property
-    def effective_track_deadline_s(self) -> float:
-        """Robust mode never acts on a track older than the age its guarantee covers."""
-        if self.mode == "robust":
-            return min(self.track_deadline_s, self.max_age_s)
-        return self.track_deadline_s
-
-    def filter_config(self) -> FilterConfig:
-        return FilterConfig(
-            mode=self.mode,  # type: ignore[arg-type]
-            alpha_per_s=self.alpha_per_s,
-            d_min_m=self.d_min_m,
-            v_xy_max_mps=self.v_xy_max_mps,
-            v_z_up_max_mps=self.v_z_up_max_mps,
-            v_z_dn_max_mps=self.v_z_dn_max_mps,
-            limit_shape=self.limit_shape,  # type: ignore[arg-type]
-            retreat_speed_mps=self.retreat_speed_mps,
-            a_target_max_mps2=self.a_target_max_mps2,
-            max_age_s=self.max_age_s,
-            k_sigma_pos=self.k_sigma_pos,
-            k_sigma_vel=self.k_sigma_vel,
-            v_follower_err_mps=self.v_follower_err_mps,
-            follower_gain_per_s=self.follower_gain_per_s,
-            follower_accel_err_mps2=self.follower_accel_err_mps2,
-            a_brake_mps2=self.a_brake_mps2,
-            dead_time_s=self.dead_time_s,
-            robust_alpha_per_s=self.robust_alpha_per_s,
-            altitude_floor_m=self.altitude_floor_m,
-            geofence_ned_m=self.geofence_ned_m,
-        )
+    def update(self, now_s: float, track: TrackState | None) -> float:
+        """Feed the latest track (once per new seq); returns the acceleration bound to use."""
+        c = self.config
+        if track is not None and track.seq != self._last_seq:
+            self._last_seq = track.seq
+            v = np.asarray(track.velocity_ned_mps, dtype=float)
+            cov_v = np.asarray(track.covariance, dtype=float).reshape(6, 6)[3:, 3:]
+            sigma_v = math.sqrt(max(0.0, float(np.linalg.eigvalsh(cov_v).max())))
+            k = c.bounds_k_sigma
+            speed_lo = max(0.0, float(np.linalg.norm(v)) - k * sigma_v)
+            accel_lo = 0.0
+            if self._history and track.stamp <= self._history[-1][0]:
+                self._history.clear()  # the tracker restarted: a new history
+            self._history.append((track.stamp, v, sigma_v))
+            while len(self._history) > 1 and self._history[1][0] <= track.stamp - c.bounds_window_s:
+                self._history.popleft()
+            t0, v0, s0 = self._history[0]
+            span = track.stamp - t0
+            if span >= 0.5 * c.bounds_window_s:
+                dv = float(np.linalg.norm(v - v0)) - k * math.hypot(sigma_v, s0)
+                accel_lo = max(0.0, dv / span)
+            self.v_seen_mps = max(self.v_seen_mps, speed_lo)
+            self.a_seen_mps2 = max(self.a_seen_mps2, accel_lo)
+            self.out_of_bounds = speed_lo > c.v_target_max_mps or accel_lo > c.a_target_max_mps2
+            if self.out_of_bounds:
+                self._last_breach_s = now_s
+                # A target that breaks its speed bound breaks the model behind the accel one.
+                seen = max(accel_lo, c.a_target_max_mps2)
+                self.a_used_mps2 = max(self.a_used_mps2, seen * c.bounds_widen_factor)
+        if self.out_of_bounds:
+            self.out_of_bounds_ticks += 1
+        if now_s - self._last_breach_s > c.bounds_hold_s:
+            self.a_used_mps2 = c.a_target_max_mps2
+        return self.a_used_mps2
 
 
 @dataclass(frozen=True)
@@ -152,6 +111,7 @@ class NodeOutput:
     stale_inputs: tuple[str, ...]
     track_seq: int | None = None
     state_seq: int | None = None
+    target_out_of_bounds: bool = False
 
 
 ZERO = (0.0, 0.0, 0.0)
@@ -162,12 +122,54 @@ def _t3(v: np.ndarray | tuple[float, ...]) -> tuple[float, float, float]:
 
 
 class FilterNode:
-    def __init__(self, config: FilterNodeConfig) -> None:
+    def __init__(self, config: FilterConfig) -> None:
         self.config = config
-        self.filter = SafetyFilter(config.filter_config())
+        self.filter = SafetyFilter(config)
+        self.bounds = BoundsMonitor(config)
         self.last_result: FilterResult | None = None
 
+    def parameters(self) -> FilterParameters:
+        """The safety parameters in use now, for the service's status."""
+        c, b = self.config, self.bounds
+        return FilterParameters(
+            mode=c.mode,
+            d_min_m=c.d_min_m,
+            alpha_per_s=c.alpha_per_s,
+            robust_alpha_per_s=c.robust_alpha_per_s,
+            k_sigma_pos=c.k_sigma_pos,
+            k_sigma_vel=c.k_sigma_vel,
+            v_target_max_mps=c.v_target_max_mps,
+            a_target_max_mps2=c.a_target_max_mps2,
+            j_target_max_mps3=c.j_target_max_mps3,
+            a_target_used_mps2=self.filter.config.a_target_max_mps2,
+            target_out_of_bounds=b.out_of_bounds,
+            out_of_bounds_ticks=b.out_of_bounds_ticks,
+            v_target_seen_mps=b.v_seen_mps,
+            a_target_seen_mps2=b.a_seen_mps2,
+        )
+
+    def _plan_with(self, a_target_mps2: float) -> None:
+        """Rebuild the core when the acceleration bound it plans with changes (rare: on a
+        breach of the configured bound, and when the widening expires)."""
+        if a_target_mps2 != self.filter.config.a_target_max_mps2:
+            self.filter = SafetyFilter(
+                self.config.model_copy(update={"a_target_max_mps2": a_target_mps2})
+            )
+
     def step(
+        self,
+        now_unix_s: float,
+        track: TrackState | None,
+        follower: VehicleState | None,
+        desired: VelocityCommand | None,
+    ) -> NodeOutput:
+        self._plan_with(self.bounds.update(now_unix_s, track))
+        out = self._step(now_unix_s, track, follower, desired)
+        if self.bounds.out_of_bounds:
+            out = dataclasses.replace(out, target_out_of_bounds=True)
+        return out
+
+    def _step(
         self,
         now_unix_s: float,
         track: TrackState | None,
@@ -200,7 +202,7 @@ class FilterNode:
             input_stamp = follower.stamp if follower is not None else now_unix_s
 
         if (
-            c.mode == "robust"
+            c.mode is FilterMode.ROBUST
             and track is not None
             and "track" in stale
             and "state" not in stale
@@ -211,31 +213,7 @@ class FilterNode:
             return self._brake(track, follower, u_des, ages, now_unix_s, tuple(stale))
 
         assert track is not None and follower is not None
-        target_ned_m = np.asarray(track.position_ned_m, dtype=float)
-        follower_ned_m = np.asarray(follower.position_ned_m, dtype=float)
-        inputs = FilterInputs(
-            follower_position_ned_m=follower_ned_m,
-            target_position_ned_m=target_ned_m,
-            target_velocity_ned_mps=np.asarray(track.velocity_ned_mps),
-            u_des_ned_mps=np.asarray(u_des),
-        )
-        if c.mode == "robust":
-            # Both estimates are brought to the tick along their own velocities (constant-
-            # velocity prediction, as the tracker does), and the track's age is the full age
-            # of its newest measurement at the tick: the margins grow with it.
-            v_t = np.asarray(track.velocity_ned_mps, dtype=float)
-            v_f = np.asarray(follower.velocity_ned_mps, dtype=float)
-            track_lead_s = max(0.0, now_unix_s - track.stamp)
-            state_lead_s = max(0.0, now_unix_s - follower.stamp)
-            inputs = FilterInputs(
-                follower_position_ned_m=follower_ned_m + v_f * state_lead_s,
-                target_position_ned_m=target_ned_m + v_t * track_lead_s,
-                target_velocity_ned_mps=v_t,
-                u_des_ned_mps=np.asarray(u_des),
-                follower_velocity_ned_mps=v_f,
-                target_covariance=np.asarray(track.covariance, dtype=float).reshape(6, 6),
-                target_age_s=ages["track"],
-            )
+        inputs = filter_inputs(c, now_unix_s, track, follower, u_des, ages["track"])
         result = self.filter.filter(inputs)
         self.last_result = result
         return NodeOutput(
@@ -279,7 +257,9 @@ class FilterNode:
         lam = float(np.linalg.norm(r))
         n = r / lam if lam > 1e-6 else np.array([0.0, 0.0, 1.0])
         speed = min(
-            c.v_xy_max_mps, float(np.linalg.norm(v_t)) + c.a_target_max_mps2 * ages["track"] + 0.5
+            c.v_xy_max_mps, float(np.linalg.norm(v_t))
+            + self.filter.config.a_target_max_mps2 * ages["track"]
+            + 0.5
         )
         u_retreat = -n * speed
         result = self.filter.filter(
@@ -358,3 +338,57 @@ class FilterNode:
             input_stamp=input_stamp,
             stale_inputs=stale,
         )
+
+
+def filter_inputs(
+    config: FilterConfig,
+    now_unix_s: float,
+    track: TrackState,
+    follower: VehicleState,
+    u_des_ned_mps: tuple[float, float, float],
+    track_age_s: float,
+) -> FilterInputs:
+    """The core's inputs at a tick from the messages it rests on (also used to check a
+    recorded command against its barrier rows)."""
+    target_ned_m = np.asarray(track.position_ned_m, dtype=float)
+    follower_ned_m = np.asarray(follower.position_ned_m, dtype=float)
+    if config.mode is not FilterMode.ROBUST:
+        return FilterInputs(
+            follower_position_ned_m=follower_ned_m,
+            target_position_ned_m=target_ned_m,
+            target_velocity_ned_mps=np.asarray(track.velocity_ned_mps, dtype=float),
+            u_des_ned_mps=np.asarray(u_des_ned_mps, dtype=float),
+        )
+    # Both estimates are brought to the tick along their own velocities (constant-velocity
+    # prediction, as the tracker does), and the track's age is the full age of its newest
+    # measurement at the tick: the margins grow with it.
+    v_t = np.asarray(track.velocity_ned_mps, dtype=float)
+    v_f = np.asarray(follower.velocity_ned_mps, dtype=float)
+    track_lead_s = max(0.0, now_unix_s - track.stamp)
+    state_lead_s = max(0.0, now_unix_s - follower.stamp)
+    return FilterInputs(
+        follower_position_ned_m=follower_ned_m + v_f * state_lead_s,
+        target_position_ned_m=target_ned_m + v_t * track_lead_s,
+        target_velocity_ned_mps=v_t,
+        u_des_ned_mps=np.asarray(u_des_ned_mps, dtype=float),
+        follower_velocity_ned_mps=v_f,
+        target_covariance=np.asarray(track.covariance, dtype=float).reshape(6, 6),
+        target_age_s=track_age_s,
+    )
+
+
+def recorded_row_violation(
+    config: FilterConfig,
+    command_stamp: float,
+    track: TrackState,
+    follower: VehicleState,
+    command_ned_mps: tuple[float, float, float],
+) -> float:
+    """How far a recorded command breaks the barrier rows of its filter's mode (m/s; ≤ 0 when
+    every one holds), rebuilt from the recorded track and telemetry it was computed from. The
+    acceleration bound is the configured one: a widened bound only tightens the rows."""
+    age_s = max(0.0, command_stamp - track.newest_measurement_stamp)
+    inputs = filter_inputs(config, command_stamp, track, follower, (0.0, 0.0, 0.0), age_s)
+    u = np.asarray(command_ned_mps, dtype=float)
+    rows = barrier_rows(config, inputs)
+    return max((float(r.a @ u - r.b) for r in rows), default=-math.inf)

@@ -8,7 +8,7 @@ solver object for the life of the process.
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 from pydantic import BaseModel, ConfigDict, field_validator
 
@@ -24,7 +24,8 @@ from schemas.keys import check_chunk
 from services.runtime import RuntimeSettings, ServiceRuntime, load_config
 from services.runtime.args import runtime_overrides, service_parser
 from services.runtime.stats import LatencyStats
-from services.safety_filter.node import FilterNode, FilterNodeConfig
+from services.safety_filter.config import FilterConfig, add_safety_arguments, safety_overrides
+from services.safety_filter.node import FilterNode
 
 
 class SafetyFilterServiceConfig(BaseModel):
@@ -32,7 +33,7 @@ class SafetyFilterServiceConfig(BaseModel):
 
     follower: str = "follower"
     target: str = "target"
-    filter: FilterNodeConfig = FilterNodeConfig()
+    filter: FilterConfig = FilterConfig()
     runtime: RuntimeSettings = RuntimeSettings()
 
     @field_validator("follower", "target")
@@ -41,34 +42,36 @@ class SafetyFilterServiceConfig(BaseModel):
         return check_chunk(value, "vehicle")
 
 
-def main(argv: Sequence[str]) -> int:
+def build_config(
+    argv: Sequence[str], env: Mapping[str, str] | None = None
+) -> SafetyFilterServiceConfig:
+    """Defaults < config file < environment < command line (services/runtime/config.py)."""
     parser = service_parser("safefollow service safety-filter", "CBF-QP safety filter")
     parser.add_argument("--follower")
     parser.add_argument("--target")
-    parser.add_argument("--mode", choices=["paper", "aware", "robust"])
-    parser.add_argument("--alpha", type=float, help="CBF class-K gain alpha (1/s)")
-    parser.add_argument("--d-min", type=float, help="minimum distance (m)")
     parser.add_argument("--rate", type=float, help="tick rate (Hz)")
+    add_safety_arguments(parser)
     args = parser.parse_args(list(argv))
     overrides = runtime_overrides(args)
     for attr in ("follower", "target"):
         if getattr(args, attr):
             overrides[attr] = getattr(args, attr)
-    filt = {
-        k: v
-        for k, v in (
-            ("mode", args.mode),
-            ("alpha_per_s", args.alpha),
-            ("d_min_m", args.d_min),
-            ("rate_hz", args.rate),
-        )
-        if v is not None
-    }
+    filt = safety_overrides(args)
+    if args.rate is not None:
+        filt["rate_hz"] = args.rate
     if filt:
         overrides["filter"] = filt
-    cfg = load_config(
-        SafetyFilterServiceConfig, args.config, section="safety_filter", overrides=overrides
+    return load_config(
+        SafetyFilterServiceConfig,
+        args.config or None,
+        section="safety_filter",
+        env=env,
+        overrides=overrides,
     )
+
+
+def main(argv: Sequence[str]) -> int:
+    cfg = build_config(argv)
     node = FilterNode(cfg.filter)
     with ServiceRuntime("safety-filter", cfg.runtime, scope=cfg.follower) as rt:
         rt.raise_priority()
@@ -78,7 +81,9 @@ def main(argv: Sequence[str]) -> int:
         desired_box = rt.mailbox(keys.cmd_desired(cfg.follower), VelocityCommand)
         out = rt.publisher(keys.cmd_safe(cfg.follower), SafeCommand, signed=True)
         solve_us = LatencyStats()
-        rt.set_state(ServiceState.OK, f"mode={cfg.filter.mode} alpha={cfg.filter.alpha_per_s}")
+        # Every status says which parameters the filter is using (runs record these).
+        rt.status_fields["filter_parameters"] = node.parameters()
+        rt.set_state(ServiceState.OK, f"mode={cfg.filter.mode} d_min={cfg.filter.d_min_m}")
         for seq, _tick in enumerate(rt.every(cfg.filter.rate_hz), start=1):
             now = time.time()
             try:
@@ -105,8 +110,11 @@ def main(argv: Sequence[str]) -> int:
                     valid_for_s=cfg.filter.valid_for_s,
                     track_seq=result.track_seq,
                     state_seq=result.state_seq,
+                    target_out_of_bounds=result.target_out_of_bounds,
                 )
             )
+            if result.target_out_of_bounds:
+                rt.count("target_out_of_bounds")
             rt.count(f"status.{result.status.value}")
             if result.solve_time_us > 0:
                 solve_us.add(result.solve_time_us * 1e-6)
@@ -116,6 +124,8 @@ def main(argv: Sequence[str]) -> int:
                 )
             else:
                 rt.set_state(ServiceState.OK, f"mode={cfg.filter.mode}")
+            if seq % 10 == 0:
+                rt.status_fields["filter_parameters"] = node.parameters()
             if seq % 50 == 0:
                 rt.set_gauges({f"qp_solve_{k}_us": v for k, v in solve_us.summary_us().items()})
     return 0

@@ -42,12 +42,14 @@ from schemas.keys import check_chunk
 from schemas.models import GeoOrigin
 from services.runtime import Mailbox, RuntimeSettings, ServiceRuntime, load_config
 from services.runtime.args import runtime_overrides, service_parser
+from services.runtime.config import ConfigError
 from services.sim.autopilot import AutopilotConfig, FlightMode, Px4AutopilotCore
 from services.sim.mavlink_endpoint import MavlinkUdpEndpoint
 from services.sim.trajectories import (
     FOLLOWER_START_NED_M,
     SCENARIOS,
     Trajectory,
+    initial_follower_position_ned_m,
     make_trajectory,
 )
 from services.sim.vehicle import MulticopterModel, WindModel
@@ -59,6 +61,12 @@ class SimConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     scenario: str = "forward"
+    track: str | None = Field(
+        None, description="t_s,north_m,east_m,down_m CSV the target flies (scenario replay)"
+    )
+    start_distance_m: float | None = Field(
+        None, gt=0.0, le=1000.0, description="follower start behind the target; None: 5 m"
+    )
     seed: int = Field(0, ge=0)
     pairs: int = Field(1, ge=1, le=64, description="follower/target pairs in this world")
     follower: str = "follower"
@@ -99,6 +107,17 @@ class SimConfig(BaseModel):
         if value not in SCENARIOS:
             raise ValueError(f"scenario {value!r} is not one of {', '.join(SCENARIOS)}")
         return value
+
+    @field_validator("track", mode="before")
+    @classmethod
+    def _no_track(cls, value: object) -> object:
+        return None if value == "" else value  # compose's ${TRACK:-}: no track
+
+    @model_validator(mode="after")
+    def _track_is_replay(self) -> SimConfig:
+        if self.track is not None and self.scenario != "replay":
+            raise ValueError(f"a track is flown as scenario 'replay', not {self.scenario!r}")
+        return self
 
     @field_validator("follower", "target")
     @classmethod
@@ -167,12 +186,14 @@ class Pair:
     # The trajectory's frame in the world: FOLLOWER_START_NED_M + anchor is where the follower
     # is; follows the follower until the target flies, then frozen.
     anchor_ned_m: np.ndarray | None = None
+    # where the scenario has the follower start (start_distance_m south of the target's start)
+    follower_start_ned_m: tuple[float, float, float] = FOLLOWER_START_NED_M
     takeoff_altitude_m: float | None = None  # estimate (or truth) altitude while on the ground
 
     def update_anchor(self, f: FollowerReading, ready: bool) -> None:
         if self.clock.t0_mono is not None:
             return
-        anchor = np.asarray(f.position_ned_m, float) - np.asarray(FOLLOWER_START_NED_M)
+        anchor = np.asarray(f.position_ned_m, float) - np.asarray(self.follower_start_ned_m)
         if not ready:  # climbing: follow horizontally, keep the scenario's altitude
             anchor[2] = self.offset_ned_m[2]
         self.anchor_ned_m = anchor
@@ -360,7 +381,8 @@ def build_pairs(cfg: SimConfig) -> list[Pair]:
     pairs = []
     for i in range(cfg.pairs):
         follower, target = cfg.pair_names(i)
-        trajectory = make_trajectory(cfg.scenario, seed=cfg.seed + i)
+        track = {"path": cfg.track} if cfg.track else {}
+        trajectory = make_trajectory(cfg.scenario, seed=cfg.seed + i, **track)
         # The follower's home (PX4's local NED origin) is the world origin, offset per pair
         # so several pairs do not share airspace; the follower takes off straight up to the
         # scenario's follow altitude.
@@ -399,13 +421,19 @@ def build_pairs(cfg: SimConfig) -> list[Pair]:
         )
         follow_alt = -float(trajectory.sample(0.0).position_ned_m[2])
         clock = TargetClock(trajectory, follow_alt, cfg.start_tolerance_m, cfg.start_hold_s)
-        pairs.append(Pair(follower, target, endpoint, clock, offset))
+        start = initial_follower_position_ned_m(cfg.scenario, cfg.start_distance_m)
+        pairs.append(
+            Pair(follower, target, endpoint, clock, offset, follower_start_ned_m=_vec(start))
+        )
     return pairs
 
 
 def main(argv: Sequence[str]) -> int:
     parser = service_parser("safefollow service sim", "simulated world: targets + PX4 followers")
     parser.add_argument("--scenario", choices=SCENARIOS)
+    parser.add_argument(
+        "--track", metavar="FILE.csv", help="fly this t_s,north_m,east_m,down_m track (replay)"
+    )
     parser.add_argument("--seed", type=int)
     parser.add_argument("--pairs", type=int)
     parser.add_argument("--mavlink-local-port", type=int)
@@ -439,8 +467,14 @@ def main(argv: Sequence[str]) -> int:
     ):
         if getattr(args, attr) is not None:
             overrides[key] = getattr(args, attr)
+    if args.track:
+        overrides["track"] = args.track
+        overrides.setdefault("scenario", "replay")
     cfg = load_config(SimConfig, args.config, section="sim", overrides=overrides)
-    pairs = build_pairs(cfg)
+    try:
+        pairs = build_pairs(cfg)
+    except ValueError as exc:  # a bad track file: its name and line, one clear line
+        raise ConfigError(f"track: {exc}") from None
     with ServiceRuntime("sim", cfg.runtime, scope=cfg.follower) as rt:
         keys = rt.keys
         pubs = [

@@ -405,7 +405,11 @@ def read_track_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     path = Path(path)
     times: list[float] = []
     rows: list[tuple[float, float, float]] = []
-    with path.open(newline="") as f:
+    try:
+        f = path.open(newline="")
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot be read: {exc.strerror or exc}") from None
+    with f:
         reader = csv.reader(f)
         header = next(reader, None)
         if header is None or tuple(h.strip() for h in header) != REPLAY_HEADER:
@@ -475,12 +479,15 @@ def _replay(
 
 
 def write_track_csv(path: str | Path, t_s: np.ndarray, position_ned_m: np.ndarray) -> None:
-    """Write a track in the format ``replay`` reads."""
+    """Write a track in the format ``replay`` reads, at full precision (``repr`` of each
+    float, so it reads back bit for bit: 4 decimals at 100 Hz gave 30-37 m/s³ of jerk)."""
+    t_arr = np.asarray(t_s, dtype=float).reshape(-1)
+    p_arr = np.asarray(position_ned_m, dtype=float).reshape(len(t_arr), 3)
     with Path(path).open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(REPLAY_HEADER)
-        for t, p in zip(t_s, position_ned_m, strict=True):
-            w.writerow([f"{t:.4f}", f"{p[0]:.4f}", f"{p[1]:.4f}", f"{p[2]:.4f}"])
+        for t, p in zip(t_arr, p_arr, strict=True):
+            w.writerow([repr(float(t)), repr(float(p[0])), repr(float(p[1])), repr(float(p[2]))])
 
 
 # --------------------------------------------------------------------- public factory
@@ -503,12 +510,27 @@ def make_trajectory(name: str, *, seed: int = 0, **params: Any) -> Trajectory:
     return builder(seed, **params)
 
 
-def initial_follower_position_ned_m(name: str) -> np.ndarray:
-    """Where the follower starts following from: 5 m south of the target's start, same altitude.
+START_DISTANCE_M = TARGET_START_NED_M[0] - FOLLOWER_START_NED_M[0]
+
+
+def start_distance_m(stand_off_m: float | None = None) -> float:
+    """How far south of the target's start the follower starts: the scenarios' 5 m, or the
+    follow law's stand-off when that is larger (a d_min of 6 m cannot start 5 m apart)."""
+    return START_DISTANCE_M if stand_off_m is None else max(START_DISTANCE_M, stand_off_m)
+
+
+def initial_follower_position_ned_m(
+    name: str, start_distance: float | None = None
+) -> np.ndarray:
+    """Where the follower starts following from: ``start_distance`` (default 5 m) south of the
+    target's start, same altitude.
 
     For ``replay`` from a file the recording is expected in the same frame (target starting
     near (5, 0, -10)).
     """
     if name not in SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; choose from {SCENARIOS}")
-    return np.array(FOLLOWER_START_NED_M)
+    d = START_DISTANCE_M if start_distance is None else float(start_distance)
+    if not (math.isfinite(d) and d > 0.0):
+        raise ValueError(f"start distance must be > 0 m, got {start_distance!r}")
+    return np.array(TARGET_START_NED_M) - np.array([d, 0.0, 0.0])

@@ -6,7 +6,8 @@
   at the target and leaves distance keeping to the CBF).
 - ``follow``: ``u = k_ff·v_t + k_d·(λ − d_follow)·n + k_path·(I − nnᵀ)(p_ref − p_f)``:
   target-velocity feed-forward, a P on the distance error to the stand-off ``d_follow ≥ d_min``
-  along n, and optionally a lateral/vertical P toward ``p_ref = p_t − d_follow·w``, a point on
+  along n (``d_follow`` = d_min + 1 m unless set), and optionally a lateral/vertical P toward
+  ``p_ref = p_t − d_follow·w``, a point on
   the target's path behind it (``w`` blends from n to the target's direction of travel as its
   speed rises). The path term acts only across n, so it never drives the follower at the target;
   if the follower is exactly ahead of the target on its path the term vanishes (the law does
@@ -23,13 +24,16 @@ the safety filter brake, and counts it.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from services.safety_filter.config import FilterConfig
 
 log = logging.getLogger(__name__)
 
@@ -45,8 +49,20 @@ class NominalConfig(BaseModel):
         default="follow", description="paper: u = k·r; follow: stand-off with feed-forward"
     )
     v_max_gain_1ps: float = Field(default=1.0, gt=0.0, description="paper law gain k (1/s)")
-    d_min_m: float = Field(default=3.0, gt=0.0, description="safety distance (m), for checks")
-    d_follow_m: float = Field(default=4.0, gt=0.0, description="stand-off distance (m)")
+    d_min_m: float = Field(
+        # the safety filter's d_min (one default: services/safety_filter/config.py)
+        default=FilterConfig.model_fields["d_min_m"].default,
+        gt=0.0,
+        description="safety distance (m): the stand-off follows it unless d_follow_m is set",
+    )
+    stand_off_margin_m: float = Field(
+        default=1.0, ge=0.0, le=100.0, description="stand-off beyond d_min when d_follow_m unset"
+    )
+    d_follow_m: float = Field(
+        default=None,  # type: ignore[assignment]  # resolved to d_min_m + margin before checks
+        gt=0.0,
+        description="stand-off distance (m); unset: d_min_m + stand_off_margin_m",
+    )
     distance_gain_1ps: float = Field(
         default=1.0, gt=0.0, description="P gain on λ − d_follow along n (1/s)"
     )
@@ -65,6 +81,22 @@ class NominalConfig(BaseModel):
     v_xy_max_mps: float = Field(default=5.0, gt=0.0, description="horizontal speed limit (m/s)")
     v_up_max_mps: float = Field(default=3.0, gt=0.0, description="climb speed limit (m/s)")
     v_down_max_mps: float = Field(default=1.5, gt=0.0, description="descent speed limit (m/s)")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _stand_off_follows_d_min(cls, data: Any) -> Any:
+        if isinstance(data, dict) and data.get("d_follow_m") is None:
+            fields = cls.model_fields
+            d_min = data.get("d_min_m", fields["d_min_m"].default)
+            margin = data.get("stand_off_margin_m", fields["stand_off_margin_m"].default)
+            with contextlib.suppress(TypeError, ValueError):  # the fields quote a bad value
+                data = {**data, "d_follow_m": float(d_min) + float(margin)}
+        return data
+
+    @property
+    def stand_off_m(self) -> float:
+        """The distance the follow law keeps (m)."""
+        return self.d_follow_m
 
     @model_validator(mode="after")
     def _stand_off_outside_d_min(self) -> NominalConfig:

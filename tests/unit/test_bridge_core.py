@@ -3,6 +3,8 @@ view (what PX4 would report)."""
 
 from __future__ import annotations
 
+import pytest
+
 from services.mavlink_bridge.core import (
     LANDED_IN_AIR,
     LANDED_ON_GROUND,
@@ -21,6 +23,8 @@ from services.mavlink_bridge.core import (
     SetpointSource,
     decode_px4_custom_mode,
 )
+
+pytestmark = pytest.mark.fast
 
 DT = 0.05
 T0_UNIX = 1_700_000_000.0
@@ -193,3 +197,43 @@ def test_that_a_command_resting_on_an_old_sensor_sample_is_never_forwarded() -> 
     loop.step()
     assert loop.outputs[-1].setpoint_source is SetpointSource.BRAKE
     assert loop.sm.counters["cmd.stale_input_blocked"] == 1
+
+
+class RefusingLoop(Loop):
+    """PX4 before its estimator converged: ARM is answered with a STATUSTEXT and no arming,
+    until ``ready_at_s``."""
+
+    def __init__(self, ready_at_s: float, **cfg: object) -> None:
+        super().__init__(**cfg)
+        self.ready_at_s = ready_at_s
+
+    def _autopilot_reacts(self, command: int, params: tuple) -> None:
+        if command == MAV_CMD_COMPONENT_ARM_DISARM and params[0] == 1 and self.t < self.ready_at_s:
+            self.sm.on_statustext("Arming denied: Resolve system health failures first")
+            return
+        super()._autopilot_reacts(command, params)
+
+
+def test_that_arming_waits_for_px4_saying_why_and_how_long_it_has_left() -> None:
+    loop = RefusingLoop(ready_at_s=30.0, takeoff_altitude_m=2.0)
+    loop.run_until(Phase.ARMING)
+    loop.step(200)  # 10 s of refusals
+    assert loop.sm.phase is Phase.ARMING
+    assert "Resolve system health failures first" in loop.sm.detail
+    assert "/120 s" in loop.sm.detail  # the deadline, stated
+    loop.run_until(Phase.TAKEOFF, max_s=40.0)
+    assert loop.sm.arm_wait_s is not None and 25.0 < loop.sm.arm_wait_s < 31.0
+    assert loop.sm.arm_attempts >= 25
+
+
+def test_that_arming_gives_up_at_the_deadline_with_px4s_reason() -> None:
+    loop = RefusingLoop(ready_at_s=1e9, takeoff_altitude_m=2.0, arm_timeout_s=5.0)
+    loop.run_until(Phase.FAILED, max_s=20.0)
+    assert "refused to arm for 5 s" in loop.sm.detail
+    assert "Resolve system health failures first" in loop.sm.detail
+
+
+def test_that_the_arming_deadline_outlasts_px4s_slowest_estimator_start() -> None:
+    from services.mavlink_bridge.core import ARM_DEADLINE_S
+
+    assert BridgeConfig().arm_timeout_s == ARM_DEADLINE_S >= 90.0  # PX4 refuses for 12-50 s

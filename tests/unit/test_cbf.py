@@ -12,7 +12,9 @@ from hypothesis import strategies as st
 
 from services.safety_filter import cbf
 from services.safety_filter.cbf import (
-    FilterConfig,
+    FilterConfig as _FilterConfig,
+)
+from services.safety_filter.cbf import (
     FilterInputs,
     FilterStatus,
     Obstacle,
@@ -23,6 +25,12 @@ from services.safety_filter.cbf import (
 )
 
 TOL = 1e-6
+
+
+def FilterConfig(**kw: object) -> _FilterConfig:  # noqa: N802
+    """The core's own tests: the paper's row and no altitude floor unless a test says so
+    (the shipped defaults are robust with a 2 m floor: services/safety_filter/config.py)."""
+    return _FilterConfig(**{"mode": "paper", "altitude_floor_m": None, **kw})  # type: ignore[arg-type]
 
 coord = st.floats(-30.0, 30.0, allow_nan=False, allow_infinity=False)
 speed = st.floats(-15.0, 15.0, allow_nan=False, allow_infinity=False)

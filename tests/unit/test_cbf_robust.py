@@ -348,4 +348,4 @@ def test_that_the_robust_node_brakes_beyond_max_age() -> None:
     now = 1000.0
     out = node.step(now, *_messages(now, 0.3, 0.1))
     assert out.status is WireStatus.BRAKE_STALE_INPUT
-    assert node.config.filter_config().mode == "robust"
+    assert node.config.mode == "robust"

@@ -15,13 +15,10 @@ from services.lockstep.sweep import (
     run_scenario,
     summarise_montecarlo,
 )
-from services.safety_filter.node import FilterNodeConfig
 from services.sim import trajectories
 from services.sim.trajectories import TrajectoryBounds
 
 D_MIN_M = 3.0
-# Until the robust barrier lands, FilterNodeConfig maps mode "robust" onto "aware".
-ROBUST_IS_ALIAS = FilterNodeConfig(mode="robust").filter_config().mode == "aware"
 
 
 def test_that_the_same_seed_gives_identical_results() -> None:
@@ -86,9 +83,6 @@ def test_that_paper_mode_lets_a_target_flying_at_the_follower_close_in() -> None
     assert aware.metrics["min_distance"] > paper.metrics["min_distance"] + 1.0
 
 
-@pytest.mark.xfail(
-    ROBUST_IS_ALIAS, reason="mode robust is still an alias of aware (issue 6)", strict=True
-)
 def test_that_robust_mode_keeps_d_min_when_the_target_flies_at_the_follower() -> None:
     robust = run_scenario("backward", source="mocap", mode="robust", law="paper")
     assert robust.metrics["min_distance"] >= D_MIN_M

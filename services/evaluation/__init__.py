@@ -1,0 +1,1 @@
+"""Evaluation: scoring runs and sweeps from the truth (pure functions)."""
