@@ -49,6 +49,7 @@ from services.run.metrics import (
     distance_metrics,
     distance_series,
     percentiles,
+    resume_time_s,
     summarise,
 )
 from services.run.recorder import McapRecorder, read_recording
@@ -711,7 +712,7 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
         autopilot_failsafe = [
             (m.stamp, "hold")
             for m in truth["follower"]
-            if m.mode not in (None, "OFFBOARD") and m.stamp >= t0
+            if m.mode not in (None, "OFFBOARD") and t0 <= m.stamp <= t1  # not the landing
         ]
         metrics["faults"] = fault_metrics(
             facts["faults"],
@@ -792,19 +793,14 @@ def fault_metrics(
         safe_times += [t for t, ph in bridge_phases if t >= start and ph == "hold"]
         if safe_times:
             row["time_to_safe_s"] = min(safe_times) - start
-        # Normal following: the bridge in FOLLOW and the filter's commands normal again.
-        follow_since = [t for t, ph in bridge_phases if t >= end and ph == "follow"]
-        normal_after = [
-            c.stamp for c in commands if c.stamp >= end and c.status.value in NORMAL_STATUSES
-        ]
-        last_hold = max([t for t, ph in bridge_phases if ph == "hold"], default=None)
-        if normal_after:
-            t_resume = normal_after[0]
-            if last_hold is not None and last_hold >= start:
-                after_hold = [t for t in follow_since if t >= last_hold]
-                t_resume = max(t_resume, after_hold[0]) if after_hold else None
-            if t_resume is not None:
-                row["time_to_resume_s"] = max(0.0, t_resume - end)
+        # Normal following: the bridge in FOLLOW after the fault's own hold (not the landing's)
+        # and the filter's commands normal again.
+        row["time_to_resume_s"] = resume_time_s(
+            start,
+            end,
+            bridge_phases,
+            [c.stamp for c in commands if c.status.value in NORMAL_STATUSES],
+        )
         out.append(row)
     return out
 
