@@ -1,6 +1,6 @@
-"""Every message of DESIGN.md as a pydantic v2 model: the one source of every schema.
+"""Every message as a pydantic v2 model: the one source of every schema.
 
-Conventions (DESIGN.md "Messages"):
+Conventions (docs/architecture.md "Messages"):
 
 - One local NED frame: x north, y east, z down, metres and m/s; altitude is ``-z``.
 - ``stamp`` is Unix time in seconds of when the quantity was *true* (not when it was sent);

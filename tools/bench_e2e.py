@@ -37,7 +37,7 @@ def _mocap() -> tuple[float, float]:
 
         c = default_config("mocap")
         return float(c.rate_hz), float(c.latency_mean_s)
-    except Exception:  # fall back to the DESIGN.md table
+    except Exception:  # fall back to the paper's Table II figures (docs/paper.md)
         return MOCAP_RATE_HZ, MOCAP_LATENCY_S
 
 

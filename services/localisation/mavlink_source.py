@@ -29,8 +29,8 @@ Time (``stamp`` = when the position was true): the sender's clock (``time_boot_m
 (the latency floor), lets that floor creep up by a bounded drift (a sender clock running slow
 would otherwise leave stamps ever older) and resets when the sender's clock steps back
 (reboot) or the offset jumps. ``ODOMETRY.time_usec`` that looks like Unix time (> 1e9 s) is
-trusted when plausible (hosts are NTP-synchronised, DESIGN.md "Time"). ``ADSB_VEHICLE`` has no
-time field: ``received - adsb_latency_s - tslc``.
+trusted when plausible (hosts are NTP-synchronised: docs/architecture.md "Time").
+``ADSB_VEHICLE`` has no time field: ``received - adsb_latency_s - tslc``.
 
 Rejections (counted as ``rejected.<reason>``, logged rate-limited, never published): NaN/inf,
 lat/lon out of range, INT32_MAX "unknown" sentinels, (0, 0) "no fix", unmapped sysid or ICAO,

@@ -184,7 +184,7 @@ class SensingConfig(BaseModel):
 
 
 def default_config(source: SourceName) -> SensingConfig:
-    """Defaults per DESIGN.md / paper Table II (rates, latencies, noise), the rest typical."""
+    """Defaults per the paper's Table II (docs/paper.md), the rest typical."""
     if source == "mocap":
         # OptiTrack-like: 120 Hz, 5 ms, ~1 mm; occlusions give short bursts of loss.
         return SensingConfig(

@@ -11,7 +11,7 @@ DATAFLOW = ServiceDataflow(
         Port(OPERATOR, "on request", "authenticated; land / follow / hold"),
     ),
     outputs=(
-        Port(TELEMETRY, "each LOCAL_POSITION_NED (PX4 streams ~30-50 Hz)", "boot clock mapped"),
+        Port(TELEMETRY, "each LOCAL_POSITION_NED the autopilot streams", "boot clock mapped"),
         Port(ORIGIN, "on change and 1 Hz", "from GPS_GLOBAL_ORIGIN or HOME_POSITION"),
         Port(
             AUTOPILOT_PARAMS,

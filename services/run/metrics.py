@@ -1,5 +1,5 @@
-"""Run metrics (DESIGN.md "Scenarios and metrics"), computed from recorded truth, never from a
-service's own claim. Pure functions over arrays, so the distributed run (from its MCAP
+"""Run metrics (docs/architecture.md "Scenarios and metrics"), computed from recorded truth,
+never from a service's own claim. Pure functions over arrays, so the distributed run (from its MCAP
 recording) and the lock-step sweep compute them the same way.
 
 Definitions:

@@ -2,11 +2,11 @@
 
 Why a signature and not only zenoh's own security: zenoh's TLS/mTLS and user/password
 authentication say *who is on a link*, and its access control can deny puts per identity, but
-with a router in the path the receiver sees the router's identity, not the sender's (DESIGN.md
-"Zenoh in practice"). A tag over the payload pins the *sender* in every topology. The tag
-covers the schema id and the whole payload, which carries ``stamp`` and ``seq``; the bridge
-refuses a genuine command replayed later because it is stale, older than, or equal to one it
-already holds (stamps only move forward).
+with a router in the path the receiver sees the router's identity, not the sender's
+(docs/architecture.md "Zenoh in practice"). A tag over the payload pins the *sender* in
+every topology. The tag covers the schema id and the whole payload, which carries ``stamp``
+and ``seq``; the bridge refuses a genuine command replayed later because it is stale, older
+than, or equal to one it already holds (stamps only move forward).
 
 The key is a file of 32 random bytes in hex (``safefollow keys init DIR``), never in the
 repository; services read it from ``runtime.command_key_file``.

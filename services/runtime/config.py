@@ -19,7 +19,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from schemas.keys import DEFAULT_PREFIX, Keys, check_chunk
 
-# zenoh's own default 7447 was found taken on these machines (DESIGN.md "Zenoh in practice").
+# zenoh's own default 7447 was found taken on these machines (docs/architecture.md, "Zenoh
+# in practice").
 DEFAULT_ZENOH_PORT = 7461
 ENV_PREFIX = "SAFEFOLLOW__"
 

@@ -1,6 +1,6 @@
 """The thin shell every service shares: zenoh session, liveliness, status, signals, inboxes.
 
-Rules this module enforces (DESIGN.md "Zenoh in practice"):
+Rules this module enforces (docs/architecture.md "Zenoh in practice"):
 
 - The session is always closed, and everything declared on it undeclared first: a process
   that exits with callback subscribers or tokens still declared hangs forever.

@@ -4,7 +4,7 @@ Takes every ``pose/<source>`` of the target (each at its own stamp: late and out
 samples are handled by the Kalman core), predicts to the present at a steady rate, publishes
 ``track/<target>`` and, from the track and the follower's telemetry, ``cmd/desired``.
 
-Runtime source switching (DESIGN.md ``config/<follower>/localisation``):
+Runtime source switching (``config/<follower>/localisation``, docs/architecture.md):
 
 - a zenoh *put* of a :class:`SourceSelection` on the key requests a switch;
 - a zenoh *query* on the key replies with the current selection; a query that carries a

@@ -70,7 +70,7 @@ TRUTH_RATE_HZ = 100.0
 FOLLOWER_POS_NED_M = (-8.0, -8.0, -ALTITUDE_M)
 
 STARTUP_S = 20.0  # a python service process takes 1-3 s to start; 20 s on a loaded 2-core VM
-SIGTERM_LIMIT_S = 1.0  # DESIGN.md: SIGTERM stops a service within 1 s
+SIGTERM_LIMIT_S = 1.0  # docs/architecture.md: SIGTERM stops a service within 1 s
 
 
 # ---- the target's path -----------------------------------------------------------------------

@@ -1,7 +1,7 @@
 """The stack across three hosts (network namespaces on one Linux bridge), then the vehicle's link
 cut for ~3 s mid-flight.
 
-Hosts and what runs where (DESIGN.md "Deployment"; docs/deploy.md):
+Hosts and what runs where (docs/architecture.md "Deployment"; docs/deploy.md):
 
     vehicle 10.201.0.20  zenoh router, sim (PX4 stand-in), mavlink-bridge, an observer
     sensing 10.201.0.30  localisation (mocap)
