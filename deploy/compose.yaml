@@ -13,11 +13,6 @@ name: safefollow
 # subscribes to its producers (node/topic, dora style; `cli` is the safefollow command),
 # x-outputs lists what it publishes. Every service also publishes `status` and takes `fault`.
 
-# The dataflow, as each service's code declares it (services/<name>/dataflow.py, checked
-# against this file by tests/unit/test_dataflow.py): x-inputs maps each topic a service
-# subscribes to its producers (node/topic, dora style; `cli` is the safefollow command),
-# x-outputs lists what it publishes. Every service also publishes `status` and takes `fault`.
-
 x-zenoh-env: &zenoh-env
   SAFEFOLLOW__RUNTIME__PREFIX: "${PREFIX:-safefollow}"
   SAFEFOLLOW__RUNTIME__ZENOH__CONNECT: '["tcp/${ZENOH_HOST:-router}:${ZENOH_PORT:-7461}"]'
@@ -45,8 +40,6 @@ services:
     x-safefollow-alive: router
     x-inputs: {}
     x-outputs: []
-    x-inputs: {}
-    x-outputs: []
     command: ["safefollow", "service", "router", "--listen", "tcp/${ROUTER_LISTEN_HOST:-0.0.0.0}:${ZENOH_PORT:-7461}"]
     environment:
       SAFEFOLLOW__RUNTIME__PREFIX: "${PREFIX:-safefollow}"
@@ -59,8 +52,6 @@ services:
   sim:
     <<: *service
     x-safefollow-alive: sim
-    x-inputs: {telemetry: mavlink-bridge/telemetry, origin: mavlink-bridge/origin}
-    x-outputs: [truth]
     x-inputs: {telemetry: mavlink-bridge/telemetry, origin: mavlink-bridge/origin}
     x-outputs: [truth]
     command: ["safefollow", "service", "sim", "--scenario", "${SCENARIO:-forward}",
@@ -82,8 +73,6 @@ services:
     x-safefollow-alive: localisation-gps
     x-inputs: {truth: sim/truth}
     x-outputs: [pose]
-    x-inputs: {truth: sim/truth}
-    x-outputs: [pose]
     command: ["safefollow", "service", "localisation", "--source", "gps", "--seed", "${SEED:-0}"]
     depends_on:
       sim: {condition: service_healthy}
@@ -91,8 +80,6 @@ services:
   localisation-mocap:
     <<: *service
     x-safefollow-alive: localisation-mocap
-    x-inputs: {truth: sim/truth}
-    x-outputs: [pose]
     x-inputs: {truth: sim/truth}
     x-outputs: [pose]
     command: ["safefollow", "service", "localisation", "--source", "mocap", "--seed", "${SEED:-0}"]
@@ -104,8 +91,6 @@ services:
     x-safefollow-alive: localisation-uips
     x-inputs: {truth: sim/truth}
     x-outputs: [pose]
-    x-inputs: {truth: sim/truth}
-    x-outputs: [pose]
     command: ["safefollow", "service", "localisation", "--source", "uips", "--seed", "${SEED:-0}"]
     depends_on:
       sim: {condition: service_healthy}
@@ -113,11 +98,6 @@ services:
   tracker:
     <<: *service
     x-safefollow-alive: tracker
-    x-inputs:
-      pose: [localisation-gps/pose, localisation-mocap/pose, localisation-uips/pose]
-      telemetry: mavlink-bridge/telemetry
-      config/localisation: cli/config/localisation
-    x-outputs: [track, cmd/desired]
     x-inputs:
       pose: [localisation-gps/pose, localisation-mocap/pose, localisation-uips/pose]
       telemetry: mavlink-bridge/telemetry
@@ -140,11 +120,6 @@ services:
       telemetry: mavlink-bridge/telemetry
       cmd/desired: tracker/cmd/desired
     x-outputs: [cmd/safe]
-    x-inputs:
-      track: tracker/track
-      telemetry: mavlink-bridge/telemetry
-      cmd/desired: tracker/cmd/desired
-    x-outputs: [cmd/safe]
     command: ["safefollow", "service", "safety-filter", "--mode", "${MODE:-aware}",
               "--alpha", "${ALPHA:-1.0}", "--rate", "${FILTER_RATE:-50}"]
     depends_on:
@@ -159,8 +134,6 @@ services:
     x-safefollow-alive: mavlink-bridge
     x-inputs: {cmd/safe: safety-filter/cmd/safe, operator: cli/operator}
     x-outputs: [telemetry, origin, autopilot/params]
-    x-inputs: {cmd/safe: safety-filter/cmd/safe, operator: cli/operator}
-    x-outputs: [telemetry, origin, autopilot/params]
     command: ["safefollow", "service", "mavlink-bridge",
               "--autopilot", "${AUTOPILOT:-udpin:0.0.0.0:14540}"]
     depends_on:
@@ -173,8 +146,6 @@ services:
   view:
     <<: *service
     profiles: ["view"]
-    x-inputs: {everything: any}
-    x-outputs: []
     x-inputs: {everything: any}
     x-outputs: []
     command: ["safefollow", "view", "--host", "${VIEW_HOST:-0.0.0.0}", "--port", "${VIEW_PORT:-8765}"]
