@@ -11,11 +11,14 @@ machine-readable :class:`PayloadErrorKind`; nothing else escapes :func:`decode`.
 
 from __future__ import annotations
 
-from enum import StrEnum
+import functools
+import threading
+from collections.abc import Callable
+from enum import Enum, StrEnum
 from typing import Any, TypeVar
 
 import msgpack
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 from schemas.models import ALL_MESSAGES, Message
 
@@ -27,6 +30,25 @@ MAX_PAYLOAD_BYTES = 64 * 1024
 
 _BY_SCHEMA_ID: dict[str, type[Message]] = {m.schema_id(): m for m in ALL_MESSAGES}
 _BY_NAME: dict[str, type[Message]] = {m.SCHEMA_NAME: m for m in ALL_MESSAGES}
+# Looked up once per type, not formatted per message.
+_SCHEMA_ID_OF: dict[type[Message], str] = {m: m.schema_id() for m in ALL_MESSAGES}
+_VALIDATE: dict[type[Message], Callable[[Any], Message]] = {
+    m: m.__pydantic_validator__.validate_python for m in ALL_MESSAGES
+}
+
+
+def _envelope_prefix(schema_id: str) -> bytes:
+    """The packed envelope up to its data map: a 2-entry map, "schema": id, "data" key.
+
+    ``prefix + packb(data)`` is byte for byte ``packb({"schema": id, "data": data})``.
+    """
+    return b"\x82" + msgpack.packb("schema") + msgpack.packb(schema_id) + msgpack.packb("data")
+
+
+_PACKERS = threading.local()
+_ENVELOPE_PREFIX: dict[type[Message], bytes] = {
+    m: _envelope_prefix(s) for m, s in _SCHEMA_ID_OF.items()
+}
 
 
 class PayloadErrorKind(StrEnum):
@@ -52,37 +74,69 @@ def encoding_for(model: type[Message]) -> str:
     return f"{ENCODING_PREFIX};{model.schema_id()}"
 
 
+def _pack_default(obj: Any) -> Any:
+    """What msgpack cannot pack by itself: a nested model (as its fields), an enum's value."""
+    if isinstance(obj, BaseModel):
+        return obj.__dict__
+    if isinstance(obj, Enum):
+        return obj.value
+    raise TypeError(f"cannot encode {type(obj).__name__}")
+
+
 def encode(message: Message) -> bytes:
-    data = message.model_dump(mode="json")
-    return msgpack.packb({"schema": message.schema_id(), "data": data}, use_bin_type=True)
+    """Pack a (constructed, hence validated) message.
+
+    The model's own ``__dict__`` is packed directly: msgpack writes tuples as arrays and StrEnum
+    members as their strings, which is byte for byte what ``model_dump(mode="json")`` gave
+    (tests/unit/test_codec_equivalence.py checks it) without pydantic's serializer pass.
+    """
+    prefix = _ENVELOPE_PREFIX.get(type(message))
+    if prefix is None:  # a subclass or a model outside ALL_MESSAGES
+        prefix = _envelope_prefix(message.schema_id())
+    packer = getattr(_PACKERS, "packer", None)
+    if packer is None:  # one Packer per thread: a Packer is not thread-safe
+        packer = _PACKERS.packer = msgpack.Packer(use_bin_type=True, default=_pack_default)
+    return prefix + packer.pack(message.__dict__)  # type: ignore[no-any-return]
+
+
+# msgpack.unpackb with the limits, bound once (a C partial: no Python frame per call).
+_unpackb_limited = functools.partial(
+    msgpack.unpackb,
+    raw=False,
+    strict_map_key=True,
+    use_list=False,  # arrays as tuples: every array field is a tuple (and is faster)
+    # Bound nested containers so a tiny hostile payload cannot allocate much.
+    max_str_len=MAX_PAYLOAD_BYTES,
+    max_bin_len=MAX_PAYLOAD_BYTES,
+    max_array_len=4096,
+    max_map_len=4096,
+    max_ext_len=0,
+)
+
+
+def _not_msgpack(exc: Exception) -> PayloadError:
+    # msgpack raises many types (ExtraData, ValueError, ...)
+    return PayloadError(PayloadErrorKind.NOT_MSGPACK, f"{type(exc).__name__}: {exc}")
 
 
 def _unpack(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
-    if not isinstance(payload, bytes | bytearray | memoryview):
-        raise PayloadError(PayloadErrorKind.NOT_MSGPACK, f"payload is {type(payload).__name__}")
+    if type(payload) is not bytes:  # bytes is the common case: no copy, no isinstance chain
+        if not isinstance(payload, bytes | bytearray | memoryview):
+            raise PayloadError(PayloadErrorKind.NOT_MSGPACK, f"payload is {type(payload).__name__}")
+        payload = bytes(payload)
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise PayloadError(
             PayloadErrorKind.TOO_LARGE, f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}"
         )
     try:
-        obj = msgpack.unpackb(
-            bytes(payload),
-            raw=False,
-            strict_map_key=True,
-            # Bound nested containers so a tiny hostile payload cannot allocate much.
-            max_str_len=MAX_PAYLOAD_BYTES,
-            max_bin_len=MAX_PAYLOAD_BYTES,
-            max_array_len=4096,
-            max_map_len=4096,
-            max_ext_len=0,
-        )
-    except Exception as exc:  # msgpack raises many types (ExtraData, ValueError, ...)
-        raise PayloadError(PayloadErrorKind.NOT_MSGPACK, f"{type(exc).__name__}: {exc}") from None
+        obj = _unpackb_limited(payload)
+    except Exception as exc:
+        raise _not_msgpack(exc) from None
     if (
-        not isinstance(obj, dict)
-        or not isinstance(obj.get("schema"), str)
-        or not isinstance(obj.get("data"), dict)
+        type(obj) is not dict
         or len(obj) != 2
+        or type(obj.get("schema")) is not str
+        or type(obj.get("data")) is not dict
     ):
         raise PayloadError(
             PayloadErrorKind.NOT_ENVELOPE, "expected a map {'schema': str, 'data': map}"
@@ -101,18 +155,26 @@ def _schema_error(expected: type[Message], got: str) -> PayloadError:
     )
 
 
+def _invalid(model: type[Message], exc: ValidationError) -> PayloadError:
+    first = exc.errors(include_url=False)[:3]
+    summary = "; ".join(
+        f"{'.'.join(str(p) for p in e['loc']) or '<root>'}: {e['msg']}" for e in first
+    )
+    return PayloadError(
+        PayloadErrorKind.INVALID, f"{model.SCHEMA_NAME}: {exc.error_count()} error(s): {summary}"
+    )
+
+
 def _validate(model: type[M], data: dict[str, Any]) -> M:
     try:
-        return model.model_validate(data)
+        # The model's compiled pydantic-core validator, called directly: model_validate is the
+        # same call behind a Python wrapper that costs ~10 % of a small message's decode.
+        validate = _VALIDATE.get(model)
+        if validate is None:
+            return model.model_validate(data)
+        return validate(data)  # type: ignore[return-value]
     except ValidationError as exc:
-        first = exc.errors(include_url=False)[:3]
-        summary = "; ".join(
-            f"{'.'.join(str(p) for p in e['loc']) or '<root>'}: {e['msg']}" for e in first
-        )
-        raise PayloadError(
-            PayloadErrorKind.INVALID,
-            f"{model.SCHEMA_NAME}: {exc.error_count()} error(s): {summary}",
-        ) from None
+        raise _invalid(model, exc) from None
     except Exception as exc:  # a validator bug must still surface as the typed error
         raise PayloadError(PayloadErrorKind.INVALID, f"{type(exc).__name__}: {exc}") from None
 
@@ -128,10 +190,34 @@ def decode(
         mime, _, schema = str(encoding).partition(";")
         if mime != ENCODING_PREFIX:
             raise PayloadError(PayloadErrorKind.WRONG_SCHEMA, f"encoding {str(encoding)[:80]!r}")
-        if schema and schema != expected.schema_id():
+        if schema and schema != (_SCHEMA_ID_OF.get(expected) or expected.schema_id()):
             raise _schema_error(expected, schema)
+    prefix = _ENVELOPE_PREFIX.get(expected)
+    if (
+        prefix is not None
+        and type(payload) is bytes
+        and len(payload) <= MAX_PAYLOAD_BYTES
+        and payload.startswith(prefix)
+    ):
+        # The envelope is exactly {"schema": <expected id>, "data": ...}: unpack only the data
+        # (same limits, same errors); any other envelope takes the general path below.
+        try:
+            data = _unpackb_limited(payload[len(prefix) :])
+        except Exception as exc:
+            raise _not_msgpack(exc) from None
+        if type(data) is not dict:
+            raise PayloadError(
+                PayloadErrorKind.NOT_ENVELOPE, "expected a map {'schema': str, 'data': map}"
+            )
+        try:
+            return _VALIDATE[expected](data)  # type: ignore[return-value]
+        except ValidationError as exc:
+            raise _invalid(expected, exc) from None
+        except Exception as exc:  # a validator bug must still surface as the typed error
+            raise PayloadError(PayloadErrorKind.INVALID, f"{type(exc).__name__}: {exc}") from None
     obj = _unpack(payload)
-    if obj["schema"] != expected.schema_id():
+    schema_id = _SCHEMA_ID_OF.get(expected) or expected.schema_id()
+    if obj["schema"] != schema_id:
         raise _schema_error(expected, obj["schema"])
     return _validate(expected, obj["data"])
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from enum import StrEnum
+from operator import itemgetter
 from typing import Annotated, ClassVar, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints
@@ -49,8 +50,23 @@ Stamp = Annotated[
 Seq = Annotated[int, Field(ge=0, lt=2**63, description="per-publisher message counter")]
 
 
+# For an n x n row-major matrix: (element getter of its transpose, getter of its diagonal).
+_TRANSPOSE_AND_DIAGONAL = {
+    n * n: (
+        itemgetter(*[j * n + i for i in range(n) for j in range(n)]),
+        itemgetter(*range(0, n * n, n + 1)),
+    )
+    for n in (3, 6)
+}
+
+
 def _symmetric_psd_diag(values: tuple[float, ...]) -> tuple[float, ...]:
     """Reject covariances that are not symmetric or have a negative diagonal."""
+    getters = _TRANSPOSE_AND_DIAGONAL.get(len(values))
+    # Fast path (C-level tuple compares, ~4x faster than the loop): exactly symmetric with a
+    # non-negative diagonal passes the loop below too; anything else gets the loop's verdict.
+    if getters is not None and getters[0](values) == values and min(getters[1](values)) >= 0.0:
+        return values
     n = math.isqrt(len(values))
     for i in range(n):
         if values[i * n + i] < 0.0:
