@@ -3,9 +3,15 @@
 # services as local processes, in dependency order, replacing the zenoh and MAVLink addresses
 # by loopback ones (see services/run/launcher.py).
 #
-# Variables: SCENARIO (forward|backward|turns|erratic), SOURCE (gps|mocap|uips), MODE
-# (paper|aware|robust), ALPHA, ZENOH_PORT, MAVLINK_PORT, PREFIX, SEED; AUTOPILOT (the bridge's
-# MAVLink URL) with FOLLOWER_AUTOPILOT=external and FOLLOWER_STATE for a real/external PX4.
+# Variables: SCENARIO (forward|backward|turns|erratic|replay), TRACK (a t_s,north_m,east_m,down_m
+# CSV the target flies), SOURCE (gps|mocap|uips), ZENOH_PORT, MAVLINK_PORT, PREFIX, SEED, CONFIG
+# (a TOML file every service reads: [safety_filter.filter], [tracker.nominal], ...); AUTOPILOT
+# (the bridge's MAVLink URL) with FOLLOWER_AUTOPILOT=external and FOLLOWER_STATE for a
+# real/external PX4. Safety parameters (MODE paper|aware|robust, D_MIN, ALPHA, V_TARGET_MAX,
+# A_TARGET_MAX, J_TARGET_MAX, K_SIGMA_POS, K_SIGMA_VEL, ROBUST_ALPHA; STAND_OFF for the follow
+# law) have no default here: unset, the filter's own defaults apply (robust mode, d_min 3 m:
+# services/safety_filter/config.py, the only copy), and the filter reports what it uses.
+# START_DISTANCE: how far behind the target the follower starts (`run` sets the stand-off).
 name: safefollow
 
 # The dataflow, as each service's code declares it (services/<name>/dataflow.py, checked
@@ -55,12 +61,17 @@ services:
     x-inputs: {telemetry: mavlink-bridge/telemetry, origin: mavlink-bridge/origin}
     x-outputs: [truth]
     command: ["safefollow", "service", "sim", "--scenario", "${SCENARIO:-forward}",
+              "--track", "${TRACK:-}", "--config", "${CONFIG:-}",
               "--seed", "${SEED:-0}",
               "--mavlink-local-port", "${MAVLINK_SIM_PORT:-14580}",
               "--mavlink-remote", "${MAVLINK_BRIDGE_HOST:-mavlink-bridge}:${MAVLINK_PORT:-14540}",
               "--com-of-loss-t", "${COM_OF_LOSS_T:-0.5}", "--com-fail-act-t", "${COM_FAIL_ACT_T:-0}",
               "--follower-autopilot", "${FOLLOWER_AUTOPILOT:-internal}",
               "--follower-state", "${FOLLOWER_STATE:-udpin:0.0.0.0:19410}"]
+    environment:
+      <<: *zenoh-env
+      # the follower starts this far behind the target (unset: the scenario's 5 m)
+      SAFEFOLLOW__START_DISTANCE_M: "${START_DISTANCE:-}"
     depends_on:
       router: {condition: service_healthy}
     healthcheck:
@@ -104,7 +115,12 @@ services:
       config/localisation: cli/config/localisation
     x-outputs: [track, cmd/desired]
     command: ["safefollow", "service", "tracker", "--source", "${SOURCE:-gps}",
-              "--law", "${LAW:-follow}"]
+              "--law", "${LAW:-follow}", "--config", "${CONFIG:-}"]
+    environment:
+      <<: *zenoh-env
+      # the stand-off follows d_min unless STAND_OFF is set (services/tracker/nominal.py)
+      SAFEFOLLOW__NOMINAL__D_MIN_M: "${D_MIN:-}"
+      SAFEFOLLOW__NOMINAL__D_FOLLOW_M: "${STAND_OFF:-}"
     depends_on:
       router: {condition: service_healthy}
     healthcheck:
@@ -120,8 +136,20 @@ services:
       telemetry: mavlink-bridge/telemetry
       cmd/desired: tracker/cmd/desired
     x-outputs: [cmd/safe]
-    command: ["safefollow", "service", "safety-filter", "--mode", "${MODE:-aware}",
-              "--alpha", "${ALPHA:-1.0}", "--rate", "${FILTER_RATE:-50}"]
+    command: ["safefollow", "service", "safety-filter", "--config", "${CONFIG:-}"]
+    environment:
+      <<: *zenoh-env
+      # Empty (unset) values leave the config file and the filter's defaults in force.
+      SAFEFOLLOW__FILTER__MODE: "${MODE:-}"
+      SAFEFOLLOW__FILTER__D_MIN_M: "${D_MIN:-}"
+      SAFEFOLLOW__FILTER__ALPHA_PER_S: "${ALPHA:-}"
+      SAFEFOLLOW__FILTER__V_TARGET_MAX_MPS: "${V_TARGET_MAX:-}"
+      SAFEFOLLOW__FILTER__A_TARGET_MAX_MPS2: "${A_TARGET_MAX:-}"
+      SAFEFOLLOW__FILTER__J_TARGET_MAX_MPS3: "${J_TARGET_MAX:-}"
+      SAFEFOLLOW__FILTER__K_SIGMA_POS: "${K_SIGMA_POS:-}"
+      SAFEFOLLOW__FILTER__K_SIGMA_VEL: "${K_SIGMA_VEL:-}"
+      SAFEFOLLOW__FILTER__ROBUST_ALPHA_PER_S: "${ROBUST_ALPHA:-}"
+      SAFEFOLLOW__FILTER__RATE_HZ: "${FILTER_RATE:-}"
     depends_on:
       tracker: {condition: service_healthy}
     healthcheck:

@@ -32,6 +32,8 @@ import numpy as np
 import zenoh
 
 from schemas import (
+    FilterMode,
+    FilterParameters,
     OperatorRequest,
     SafeCommand,
     ServiceStatus,
@@ -42,8 +44,9 @@ from schemas import (
 )
 from schemas.codec import PayloadError, decode
 from schemas.keys import Keys
+from services.evaluation.bounds import TargetBounds, check_target_bounds
 from services.run.faults import FaultContext, FaultScheduler, FaultSpec, FaultSpecError
-from services.run.launcher import DEFAULT_COMPOSE, Launcher, load_stack
+from services.run.launcher import DEFAULT_COMPOSE, Launcher, load_stack, stack_environment
 from services.run.metrics import (
     barrier_row_violation,
     distance_metrics,
@@ -62,8 +65,18 @@ from services.run.report import (
 )
 from services.runtime.args import _Parser
 from services.runtime.auth import CommandSigner, load_key, write_key
-from services.runtime.config import ZenohSettings
+from services.runtime.config import ConfigError, ZenohSettings, load_config
 from services.runtime.service import build_zenoh_config
+from services.safety_filter.config import (
+    FilterConfig,
+    add_safety_arguments,
+    safety_compose_variables,
+    safety_overrides,
+)
+from services.safety_filter.node import recorded_row_violation
+from services.safety_filter.service import SafetyFilterServiceConfig
+from services.sim.trajectories import read_track_csv, start_distance_m
+from services.tracker.nominal import NominalConfig
 from services.view.core import ViewConfig
 
 SCENARIOS = ("forward", "backward", "turns", "erratic", "replay")
@@ -419,17 +432,15 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
     sim_port = free_port(socket.SOCK_DGRAM)
     prefix = args.prefix
     env = {
-        "SCENARIO": args.scenario,
+        **stack_variables(args),
         "SOURCE": args.source,
-        "MODE": args.mode,
-        "ALPHA": str(args.alpha),
         "SEED": str(args.seed),
         "LAW": args.law,
         "ZENOH_PORT": str(zenoh_port),
         "MAVLINK_PORT": str(bridge_port),
         "MAVLINK_SIM_PORT": str(sim_port),
         "PREFIX": prefix,
-        "FILTER_RATE": str(args.filter_rate),
+        "FILTER_RATE": str(args.filter_rate) if args.filter_rate is not None else "",
         "AUTOPILOT": args.autopilot or f"udpin:0.0.0.0:{bridge_port}",
         "FOLLOWER_AUTOPILOT": "external" if args.autopilot else "internal",
         "FOLLOWER_STATE": args.autopilot_state,
@@ -439,7 +450,7 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
     if not key_file.exists():
         write_key(key_file)
     signer = CommandSigner(load_key(key_file))
-    specs = load_stack(Path(args.compose), env)
+    specs = load_stack(Path(args.compose), stack_environment(env))
     only = {
         "router",
         "sim",
@@ -505,7 +516,7 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
             launcher.start()
             recorder = McapRecorder(
                 out_dir / "recording.mcap", session, keys.everything(),
-                ViewConfig(prefix=prefix, d_min_m=args.d_min),
+                ViewConfig(prefix=prefix, d_min_m=args.filter.d_min_m),
             )
             services = [s.alive_name for s in launcher.specs if s.alive_name]
             scheduler = FaultScheduler(
@@ -595,8 +606,11 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
     commands: list[SafeCommand] = []
     bridge_phases: list[tuple[float, str]] = []
     stale_by_instance: dict[str, int] = {}
+    reported: FilterParameters | None = None
     for rec in read_recording(out_dir / "recording.mcap"):
         m = rec.message
+        if isinstance(m, ServiceStatus) and m.filter_parameters is not None:
+            reported = m.filter_parameters  # the last report: what the filter used
         if isinstance(m, ServiceStatus) and m.service == "mavlink-bridge":
             if m.detail.startswith("phase="):
                 bridge_phases.append((m.stamp, m.detail.split()[0].removeprefix("phase=")))
@@ -628,37 +642,71 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
 
     tf, pf, vf = arrays(truth["follower"])
     tt, pt, vt = arrays(truth["target"])
+    # Scored and checked with the parameters the filter reported it used, never the CLI's.
+    if reported is None:
+        facts.setdefault("error", "the safety filter reported no parameters")
+    elif (reported.mode, reported.d_min_m, reported.alpha_per_s) != (
+        args.filter.mode, args.filter.d_min_m, args.filter.alpha_per_s
+    ):
+        facts.setdefault(
+            "error",
+            f"the filter used mode={reported.mode} d_min={reported.d_min_m} "
+            f"alpha={reported.alpha_per_s}, not the requested mode={args.filter.mode} "
+            f"d_min={args.filter.d_min_m} alpha={args.filter.alpha_per_s}",
+        )
+    d_min = reported.d_min_m if reported is not None else float("nan")
     series = distance_series(tf, pf, tt, pt) if tf.size and tt.size else None
     dm = (
-        distance_metrics(series, args.d_min)
+        distance_metrics(series, d_min)
         if series is not None
         else distance_metrics(
             distance_series(np.zeros(0), np.zeros((0, 3)), np.zeros(1), np.zeros((1, 3))),
-            args.d_min,
+            d_min,
         )
+    )
+    in_window = [s for s in truth["target"] if t0 <= s.stamp <= t1]
+    bounds = check_target_bounds(
+        np.array([s.stamp for s in in_window]),
+        np.array([s.velocity_ned_mps for s in in_window]).reshape(-1, 3),
+        np.array([s.acceleration_ned_mps2 for s in in_window]).reshape(-1, 3),
+        TargetBounds(
+            args.filter.v_target_max_mps if reported is None else reported.v_target_max_mps,
+            args.filter.a_target_max_mps2 if reported is None else reported.a_target_max_mps2,
+            args.filter.j_target_max_mps3 if reported is None else reported.j_target_max_mps3,
+        ),
     )
 
     scored = [c for c in commands if t0 <= c.stamp <= t1]
     active = [c.status.value != "unchanged" for c in scored]
     solve = [c.solve_time_us for c in scored if c.solve_time_us > 0]
-    # The CBF row checked from the recorded inputs, derived independently of the filter.
+    # The barrier rows of the mode the filter reported, checked from the recorded inputs:
+    # paper/aware derived independently of the filter; robust rebuilt by the filter's own row
+    # code from the recorded track and telemetry (the command the shell published is checked).
+    row_config = (
+        args.filter.model_copy(update=reported.model_dump(include=set(FilterConfig.model_fields)))
+        if reported is not None
+        else None
+    )
     checked = violated = 0
     worst = -float("inf")
     for c in scored:
         if c.status.value not in ("unchanged", "filtered"):
             continue
         tr, st = tracks.get(c.track_seq or -1), telemetry.get(c.state_seq or -1)
-        if tr is None or st is None:
+        if tr is None or st is None or row_config is None:
             continue
-        v = barrier_row_violation(
-            np.array(st.position_ned_m),
-            np.array(tr.position_ned_m),
-            np.array(tr.velocity_ned_mps),
-            np.array(c.velocity_ned_mps),
-            args.alpha,
-            args.d_min,
-            "paper" if args.mode == "paper" else "aware",
-        )
+        if row_config.mode is FilterMode.ROBUST:
+            v = recorded_row_violation(row_config, c.stamp, tr, st, c.velocity_ned_mps)
+        else:
+            v = barrier_row_violation(
+                np.array(st.position_ned_m),
+                np.array(tr.position_ned_m),
+                np.array(tr.velocity_ned_mps),
+                np.array(c.velocity_ned_mps),
+                row_config.alpha_per_s,
+                row_config.d_min_m,
+                row_config.mode.value,
+            )
         checked += 1
         worst = max(worst, v)
         violated += v > 1e-4
@@ -675,6 +723,10 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
         statuses[c.status.value] = statuses.get(c.status.value, 0) + 1
     metrics = {
         **dm,
+        **bounds,
+        "filter_target_out_of_bounds_ticks": (
+            reported.out_of_bounds_ticks if reported is not None else None
+        ),
         "response_time_s": (ms("p50") or float("nan")) / 1000.0,
         "filter_active_fraction": float(np.mean(active)) if active else float("nan"),
         "qp_solve_us": {k: v for k, v in percentiles(solve).items() if k in ("p50", "p99")},
@@ -689,6 +741,7 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
             "setpoint_max_gap_ms": bridge.get("setpoint_max_gap_ms"),
             "stale_blocked_at_bridge": bridge.get("bridge.cmd.stale_blocked"),
             "forwarded_with_stale_inputs": stale_forwarded,
+            "barrier_rows_mode": row_config.mode.value if row_config is not None else None,
         },
         "run": {
             k: facts.get(k)
@@ -696,10 +749,14 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
         },
         "config": {
             "scenario": args.scenario,
+            "track": args.track,
             "source": args.source,
-            "mode": args.mode,
-            "alpha_per_s": args.alpha,
-            "d_min_m": args.d_min,
+            # as the safety filter reported them in its status (None: it never did)
+            "mode": reported.mode.value if reported is not None else None,
+            "alpha_per_s": reported.alpha_per_s if reported is not None else None,
+            "d_min_m": reported.d_min_m if reported is not None else None,
+            "filter": reported.model_dump(mode="json") if reported is not None else None,
+            "requested_filter": safety_overrides(args),
             "law": args.law,
             "seed": args.seed,
             "filter_rate_hz": args.filter_rate,
@@ -722,6 +779,7 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
             bridge_phases + autopilot_failsafe,
             stale_forwarded,
         )
+    metrics["run"]["error"] = facts.get("error")
     metrics = summarise(metrics)
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     if series is not None:
@@ -742,8 +800,8 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
             events=fault_events(facts.get("faults"), t0)
             + source_switch_events(((tr.stamp, tr.source) for tr in tracks.values()), t0),
         )
-        title = f"{args.scenario} / {args.source} / {args.mode}"
-        images = make_plots(run_series, args.d_min, out_dir, title)
+        title = f"{args.scenario} / {args.source} / {metrics['config']['mode']}"
+        images = make_plots(run_series, d_min, out_dir, title)
         write_html(out_dir, f"safefollow run: {title}", images, metrics, run_series)
     return metrics
 
@@ -807,14 +865,11 @@ def fault_metrics(
 
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="safefollow run", description=__doc__.splitlines()[0] if __doc__ else "")
-    p.add_argument("--scenario", choices=SCENARIOS, default="forward")
+    add_stack_arguments(p)
     p.add_argument("--source", choices=SOURCES, default="mocap")
-    p.add_argument("--mode", choices=["paper", "aware", "robust"], default="aware")
-    p.add_argument("--alpha", type=float, default=1.0)
-    p.add_argument("--d-min", type=float, default=3.0, help="(must match the filter's)")
     p.add_argument("--law", choices=["paper", "follow"], default="follow")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--filter-rate", type=float, default=50.0)
+    p.add_argument("--filter-rate", type=float, default=None, help="filter tick rate (Hz)")
     p.add_argument("--out", default="out/run", help="output directory")
     p.add_argument("--prefix", default="safefollow")
     p.add_argument("--compose", default=str(DEFAULT_COMPOSE))
@@ -851,8 +906,7 @@ def build_parser() -> argparse.ArgumentParser:
 def run_main(argv: Sequence[str]) -> int:
     parser = build_parser()
     args = parser.parse_args(list(argv))
-    if args.alpha <= 0 or args.d_min <= 0:
-        parser.error("--alpha and --d-min must be > 0")
+    resolve_stack_arguments(parser, args)
     try:
         args.faults = [FaultSpec.parse(text) for text in args.fault]
     except FaultSpecError as exc:
@@ -863,7 +917,8 @@ def run_main(argv: Sequence[str]) -> int:
     metrics = analyse(out_dir, args, facts)
     fmt = lambda v: f"{v:.3f}" if isinstance(v, float) else str(v)  # noqa: E731
     print(
-        f"scenario={args.scenario} source={args.source} mode={args.mode} "
+        f"scenario={args.scenario} source={args.source} mode={metrics['config']['mode']} "
+        f"d_min={fmt(metrics['config']['d_min_m'])} "
         f"min_distance={fmt(metrics['min_distance'])} "
         f"mean_distance={fmt(metrics['mean_distance'])} "
         f"violation_time_s={fmt(metrics['violation_time_s'])} "
@@ -877,22 +932,21 @@ def run_main(argv: Sequence[str]) -> int:
 
 def up_main(argv: Sequence[str]) -> int:
     p = _Parser(prog="safefollow up", description="start the stack as local processes")
-    p.add_argument("--scenario", choices=SCENARIOS, default="forward")
+    add_stack_arguments(p)
     p.add_argument("--source", choices=SOURCES, default="gps")
-    p.add_argument("--mode", choices=["paper", "aware", "robust"], default="aware")
     p.add_argument("--compose", default=str(DEFAULT_COMPOSE))
     p.add_argument("--zenoh-port", type=int, default=7461)
     p.add_argument("--prefix", default="safefollow")
     p.add_argument("--only", help="comma-separated services to start")
     args = p.parse_args(list(argv))
+    resolve_stack_arguments(p, args)
     env = {
-        "SCENARIO": args.scenario,
+        **stack_variables(args),
         "SOURCE": args.source,
-        "MODE": args.mode,
         "ZENOH_PORT": str(args.zenoh_port),
         "PREFIX": args.prefix,
     }
-    specs = load_stack(Path(args.compose), env)
+    specs = load_stack(Path(args.compose), stack_environment(env))
     only = set(args.only.split(",")) if args.only else None
     launcher = Launcher(
         specs, zenoh_endpoint=f"tcp/127.0.0.1:{args.zenoh_port}", prefix=args.prefix, only=only
@@ -908,3 +962,58 @@ def up_main(argv: Sequence[str]) -> int:
         codes = launcher.stop()
         launcher.event(f"stopped: {codes}")
     return 0
+
+
+def add_stack_arguments(p: argparse.ArgumentParser) -> None:
+    """What the target flies and every safety parameter (run and up alike)."""
+    p.add_argument("--scenario", choices=SCENARIOS, default=None, help="default forward")
+    p.add_argument(
+        "--track",
+        metavar="FILE.csv",
+        help="fly this t_s,north_m,east_m,down_m track (scenario replay)",
+    )
+    p.add_argument(
+        "--config", metavar="TOML", help="TOML file every service reads ([safety_filter.filter])"
+    )
+    p.add_argument(
+        "--stand-off", type=float, help="follow-law stand-off (m); default d_min + 1 m"
+    )
+    add_safety_arguments(p)
+
+
+def resolve_stack_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Check the track and the safety parameters before anything starts; ``args.filter`` is
+    the configuration the filter should report (file, environment and flags applied)."""
+    if args.track is not None:
+        if args.scenario not in (None, "replay"):
+            parser.error(f"--track is flown as --scenario replay, not {args.scenario!r}")
+        args.scenario = "replay"
+        try:
+            read_track_csv(args.track)
+        except ValueError as exc:
+            parser.error(f"--track: {exc}")
+        args.track = str(Path(args.track).resolve())
+    args.scenario = args.scenario or "forward"
+    if args.config is not None:
+        args.config = str(Path(args.config).resolve())
+    overrides = {"filter": safety_overrides(args, os.environ)}
+    if getattr(args, "filter_rate", None) is not None:
+        overrides["filter"]["rate_hz"] = args.filter_rate
+    try:
+        args.filter = load_config(
+            SafetyFilterServiceConfig, args.config, section="safety_filter", overrides=overrides
+        ).filter
+    except ConfigError as exc:
+        parser.error(str(exc))
+
+
+def stack_variables(args: argparse.Namespace) -> dict[str, str]:
+    """The compose variables for the scenario, the track and the safety parameters."""
+    out = {"SCENARIO": args.scenario, **safety_compose_variables(args)}
+    stand_off = NominalConfig(d_min_m=args.filter.d_min_m, d_follow_m=args.stand_off).stand_off_m
+    out["START_DISTANCE"] = str(start_distance_m(stand_off))
+    for name, value in (("TRACK", args.track), ("CONFIG", args.config),
+                        ("STAND_OFF", args.stand_off)):
+        if value is not None:
+            out[name] = str(value)
+    return out
