@@ -25,5 +25,15 @@ if [ -z "${SAFEFOLLOW_PX4_SITL:-}" ]; then
     echo "!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!!"
   } >&2
 fi
-echo "== pytest" >&2
-exec python -m pytest "$@"
+if [ "$#" -gt 0 ]; then
+  echo "== pytest $*" >&2
+  exec python -m pytest "$@"
+fi
+# The CPU-bound tiers (pure cores, lock-step Monte Carlo) on every core at once; the tiers that
+# fly processes in real time one test at a time, so that no test's load can fail another's.
+rc=0
+echo "== pytest: fast and montecarlo tiers, in parallel (pytest-xdist)" >&2
+python -m pytest -m "fast or montecarlo" -n auto || rc=$?
+echo "== pytest: integration, e2e, faults, px4, multihost, containers tiers" >&2
+python -m pytest -m "not fast and not montecarlo" || rc=$?
+exit "$rc"
