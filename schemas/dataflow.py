@@ -181,7 +181,7 @@ def mermaid(nodes: Sequence[ServiceDataflow]) -> str:
     for n in nodes:
         for link in n.links:
             if "MAVLink" in link:
-                lines.append(f'    {_node_id(n.service)} <-. "{link}" .-> autopilot')
+                lines.append(f'    {_node_id(n.service)} -. "{link}" .-> autopilot')
     lines.append(f'    every_service -- "status: ServiceStatus" --> {_node_id(CLI_NODE)}')
     lines.append(f'    {_node_id(CLI_NODE)} -- "fault: FaultCommand" --> every_service')
     lines.append("```")
