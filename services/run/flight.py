@@ -799,6 +799,7 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
             cmd_h_m=np.array([c.h_m for c in scored]),
             events=fault_events(facts.get("faults"), t0)
             + source_switch_events(((tr.stamp, tr.source) for tr in tracks.values()), t0),
+            t0_unix=t0,
         )
         title = f"{args.scenario} / {args.source} / {metrics['config']['mode']}"
         images = make_plots(run_series, d_min, out_dir, title)

@@ -10,6 +10,7 @@ Everything here is pure except ``make_plots`` / ``write_html`` writing their fil
 from __future__ import annotations
 
 import html
+import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -78,6 +79,7 @@ class RunSeries:
     cmd_status: Sequence[str] | None = None  # FilterStatus value per command
     cmd_h_m: np.ndarray | None = None  # the barrier value the filter reported
     events: list[Event] = field(default_factory=list)
+    t0_unix: float | None = None  # Unix time of t = 0 (start of scoring)
 
 
 # --- events ----------------------------------------------------------------------------------
@@ -132,6 +134,38 @@ class Verdict:
     closest_t_s: float | None = None
 
 
+@dataclass(frozen=True)
+class Closest:
+    """The closest approach over the whole recording (take-off and landing too), time from
+    the start of scoring; from the view's ``/view/filter`` rows (λ from the truth)."""
+
+    distance_m: float
+    t_s: float
+    scored_end_s: float | None = None
+
+    @property
+    def outside_scoring(self) -> bool:
+        return self.t_s < 0.0 or (self.scored_end_s is not None and self.t_s > self.scored_end_s)
+
+
+def whole_run_closest(recording: Path, series: RunSeries | None) -> Closest | None:
+    if series is None or series.t0_unix is None or not recording.is_file():
+        return None
+    from mcap.reader import make_reader
+
+    best: tuple[float, float] | None = None
+    with recording.open("rb") as fh:
+        for _schema, _channel, msg in make_reader(fh).iter_messages(topics=["/view/filter"]):
+            row = json.loads(msg.data)
+            d = row.get("distance_m")
+            if d is not None and (best is None or d < best[0]):
+                best = (float(d), float(row["stamp"]))
+    if best is None:
+        return None
+    end = float(series.t_distance_s[-1]) if series.t_distance_s.size else None
+    return Closest(best[0], best[1] - series.t0_unix, end)
+
+
 def worst_moment(series: RunSeries | None) -> tuple[float | None, float | None]:
     """(closest distance m, its time s) from the distance series."""
     if series is None or series.distance_m.size == 0:
@@ -140,7 +174,8 @@ def worst_moment(series: RunSeries | None) -> tuple[float | None, float | None]:
     return float(series.distance_m[k]), float(series.t_distance_s[k])
 
 
-def verdict(metrics: Mapping[str, Any], series: RunSeries | None) -> Verdict:
+def verdict(metrics: Mapping[str, Any], series: RunSeries | None,
+            whole: Closest | None = None) -> Verdict:
     d_min = metrics.get("config", {}).get("d_min_m")
     closest, t_closest = worst_moment(series)
     if closest is None:
@@ -151,6 +186,14 @@ def verdict(metrics: Mapping[str, Any], series: RunSeries | None) -> Verdict:
         return Verdict(None, "NO VERDICT: nothing was scored" + (f" ({error})" if error else ""))
     at = f" at t = {t_closest:.1f} s" if t_closest is not None else ""
     kept = inside_s <= 0.0 and closest >= d_min
+    if kept and whole is not None and whole.outside_scoring and whole.distance_m < d_min:
+        # Scoring covers the follow; a person asks about the whole flight.
+        when = "before scoring began" if whole.t_s < 0 else (
+            f"after scoring ended at {whole.scored_end_s:.1f} s")
+        return Verdict(False, (
+            f"BROKE d_min = {d_min:g} m outside the scored window: {whole.distance_m:.2f} m at "
+            f"t = {whole.t_s:.1f} s ({when}); while following never inside, closest "
+            f"{closest:.2f} m{at}"), whole.distance_m, whole.t_s)
     if kept:
         headline = (f"KEPT d_min = {d_min:g} m: never inside; closest {closest:.2f} m{at} "
                     f"({closest - d_min:.2f} m to spare)")
@@ -199,7 +242,8 @@ def _paper_mean_distance(cfg: Mapping[str, Any]) -> tuple[str, str]:
     return " / ".join(cells), "; ".join(notes)
 
 
-def figure_groups(metrics: Mapping[str, Any], series: RunSeries | None) -> dict[str, list[Row]]:
+def figure_groups(metrics: Mapping[str, Any], series: RunSeries | None,
+                  whole: Closest | None = None) -> dict[str, list[Row]]:
     """The report's table: group → rows, every value rounded and with its unit."""
     cfg = metrics.get("config", {})
     cmds = metrics.get("commands", {})
@@ -217,6 +261,9 @@ def figure_groups(metrics: Mapping[str, Any], series: RunSeries | None) -> dict[
         Row("Time inside d_min", fmt(metrics.get("violation_time_s")), "", "s",
             "the paper reports no collision in its scenarios"),
         Row("Deepest inside d_min", fmt(metrics.get("max_penetration_m")), "", "m"),
+        Row("Closest over the whole recording", fmt(whole.distance_m if whole else None), "",
+            "m", f"at t = {whole.t_s:.1f} s (take-off and landing included)" if whole else
+            "from /view/filter in the recording"),
         Row("Barrier row broken (checked from the recording)",
             f"{fmt(broken)} of {fmt(checked)}", "", "commands",
             "n·u ≤ bound, recomputed from the recorded track and state"),
@@ -312,7 +359,7 @@ def config_rows(config: Mapping[str, Any]) -> list[tuple[str, str, str]]:
         if isinstance(shown, dict | list | tuple):
             shown = ", ".join(f"{k} {v}" for k, v in shown.items()) if isinstance(
                 shown, dict) else ", ".join(map(str, shown))
-        rows.append((label, fmt(shown, 3) if isinstance(shown, float) else fmt(shown), unit))
+        rows.append((label, f"{shown:g}" if isinstance(shown, float) else fmt(shown), unit))
     return rows
 
 
@@ -488,8 +535,8 @@ def _e(text: Any) -> str:
 
 
 def render_html(title: str, images: Sequence[str], metrics: Mapping[str, Any],
-                series: RunSeries | None = None) -> str:
-    v = verdict(metrics, series)
+                series: RunSeries | None = None, whole: Closest | None = None) -> str:
+    v = verdict(metrics, series, whole)
     cls = "none" if v.kept is None else ("kept" if v.kept else "broke")
     cmds = metrics.get("commands", {})
     run = metrics.get("run", {}) or {}
@@ -503,7 +550,7 @@ def render_html(title: str, images: Sequence[str], metrics: Mapping[str, Any],
     if run.get("error"):
         sub.append(f"run error: {run['error']}")
     rows = []
-    for group, items in figure_groups(metrics, series).items():
+    for group, items in figure_groups(metrics, series, whole).items():
         rows.append(f'<tr class="group"><th colspan="5">{_e(group)}</th></tr>')
         rows += [
             f"<tr><td>{_e(r.quantity)}</td><td class='num'>{_e(r.ours)}</td>"
@@ -547,5 +594,6 @@ with JSON Schema) and the live view's 3-D scene. To open it in
 def write_html(out_dir: Path, title: str, images: list[str], metrics: dict[str, Any],
                series: RunSeries | None = None) -> Path:
     path = out_dir / "report.html"
-    path.write_text(render_html(title, images, metrics, series))
+    whole = whole_run_closest(out_dir / "recording.mcap", series)
+    path.write_text(render_html(title, images, metrics, series, whole))
     return path

@@ -7,6 +7,7 @@ command streams have no gap above their deadlines."""
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -101,9 +102,26 @@ def test_that_the_html_report_renders_with_every_image_in_a_real_browser(
     assert len(images) == 5, images
     assert all(complete and width > 100 for _src, complete, width in images), images
     assert text.split("\n")[0] == shown
-    kept = metrics["violation_time_s"] == 0 and metrics["min_distance"] >= 3.0
+    # The verdict recomputed here: the scored window from metrics.json, the whole flight
+    # (take-off and landing) from the recorded truth.
+    from services.run.recorder import read_recording
+
     d_min = metrics["config"]["d_min_m"]
-    assert shown.startswith(f"KEPT d_min = {d_min:g} m" if kept else f"BROKE d_min = {d_min:g} m")
+    last: dict[str, tuple[float, float, float]] = {}
+    whole = float("inf")
+    for rec in read_recording(out / "recording.mcap"):
+        if rec.key.endswith("/truth"):
+            last[rec.message.vehicle] = rec.message.position_ned_m
+            if len(last) == 2:
+                whole = min(whole, math.dist(last["follower"], last["target"]))
+    kept = metrics["violation_time_s"] == 0 and metrics["min_distance"] >= d_min
+    # 0.05 m: the view's λ (at each safe command) and truth pairs here are sampled apart.
+    if kept and whole < d_min - 0.05:
+        assert shown.startswith(f"BROKE d_min = {d_min:g} m outside the scored window"), shown
+    elif kept and whole >= d_min + 0.05:
+        assert shown.startswith(f"KEPT d_min = {d_min:g} m"), shown
+    elif not kept:
+        assert shown.startswith(f"BROKE d_min = {d_min:g} m"), shown
     assert f"closest {metrics['min_distance']:.2f} m at t = " in shown
     assert "{" not in text and '":' not in text, "raw JSON on the page"
 

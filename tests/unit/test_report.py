@@ -13,6 +13,7 @@ import pytest
 
 from services.run.report import (
     PAPER_TABLE_II,
+    Closest,
     Event,
     EventKind,
     RunSeries,
@@ -77,6 +78,19 @@ def test_that_a_broken_run_says_how_long_inside_and_how_deep() -> None:
     assert v.kept is False
     assert v.headline.startswith("BROKE d_min = 3 m: inside for 0.84 s; closest 2.50 m at t =")
     assert v.headline.endswith("(0.50 m inside)")
+
+
+@pytest.mark.fast
+def test_that_a_close_approach_outside_the_scored_window_breaks_the_verdict() -> None:
+    d = np.full(100, 5.0)
+    v = verdict(metrics(5.0, 0.0), series(d), Closest(2.59, 30.4, 20.0))
+    assert v.kept is False
+    assert v.headline.startswith("BROKE d_min = 3 m outside the scored window: 2.59 m at "
+                                 "t = 30.4 s (after scoring ended at 20.0 s)")
+    assert "while following never inside, closest 5.00 m" in v.headline
+    # Inside the window, or not closer than d_min: the scored verdict stands.
+    assert verdict(metrics(5.0, 0.0), series(d), Closest(3.5, 30.4, 20.0)).kept is True
+    assert verdict(metrics(5.0, 0.0), series(d), Closest(5.0, 3.0, 20.0)).kept is True
 
 
 @pytest.mark.fast
