@@ -588,9 +588,13 @@ class TruthBuffer:
     120 Hz sensor can run off a 100 Hz truth stream without waiting for the next sample.
     """
 
-    def __init__(self, maxlen: int = 64, max_extrapolation_s: float = 0.0) -> None:
+    def __init__(
+        self, maxlen: int = 64, max_extrapolation_s: float = 0.0, max_gap_s: float = math.inf
+    ) -> None:
         self._buf: deque[tuple[float, np.ndarray, np.ndarray | None]] = deque(maxlen=maxlen)
         self.max_extrapolation_s = max_extrapolation_s
+        # No interpolation across a longer gap in the truth: it would invent the motion.
+        self.max_gap_s = max_gap_s
 
     def push(
         self, t_s: float, position_ned_m: np.ndarray, velocity_ned_mps: np.ndarray | None = None
@@ -621,5 +625,7 @@ class TruthBuffer:
             t0, p0, v0 = buf[i - 1]
             if t0 <= t_s:
                 t1, p1, v1 = buf[i]
+                if t1 - t0 > self.max_gap_s:
+                    return None
                 return interpolate_position_ned_m(t_s, t0, p0, t1, p1, v0, v1)
         return buf[0][1].copy()

@@ -39,6 +39,11 @@ from services.runtime.service import stamp_is_from_the_future
 MAX_SLEEP_S = 0.002
 # Sample truth up to this far ahead of the newest truth sample (truth arrives at 100 Hz).
 TRUTH_EXTRAPOLATION_S = 0.012
+# Never interpolate truth across a gap longer than this (ten missed 100 Hz samples).
+TRUTH_MAX_GAP_S = 0.1
+# A sample slot this far behind now had no truth when it was due: skip it rather than catch
+# up with a burst of samples of long ago when truth returns.
+SAMPLE_BACKLOG_LIMIT_S = 0.5
 
 
 class LocalisationConfig(BaseModel):
@@ -96,7 +101,9 @@ class Adapter:
             v: SensingModel(sensing, seed=cfg.seed, vehicle=v, t0_s=t0_unix_s) for v in cfg.vehicles
         }
         self.truth = {
-            v: TruthBuffer(maxlen=64, max_extrapolation_s=TRUTH_EXTRAPOLATION_S)
+            v: TruthBuffer(
+                maxlen=64, max_extrapolation_s=TRUTH_EXTRAPOLATION_S, max_gap_s=TRUTH_MAX_GAP_S
+            )
             for v in cfg.vehicles
         }
         self.delay = DelayLine()
@@ -122,6 +129,8 @@ class Adapter:
         next_event = now_unix_s + MAX_SLEEP_S
         with self.lock:
             for vehicle, model in self.models.items():
+                if model.next_sample_time_s() < now_unix_s - SAMPLE_BACKLOG_LIMIT_S:
+                    model.skip_to(now_unix_s - SAMPLE_BACKLOG_LIMIT_S)
                 while model.next_sample_time_s() <= now_unix_s:
                     t_sample = model.next_sample_time_s()
                     position = self.truth[vehicle].at(t_sample)

@@ -40,3 +40,19 @@ def test_that_the_localisation_adapter_keeps_publishing_after_a_stamp_from_the_f
         delivered += due
     assert len(delivered) > 30
     assert abs(delivered[-1].position_ned_m[0] - 5.0) < 0.05
+
+
+def test_that_truth_returning_after_a_long_gap_gives_no_burst_of_invented_samples() -> None:
+    now = time.time()
+    adapter = Adapter(LocalisationConfig(source="mocap", vehicles=("target",)), now - 200.0)
+    adapter.on_truth(_state(now - 200.0, 0.0), "k")  # then 200 s without truth
+    delivered = []
+    for i in range(30):
+        t = now + 0.01 * i
+        adapter.on_truth(_state(t, 5.0), "k")
+        due, _ = adapter.step(t + 0.006)
+        delivered += due
+    # Nothing interpolated across the gap, nothing from long ago: about 0.3 s of 120 Hz samples.
+    assert 20 < len(delivered) < 60
+    assert all(m.t_true_s >= now - 0.01 for m in delivered)
+    assert all(abs(m.position_ned_m[0] - 5.0) < 0.05 for m in delivered)
