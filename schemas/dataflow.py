@@ -164,7 +164,7 @@ def mermaid(nodes: Sequence[ServiceDataflow]) -> str:
             shape = f'{_node_id(n.service)}(["{label}"])'
         lines.append(f"    {shape}")
     if any("MAVLink" in link for n in nodes for link in n.links):
-        lines.append('    autopilot[["autopilot (PX4 or the sim)"]]')
+        lines.append('    autopilot[["autopilot: PX4 (SITL, hardware) or the emulation in sim"]]')
     lines.append('    every_service[/"every service (runtime)"/]')
     for producer in nodes:
         for spec in producer.output_specs(implied=False):

@@ -12,5 +12,5 @@ DATAFLOW = ServiceDataflow(
         Port(ORIGIN, "newest kept", "external autopilot only: converts its true state to NED"),
     ),
     outputs=(Port(TRUTH, "100 Hz tick (truth_rate_hz)", "both vehicles of every pair"),),
-    links=("MAVLink 2 / UDP (the emulated autopilot)",),
+    links=("MAVLink 2 / UDP: emulates the autopilot (internal mode)",),
 )
