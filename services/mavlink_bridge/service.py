@@ -493,7 +493,13 @@ class MavlinkBridge:
             Phase.HOLD: ServiceState.DEGRADED,
             Phase.CONNECTING: ServiceState.STARTING,
         }.get(out.phase, ServiceState.OK)
-        self.rt.set_state(state, f"phase={out.phase.value} {out.detail}".strip())
+        detail = f"phase={out.phase.value} {out.detail}".strip()
+        clock = self._boot_clock
+        if abs(clock.skew) >= clock.config.max_skew:
+            # Said, not hidden: a clock this wrong ages (or rejuvenates) every telemetry stamp.
+            detail += f"; autopilot clock rate {clock.rate:.3f} out of bounds"
+            state = ServiceState.DEGRADED if state is ServiceState.OK else state
+        self.rt.set_state(state, detail)
 
     def publish_counters(self) -> None:
         gauges = {f"bridge.{name}": value for name, value in self.sm.counters.items()}

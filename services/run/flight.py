@@ -489,6 +489,7 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
     subs: list[Any] = []
     scheduler = FaultScheduler(FaultContext(session, keys, [], launcher.signal), [])
     t_start = time.monotonic()
+    facts["start_unix"] = time.time()
     closed: list[bool] = []
 
     def close_faults() -> None:
@@ -763,6 +764,16 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
             "prefix": args.prefix,
         },
     }
+    # How long until PX4 let the vehicle arm: from the run's start (launch included), and how
+    # long PX4 refused the bridge's ARM requests (its estimator converging).
+    armed_at = [s.stamp for s in telemetry.values() if s.armed]
+    start_unix = facts.get("start_unix")
+    metrics["run"]["time_to_arm_s"] = (
+        min(armed_at) - start_unix if armed_at and start_unix is not None else None
+    )
+    wait_ms = bridge.get("arm_wait_ms")
+    metrics["run"]["arm_refused_s"] = wait_ms / 1000.0 if wait_ms is not None else None
+    metrics["run"]["autopilot_clock_skew_ppm"] = bridge.get("clock.skew_ppm")
     if facts.get("faults"):
         # The autopilot's own failsafe (it left OFFBOARD) is a safe state too: it is what
         # holds the vehicle while the bridge is dead.
