@@ -278,7 +278,7 @@ class AutopilotConfig:
     # altitude -1.1..+1.8 m). Periods near estimate_error_period_s, phases from the seed.
     estimate_error_xy_m: float = 0.5
     estimate_error_z_m: float = 1.0
-    estimate_error_period_s: float = 40.0
+    estimate_error_period_s: float = 120.0  # slow: at most ~0.07 m/s of apparent drift
     estimate_seed: int = 0
     # Before the estimator is ready (no GPS fix yet) the position dead-reckons away at this
     # speed and resets when it becomes ready (measured: 60-80 m drift, then a reset).

@@ -41,6 +41,7 @@ from schemas import (
     encode,
     encoding_for,
 )
+from services.sim.autopilot import AutopilotConfig
 from tests.support import ServiceProcess, free_port, wait_for
 
 KEYS = Keys()
@@ -269,7 +270,8 @@ def test_bridge_takes_off_follows_brakes_holds_resumes_and_lands(flight: Flight)
     time.sleep(1.0)
     hover = f.truth.latest()
     assert hover is not None and hover.armed and hover.landed_state == "in_air"
-    assert alt(hover) == pytest.approx(10.0, abs=0.7), hover
+    # PX4 flies its estimate to 10 m: the truth is off by the estimate's (emulated) error
+    assert alt(hover) == pytest.approx(10.0, abs=0.7 + AutopilotConfig().estimate_error_z_m), hover
     assert speed(hover) < 0.5, hover
     f.wait_mode("OFFBOARD", 2.0, since=t_follow)
 
@@ -480,13 +482,15 @@ def test_killed_bridge_leaves_px4_to_its_offboard_loss_failsafe(flight: Flight) 
     t_kill = time.monotonic()
     f.bridge.signal(signal.SIGKILL)
     f.bridge.proc.wait(5)
-    # PX4: offboard signal lost after 1 s without a setpoint, failsafe action (Position/Hold)
-    # after 1 s more: the mode leaves OFFBOARD ~2 s after the last setpoint.
+    # PX4 as the bridge set it over the parameter protocol: offboard signal lost after
+    # COM_OF_LOSS_T 0.5 s without a setpoint, failsafe action (Position) at once
+    # (COM_FAIL_ACT_T 0): the mode leaves OFFBOARD ~0.5 s after the last setpoint.
     t_left = f.wait_truth(lambda s: s.mode != "OFFBOARD", 4.0, "mode leaving OFFBOARD",
                           since=t_kill)  # fmt: skip
     left = f.truth.since(t_left)[0]
     assert t_left - t_kill < 2.5, f"left OFFBOARD {t_left - t_kill:.2f} s after the kill"
-    assert t_left - t_kill > 0.8, "left OFFBOARD before the loss timeout"
+    # (measured from the kill: the last setpoint went out up to one stream gap before it)
+    assert t_left - t_kill > 0.05, "left OFFBOARD at the kill, before any loss timeout"
     # and holds position: speed to ~0, armed, in the air
     t_still = f.wait_truth(lambda s: speed(s) < 0.15, 8.0, "holding still", since=t_left)
     held = f.truth.latest()

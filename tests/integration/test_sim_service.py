@@ -27,6 +27,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
 from schemas import Keys, VehicleState, decode
+from services.sim.autopilot import AutopilotConfig
 from tests.support import ServiceProcess, free_port, wait_for
 
 KEYS = Keys()
@@ -295,7 +296,9 @@ def test_mavsdk_flies_the_sim_and_offboard_loss_fails_safe(
             for kind in ("LOCAL_POSITION_NED", "ATTITUDE", "EXTENDED_SYS_STATE", "SYS_STATUS"):
                 c.wait(lambda kind=kind: (1, kind) in c.latest, 3.0, kind)
             lp = c.latest[(1, "LOCAL_POSITION_NED")]
-            assert lp.y == pytest.approx(held.position_ned_m[1], abs=0.5)
+            # PX4's estimate (LOCAL_POSITION_NED) is off the truth by the emulated error
+            err_xy_m = AutopilotConfig().estimate_error_xy_m
+            assert lp.y == pytest.approx(held.position_ned_m[1], abs=0.5 + err_xy_m)
             assert c.latest[(1, "EXTENDED_SYS_STATE")].landed_state == (
                 mavlink2.MAV_LANDED_STATE_IN_AIR
             )
