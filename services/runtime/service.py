@@ -258,7 +258,7 @@ class ServiceRuntime:
                 self._session, self.keys.status(self.scope, self.service), ServiceStatus
             )
             self._declared.append(self._status_pub)
-            self.subscribe(self.keys.fault(self.service), FaultCommand, self._on_fault)
+            self.subscribe(self.topics.fault(self.service), self._on_fault)
             self._status_thread = threading.Thread(
                 target=self._status_loop, name=f"{self.service}-status", daemon=True
             )

@@ -12,7 +12,7 @@ from collections.abc import Callable
 
 import pytest
 
-from schemas.models import TrackState, VehicleState
+from schemas.models import FaultCommand, TrackState, VehicleState
 from services.runtime import RuntimeSettings, ServiceRuntime, ZenohSettings
 
 # Peers meet through the router; the first samples can precede route set-up, so publish until
@@ -87,3 +87,22 @@ def test_that_a_subscriber_of_another_model_rejects_the_sample(zenoh_endpoint: s
         assert sub.counters().get("rejected.wrong_schema", 0) > 0
         with pytest.raises(TypeError, match="SafeCommand"):
             pub.publish(pub.topics.safe_command("follower"), _state(time.time()))  # type: ignore[arg-type]
+
+
+def test_that_every_runtime_takes_fault_commands_on_its_fault_topic(zenoh_endpoint: str) -> None:
+    with (
+        ServiceRuntime("topic-pub", _settings(zenoh_endpoint, "a"), install_signals=False) as pub,
+        ServiceRuntime("topic-sub", _settings(zenoh_endpoint, "b"), install_signals=False) as sub,
+    ):
+        fault = FaultCommand(
+            stamp=time.time(),
+            service="topic-sub",
+            kind="drop",
+            key_expr=sub.keys.telemetry("follower"),
+            duration_s=0.2,
+        )
+        _publish_until(
+            lambda: pub.publish(pub.topics.fault("topic-sub"), fault),
+            lambda: sub.counters().get("faults.drop", 0) > 0,
+        )
+        assert pub.counters().get("faults.drop", 0) == 0  # addressed to the other service only
