@@ -269,6 +269,7 @@ def figure_groups(metrics: Mapping[str, Any], series: RunSeries | None,
             "n·u ≤ bound, recomputed from the recorded track and state"),
         Row("Worst row excess", fmt(cmds.get("worst_row_violation_mps"), 3), "", "m/s",
             "≤ 0: the row held"),
+        *([b] if (b := target_bounds_row(metrics)) is not None else []),
         Row("Commands forwarded on stale inputs", fmt(cmds.get("forwarded_with_stale_inputs")),
             "", "commands"),
         Row("Stale commands blocked by the bridge", fmt(cmds.get("stale_blocked_at_bridge")),
@@ -331,8 +332,11 @@ def figure_groups(metrics: Mapping[str, Any], series: RunSeries | None,
         Row("Error", fmt(run.get("error")), "", ""),
         Row("Services' exit codes", "all 0" if codes and not bad else
             (", ".join(f"{k} {v}" for k, v in bad.items()) or "–"), "", ""),
-        Row("Messages recorded", fmt(sum(int(v) for v in recorded.values()) if recorded else None),
-            "", "messages", ", ".join(f"{k} {fmt(v)}" for k, v in sorted(recorded.items()))),
+        Row("Messages recorded, the stack's / the view's",
+            f"{fmt(sum(v for k, v in recorded.items() if not k.startswith('/view')))} / "
+            f"{fmt(sum(v for k, v in recorded.items() if k.startswith('/view')))}",
+            "", "messages", ", ".join(f"{k} {fmt(v)}" for k, v in sorted(recorded.items())
+                                     if not k.startswith("/view"))),
         Row("Wall time", fmt(run.get("wall_s"), 1), "", "s"),
     ]
     return groups
@@ -348,19 +352,62 @@ CONFIG_LABELS: dict[str, tuple[str, str]] = {
     "seed": ("Random seed", ""),
     "filter_rate_hz": ("Filter rate", "Hz"),
     "prefix": ("zenoh key prefix", ""),
+    "filter": ("Filter reports", ""),
+    "requested_filter": ("Requested of the filter", ""),
+    "track": ("Target track file", ""),
 }
 
 
-def config_rows(config: Mapping[str, Any]) -> list[tuple[str, str, str]]:
+# Unit from a name's suffix (the project names quantities with their units).
+_SUFFIX_UNITS = (("_mps3", "m/s³"), ("_mps2", "m/s²"), ("_mps", "m/s"), ("_per_s", "1/s"),
+                 ("_hz", "Hz"), ("_ms", "ms"), ("_us", "µs"), ("_m", "m"), ("_s", "s"))
+
+
+def _label_and_unit(key: str) -> tuple[str, str]:
+    if key in CONFIG_LABELS:
+        return CONFIG_LABELS[key]
+    for suffix, unit in _SUFFIX_UNITS:
+        if key.endswith(suffix):
+            return key.removesuffix(suffix).replace("_", " "), unit
+    return key.replace("_", " "), ""
+
+
+def config_rows(config: Mapping[str, Any], parent: str = "") -> list[tuple[str, str, str]]:
+    """One row per value; a nested table (the filter's reported parameters) is flattened."""
     rows = []
     for key, value in config.items():
-        label, unit = CONFIG_LABELS.get(key, (key.replace("_", " "), ""))
+        label, unit = _label_and_unit(key)
+        label = f"{parent} · {label}" if parent else label
+        if isinstance(value, Mapping):
+            rows += config_rows(value, label)
+            continue
         shown = SOURCE_NAMES.get(value, value) if key == "source" else value
-        if isinstance(shown, dict | list | tuple):
-            shown = ", ".join(f"{k} {v}" for k, v in shown.items()) if isinstance(
-                shown, dict) else ", ".join(map(str, shown))
+        if isinstance(shown, list | tuple):
+            shown = ", ".join(map(str, shown))
         rows.append((label, f"{shown:g}" if isinstance(shown, float) else fmt(shown), unit))
     return rows
+
+
+def target_bounds_row(metrics: Mapping[str, Any]) -> Row | None:
+    """Whether the target stayed inside the bounds the robust filter assumes (if measured)."""
+    out = metrics.get("target_out_of_bounds")
+    if out is None:
+        return None
+    bounds = metrics.get("target_bounds") or {}
+    seen = metrics.get("target_observed") or {}
+    parts = []
+    for key in metrics.get("target_bounds_broken") or []:
+        name = next((k for k in bounds if k.startswith(key)), None)
+        if name is not None and name in seen:
+            label, unit = _label_and_unit(name)
+            parts.append(f"{label} {fmt(seen[name])} > {fmt(bounds[name])} {unit}")
+    ticks = metrics.get("filter_target_out_of_bounds_ticks")
+    note = "the robust filter's guarantee holds for targets inside these bounds"
+    if ticks is not None:
+        note += f"; filter ticks that saw it out of bounds: {fmt(ticks)}"
+    return Row("Target inside the filter's assumed bounds",
+               "yes" if not out else "no: " + "; ".join(parts or ["out of bounds"]), "", "",
+               note)
 
 
 # --- plots -----------------------------------------------------------------------------------
