@@ -458,6 +458,7 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
         "tracker",
         "safety-filter",
         "mavlink-bridge",
+        "view",  # only with COMPOSE_PROFILES=view (off by default): Foxglove while it flies
     }
     log_file = (out_dir / "services.log").open("w")
     sink = sys.stderr if args.verbose else log_file

@@ -44,6 +44,7 @@ LOCAL_DEFAULTS = {
     "LISTEN_HOST": "127.0.0.1",
     "ROUTER_LISTEN_HOST": "127.0.0.1",
     "MAVLINK_BRIDGE_HOST": "127.0.0.1",
+    "VIEW_HOST": "127.0.0.1",
 }
 
 def stack_environment(variables: Mapping[str, str]) -> dict[str, str]:
