@@ -21,6 +21,7 @@ import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from schemas.keys import Keys
 from schemas.models import Message
@@ -36,7 +37,7 @@ from schemas.topics import (
 )
 
 # A subscription to every key under the prefix (recorders, the live view): any model.
-EVERYTHING: TopicSpec[Message] = TopicSpec(
+EVERYTHING: TopicSpec[Any] = TopicSpec(
     name="everything",
     model=Message,
     build=Keys.everything,
@@ -65,7 +66,7 @@ DECLARATION_MODULES: dict[str, str] = {
 class Port:
     """One input or output of a node: a topic family and when it flows."""
 
-    spec: TopicSpec[Message]
+    spec: TopicSpec[Any]
     when: str = ""  # rate or trigger, for docs/architecture.md
     note: str = ""
 
@@ -87,11 +88,11 @@ class ServiceDataflow:
     runtime: bool = True
     package: str = field(default="", compare=False)  # services.<pkg>, filled by load()
 
-    def input_specs(self, *, implied: bool = True) -> tuple[TopicSpec[Message], ...]:
+    def input_specs(self, *, implied: bool = True) -> tuple[TopicSpec[Any], ...]:
         extra = (FAULT,) if (implied and self.runtime) else ()
         return tuple(p.spec for p in self.inputs) + extra
 
-    def output_specs(self, *, implied: bool = True) -> tuple[TopicSpec[Message], ...]:
+    def output_specs(self, *, implied: bool = True) -> tuple[TopicSpec[Any], ...]:
         extra = (STATUS,) if (implied and self.runtime) else ()
         return tuple(p.spec for p in self.outputs) + extra
 
@@ -139,7 +140,7 @@ def load() -> tuple[ServiceDataflow, ...]:
     return (*nodes, CLI_DATAFLOW)
 
 
-def producers(nodes: Iterable[ServiceDataflow], spec: TopicSpec[Message]) -> list[str]:
+def producers(nodes: Iterable[ServiceDataflow], spec: TopicSpec[Any]) -> list[str]:
     return [n.service for n in nodes if spec in n.output_specs()]
 
 

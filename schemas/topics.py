@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Generic, TypeVar
+from typing import Any, Generic, TypeVar
 
 from schemas.codec import decode, encode, encoding_for
 from schemas.keys import WILDCARD, Keys
@@ -144,7 +144,7 @@ SOURCE_SELECTION = _spec(
 )
 FAULT = _spec("fault", FaultCommand, Keys.fault, ("service",), "fault injection")
 
-ALL_SPECS: tuple[TopicSpec[Message], ...] = (  # type: ignore[assignment]
+ALL_SPECS: tuple[TopicSpec[Any], ...] = (
     TRUTH,
     POSE,
     TRACK,
@@ -158,9 +158,9 @@ ALL_SPECS: tuple[TopicSpec[Message], ...] = (  # type: ignore[assignment]
     SOURCE_SELECTION,
     FAULT,
 )
-SPECS_BY_NAME: dict[str, TopicSpec[Message]] = {s.name: s for s in ALL_SPECS}
+SPECS_BY_NAME: dict[str, TopicSpec[Any]] = {s.name: s for s in ALL_SPECS}
 # Which spec a Keys method builds (the dataflow contract test reads shells by these names).
-SPECS_BY_KEYS_METHOD: dict[str, TopicSpec[Message]] = {s.build.__name__: s for s in ALL_SPECS}
+SPECS_BY_KEYS_METHOD: dict[str, TopicSpec[Any]] = {s.build.__name__: s for s in ALL_SPECS}
 
 
 @dataclass(frozen=True)
@@ -207,7 +207,7 @@ class Topics:
 
 
 # Which spec a Topics method builds (the contract test reads shells that use topics).
-SPECS_BY_TOPICS_METHOD: dict[str, TopicSpec[Message]] = {
+SPECS_BY_TOPICS_METHOD: dict[str, TopicSpec[Any]] = {
     "truth": TRUTH,
     "pose": POSE,
     "track": TRACK,

@@ -440,11 +440,11 @@ class ServiceRuntime:
         if isinstance(key, Topic):
             if on_message is not None:
                 raise TypeError("subscribe(topic, on_message): the topic names the model")
-            on_message = model  # type: ignore[assignment]
-            key, model = key.key, key.model
-        elif on_message is None:
-            raise TypeError(f"subscribe({key!r}, model, on_message): on_message missing")
-        assert isinstance(model, type)
+            handler: Callable[[M, str], None] = model  # type: ignore[assignment]
+            self._subscribe(key.key, key.model, handler, authenticated=authenticated)
+            return
+        if on_message is None or not isinstance(model, type):
+            raise TypeError(f"subscribe({key!r}, model, on_message): takes a model and a handler")
         self._subscribe(key, model, on_message, authenticated=authenticated)
 
     def _subscribe(
