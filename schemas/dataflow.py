@@ -183,6 +183,9 @@ def mermaid(nodes: Sequence[ServiceDataflow]) -> str:
         for link in n.links:
             if "MAVLink" in link:
                 lines.append(f'    {_node_id(n.service)} -. "{link}" .-> autopilot')
+    for n in nodes:  # read-only subscribers of every key (the CLI's edges are drawn above)
+        if EVERYTHING in n.input_specs(implied=False) and n.service != CLI_NODE:
+            lines.append(f'    every_service -. "every key, read-only" .-> {_node_id(n.service)}')
     lines.append(f'    every_service -- "status: ServiceStatus" --> {_node_id(CLI_NODE)}')
     lines.append(f'    {_node_id(CLI_NODE)} -- "fault: FaultCommand" --> every_service')
     lines.append("```")
@@ -190,26 +193,31 @@ def mermaid(nodes: Sequence[ServiceDataflow]) -> str:
 
 
 def key_table(nodes: Sequence[ServiceDataflow]) -> str:
-    """Markdown table: key, model, producers, consumers, what it is."""
+    """Markdown table: key, model, producers, consumers (in node order), what it is."""
     rows = [
         "| key | model | published by | subscribed by | what |",
         "|---|---|---|---|---|",
     ]
     for spec in ALL_SPECS:
         prod = [n.service for n in nodes if spec in n.output_specs()]
-        cons = [n.service for n in nodes if spec in n.input_specs()]
-        if spec in (STATUS,):
-            prod = ["every service"]
-        if spec in (FAULT,):
-            cons = ["every service"]
-        cons += [
-            n.service for n in nodes if EVERYTHING in n.input_specs() and n.service not in cons
+        cons = [
+            n.service
+            for n in nodes
+            if spec in n.input_specs() or EVERYTHING in n.input_specs(implied=False)
         ]
+        if spec is STATUS:  # the runtime's implied port
+            prod = ["every service"]
+        if spec is FAULT:
+            cons = ["every service", *(c for c in cons if not _has_runtime(nodes, c))]
         rows.append(
             f"| `{spec.template()}` | `{spec.model.__name__}` | {', '.join(prod) or '(none yet)'} "
             f"| {', '.join(cons) or '(none)'} | {spec.doc} |"
         )
     return "\n".join(rows)
+
+
+def _has_runtime(nodes: Sequence[ServiceDataflow], name: str) -> bool:
+    return any(n.service == name and n.runtime for n in nodes)
 
 
 def port_table(nodes: Sequence[ServiceDataflow]) -> str:
