@@ -128,6 +128,10 @@ def test_that_every_service_package_declares_its_node() -> None:
     for node in NODES[:-1]:
         assert node.package.startswith("services."), node
         assert (REPO / node.package.replace(".", "/") / "dataflow.py").is_file()
+    # Every service shell belongs to a declared node (the runtime is every service's, not one).
+    declared = {n.package for n in NODES[:-1]} | {"services.runtime"}
+    shells = {f"services.{p.parent.name}" for p in (REPO / "services").glob("*/service.py")}
+    assert shells <= declared, f"shells without a dataflow declaration: {shells - declared}"
 
 
 # ---- the compose file ----------------------------------------------------------------------
@@ -142,6 +146,7 @@ def code_node_of(service: dict) -> ServiceDataflow:
     command = service["command"]
     assert command[0] == "safefollow", command
     name = command[2] if command[1] == "service" else command[1]
+    assert name in BY_NAME, f"compose runs {name!r}, which declares no dataflow"
     return BY_NAME[name]
 
 
