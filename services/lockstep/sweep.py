@@ -50,6 +50,7 @@ from typing import Any
 import numpy as np
 
 from schemas.models import (
+    FilterMode,
     FilterStatus,
     SafeCommand,
     StateSource,
@@ -57,6 +58,7 @@ from schemas.models import (
     VehicleState,
     VelocityCommand,
 )
+from services.evaluation.bounds import TargetBounds, check_target_bounds
 from services.localisation.sensing import DelayLine, SensingConfig, SensingModel, default_config
 from services.mavlink_bridge.core import BridgeConfig, OffboardStateMachine, SafeVelocity
 from services.run.metrics import (
@@ -66,7 +68,8 @@ from services.run.metrics import (
     percentiles,
     summarise,
 )
-from services.safety_filter.node import FilterNode, FilterNodeConfig
+from services.safety_filter.config import FilterConfig
+from services.safety_filter.node import FilterNode, FilterNodeConfig, recorded_row_violation
 from services.sim import trajectories
 from services.sim.vehicle import MulticopterModel, Px4MulticopterParams
 from services.tracker.kalman import TrackerConfig, VehicleTracker
@@ -100,11 +103,6 @@ PAPER_TABLE_II: dict[str, tuple[float, float, float]] = {
 WALL_CLOCK_KEYS: frozenset[str] = frozenset(
     {"qp_solve_us", "wall_s", "sim_per_wall", "sim_per_cpu"}
 )
-# Relative slack on a trajectory's stated bounds before a sample counts as breaking them
-# (its own checks are exact on its grid; the numerical jerk here is a finite difference).
-_BOUNDS_SLACK = 1e-6
-
-
 # --------------------------------------------------------------------------- configuration
 
 
@@ -166,37 +164,6 @@ class RunResult:
     def deterministic_metrics(self) -> dict[str, Any]:
         """The metrics without wall-clock quantities (equal for equal seeds)."""
         return {k: v for k, v in self.metrics.items() if k not in WALL_CLOCK_KEYS}
-
-
-def _trajectory_bounds_check(
-    traj: trajectories.Trajectory, t_s: np.ndarray, v: np.ndarray, a: np.ndarray
-) -> dict[str, Any]:
-    """Observed speed/accel/jerk maxima against the trajectory's stated bounds."""
-    b = traj.bounds
-    speed = float(np.linalg.norm(v, axis=1).max()) if len(v) else 0.0
-    accel = float(np.linalg.norm(a, axis=1).max()) if len(a) else 0.0
-    jerk = 0.0
-    if len(a) > 1:
-        dt = np.diff(t_s)
-        ok = dt > 0
-        jerk = float((np.linalg.norm(np.diff(a, axis=0), axis=1)[ok] / dt[ok]).max(initial=0.0))
-    broken = []
-    if speed > b.speed_mps * (1 + _BOUNDS_SLACK) + 1e-9:
-        broken.append("speed")
-    if accel > b.accel_mps2 * (1 + _BOUNDS_SLACK) + 1e-9:
-        broken.append("accel")
-    if jerk > b.jerk_mps3 * (1 + _BOUNDS_SLACK) + 1e-9:
-        broken.append("jerk")
-    return {
-        "target_out_of_bounds": bool(broken),
-        "target_bounds_broken": broken,
-        "target_bounds": {
-            "speed_mps": b.speed_mps,
-            "accel_mps2": b.accel_mps2,
-            "jerk_mps3": b.jerk_mps3,
-        },
-        "target_observed": {"speed_mps": speed, "accel_mps2": accel, "jerk_mps3": jerk},
-    }
 
 
 def _v3(x: np.ndarray) -> tuple[float, float, float]:
@@ -424,7 +391,18 @@ def run_scenario(
                 f_ud.append(out.desired_velocity_ned_mps)
                 if out.solve_time_us > 0.0:
                     f_solve.append(out.solve_time_us)
-                if track is not None and telemetry is not None:
+                if node_cfg.mode is FilterMode.ROBUST:
+                    # the robust rows, rebuilt from the inputs, on the ticks that solved them
+                    if track is not None and telemetry is not None and out.status in (
+                        FilterStatus.UNCHANGED,
+                        FilterStatus.FILTERED,
+                    ):
+                        f_row.append(
+                            recorded_row_violation(
+                                node_cfg, now, track, telemetry, out.velocity_ned_mps
+                            )
+                        )
+                elif track is not None and telemetry is not None:
                     f_row.append(
                         barrier_row_violation(
                             np.asarray(telemetry.position_ned_m),
@@ -433,7 +411,7 @@ def run_scenario(
                             np.asarray(out.velocity_ned_mps),
                             alpha,
                             d_min_m,
-                            "paper" if mode == "paper" else "aware",
+                            node_cfg.mode.value,
                         )
                     )
         elif kind == "bridge":
@@ -505,7 +483,11 @@ def run_scenario(
             "sim_per_cpu": sim_s / max(cpu_s, 1e-9),
         }
     )
-    metrics.update(_trajectory_bounds_check(traj, rec_t, rec_vt, rec_at))
+    # The truth against the *filter's* configured bounds (not the trajectory's own claim).
+    bounds = TargetBounds(
+        node_cfg.v_target_max_mps, node_cfg.a_target_max_mps2, node_cfg.j_target_max_mps3
+    )
+    metrics.update(check_target_bounds(rec_t[:n_r], rec_vt[:n_r], rec_at[:n_r], bounds))
     config = {
         "scenario": scenario,
         "trajectory": traj.name,
@@ -663,6 +645,8 @@ def _common_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     kw: dict[str, Any] = {"d_min_m": args.d_min, "law": args.law}
     if args.duration is not None:
         kw["duration_s"] = args.duration
+    if args.track is not None:
+        kw["trajectory_params"] = {"path": args.track}
     return kw
 
 
@@ -992,7 +976,15 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--modes", type=modes, default=list(MODES), help="paper,aware,robust")
         sp.add_argument("--scenario", choices=trajectories.SCENARIOS, default=scenario)
         sp.add_argument("--law", choices=("paper", "follow"), default=law, help="nominal law")
-        sp.add_argument("--d-min", type=float, default=3.0, help="d_min (m)")
+        sp.add_argument(
+            "--d-min",
+            type=float,
+            default=FilterConfig.model_fields["d_min_m"].default,
+            help="d_min (m)",
+        )
+        sp.add_argument(
+            "--track", metavar="FILE.csv", help="fly this t_s,north_m,east_m,down_m track (replay)"
+        )
         sp.add_argument("--seed", type=int, default=0)
         sp.add_argument("--duration", type=float, default=None, help="cut scenario (s)")
         sp.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
@@ -1026,6 +1018,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if getattr(args, "runs", 1) < 1 or args.workers < 1:
         log.error("--runs and --workers must be >= 1")
         return 2
+    if args.track is not None:
+        args.scenario = "replay"  # a track file is flown as the replay scenario
+        try:
+            trajectories.read_track_csv(args.track)
+        except ValueError as exc:
+            print(f"safefollow sweep: --track: {exc}", file=sys.stderr)
+            return 2
     if args.out is None:
         args.out = Path("out") / f"sweep-{args.kind}"
     args.out.mkdir(parents=True, exist_ok=True)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+import math
 from pathlib import Path
 
 import numpy as np
@@ -15,8 +15,6 @@ from services.lockstep.sweep import (
     run_scenario,
     summarise_montecarlo,
 )
-from services.sim import trajectories
-from services.sim.trajectories import TrajectoryBounds
 
 D_MIN_M = 3.0
 
@@ -57,7 +55,10 @@ def test_that_series_and_metrics_are_consistent() -> None:
     assert m["setpoints_forwarded"] == m["setpoints_total"]  # nothing went stale
     assert 0.0 <= m["filter_active_fraction"] <= 1.0
     assert m["qp_solve_us"]["p50"] > 0.0
-    assert m["target_out_of_bounds"] is False
+    # checked against the filter's bounds (3.5 m/s², 10 m/s³): the paper's forward target
+    # brakes from 4 m/s in 1 s, π·4/2 = 6.3 m/s² and 19.7 m/s³, outside them
+    assert m["target_out_of_bounds"] is True and m["target_bounds_broken"] == ["accel", "jerk"]
+    assert m["target_observed"]["accel_mps2"] == pytest.approx(2 * math.pi, rel=1e-3)
     # The filter's output satisfies its own barrier row on the inputs it saw.
     assert m["barrier_row_violation_max_mps"] <= 1e-6
 
@@ -88,38 +89,21 @@ def test_that_robust_mode_keeps_d_min_when_the_target_flies_at_the_follower() ->
     assert robust.metrics["min_distance"] >= D_MIN_M
 
 
-@dataclass
-class _LyingTrajectory:
-    """Erratic motion that states tighter bounds than it keeps."""
-
-    inner: trajectories.Trajectory
-    name: str = "erratic"
-
-    @property
-    def duration_s(self) -> float:
-        return self.inner.duration_s
-
-    @property
-    def bounds(self) -> TrajectoryBounds:
-        b = self.inner.bounds
-        return TrajectoryBounds(b.speed_mps * 0.3, b.accel_mps2, b.jerk_mps3)
-
-    def sample(self, t_s: float) -> trajectories.TargetSample:
-        return self.inner.sample(t_s)
-
-
-def test_that_a_target_breaking_its_bounds_is_flagged_and_not_scored() -> None:
-    lying = _LyingTrajectory(trajectories.make_trajectory("erratic", seed=1))
+def test_that_a_target_breaking_the_filter_bounds_is_flagged_and_not_scored() -> None:
+    # the same erratic target, but a filter configured for a slower one (1.2 m/s): the truth
+    # is checked against the filter's bounds, not the trajectory's own claim
     bad = run_scenario(
         "erratic",
         mode="aware",
         seed=1,
         duration_s=6.0,
-        trajectory=lying,  # type: ignore[arg-type]
+        filter_overrides={"v_target_max_mps": 1.2},
     )
     good = run_scenario("erratic", mode="aware", seed=1, duration_s=6.0)
     assert bad.metrics["target_out_of_bounds"] is True
-    assert "speed" in bad.metrics["target_bounds_broken"]
+    assert bad.metrics["target_bounds_broken"] == ["speed"]
+    assert bad.metrics["target_bounds"]["speed_mps"] == 1.2
+    assert bad.metrics["target_observed"]["speed_mps"] > 1.2
     assert good.metrics["target_out_of_bounds"] is False
     summary = summarise_montecarlo(
         [JobResult("bad", bad.config, bad.metrics), JobResult("good", good.config, good.metrics)],

@@ -186,3 +186,4 @@ def test_that_a_widened_bound_expires_after_the_hold() -> None:
     assert m.a_used_mps2 > 3.5
     calm = _feed(m, [3.0] * 200, sigma_v=0.05, t0=200.0)  # 4 s inside the bounds
     assert calm == 3.5 or math.isclose(calm, 3.5)
+
