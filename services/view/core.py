@@ -53,6 +53,7 @@ from schemas.models import (
     FilterStatus,
     Message,
     SafeCommand,
+    ServiceStatus,
     SourceSelection,
     TrackState,
     VehicleState,
@@ -77,7 +78,9 @@ FILTER_SCHEMA: dict[str, Any] = {
         "stamp": {"type": "number", "description": "Unix time (s) of the safe command"},
         "distance_m": {"type": "number", "description": "λ: true distance (m), if known"},
         "h_m": {"type": "number", "description": "barrier value the filter used (m)"},
-        "d_min_m": {"type": "number"},
+        "d_min_m": {"type": "number", "description": "the filter's reported d_min (m)"},
+        "d_min_reported": {"type": "integer",
+                           "description": "1 once the filter reported it, 0: the view's guess"},
         "status": {"type": "string", "enum": [s.value for s in FilterStatus]},
         "status_code": {"type": "integer", "description": "index in FilterStatus (0 unchanged)"},
         "filter_active": {"type": "integer", "description": "1 if the filter changed u_des"},
@@ -113,8 +116,8 @@ _NED_TO_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
 @dataclass(frozen=True)
 class ViewConfig:
-    """What the view draws. ``d_min_m`` is drawn only: the filter's own value is the one that
-    acts, and it shows in the ``h_m`` it reports."""
+    """What the view draws. ``d_min_m`` is only drawn until the filter reports the d_min it
+    uses (in its ServiceStatus); from then on the filter's value is drawn."""
 
     prefix: str = DEFAULT_PREFIX
     follower: str = "follower"
@@ -243,7 +246,9 @@ class ViewCore:
             keys.cmd_desired(c.follower): "desired",
             keys.cmd_safe(c.follower): "safe",
             keys.config_localisation(c.follower): "selection",
+            keys.status(c.follower, "safety-filter"): "filter_status",
         }
+        self._d_min_reported_m: float | None = None
         self._vehicles: dict[str, _VehicleView] = {}
         self._track: TrackState | None = None
         self._desired: VelocityCommand | None = None
@@ -281,6 +286,10 @@ class ViewCore:
         elif route == "safe" and isinstance(message, SafeCommand):
             self._safe = message
             out.append(self._filter_row(message))
+        elif route == "filter_status" and isinstance(message, ServiceStatus):
+            params = getattr(message, "filter_parameters", None)
+            if params is not None:
+                self._d_min_reported_m = float(params.d_min_m)
         elif route == "selection" and isinstance(message, SourceSelection):
             self._selection = message
             self._last_source = -math.inf
@@ -311,6 +320,12 @@ class ViewCore:
 
     # --- series -----------------------------------------------------------------------------
 
+    @property
+    def d_min_m(self) -> float:
+        """The filter's reported d_min once known, else the configured guess."""
+        return self._d_min_reported_m if self._d_min_reported_m is not None else (
+            self.config.d_min_m)
+
     def distance_m(self) -> float | None:
         f = self._vehicles.get(self.config.follower)
         t = self._vehicles.get(self.config.target)
@@ -324,7 +339,8 @@ class ViewCore:
         row: dict[str, Any] = {
             "stamp": c.stamp,
             "h_m": c.h_m,
-            "d_min_m": self.config.d_min_m,
+            "d_min_m": self.d_min_m,
+            "d_min_reported": int(self._d_min_reported_m is not None),
             "status": c.status.value,
             "status_code": STATUS_CODE[c.status],
             "filter_active": int(c.status is not FilterStatus.UNCHANGED),
@@ -381,7 +397,8 @@ class ViewCore:
         entities: list[SceneEntity] = []
         f = self._vehicles.get(c.follower)
         target_pos, target_yaw = self._target_position()
-        inside = (d := self.distance_m()) is not None and d < c.d_min_m
+        d_min = self.d_min_m
+        inside = (d := self.distance_m()) is not None and d < d_min
         if f is not None:
             entities.append(self._body(stamp, "follower", f.position_enu, f.yaw_ned_rad,
                                        _FOLLOWER_RGBA, self._follower_label()))
@@ -391,7 +408,7 @@ class ViewCore:
                                        "target"))
             entities.append(self._entity(stamp, "d_min", spheres=[SpherePrimitive(
                 pose=Pose(position=_vec(target_pos), orientation=_quat((0, 0, 0, 1))),
-                size=_vec(np.full(3, 2.0 * c.d_min_m)),
+                size=_vec(np.full(3, 2.0 * d_min)),
                 # More opaque while the follower is inside: it must show at a glance.
                 color=_color((0.84, 0.15, 0.16, 0.40 if inside else 0.12)),
             )]))

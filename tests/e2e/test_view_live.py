@@ -23,7 +23,7 @@ pytestmark = pytest.mark.e2e
 
 PREFIX = "viewtest"
 TOPICS = {t.value for t in ViewTopic}
-D_MIN_M = 3.0
+VIEW_GUESS_D_MIN_M = 5.0  # the filter reports its own (3 m by default)
 
 
 def _enough(got: Received) -> bool:
@@ -62,7 +62,7 @@ def test_that_the_live_view_serves_the_scene_and_series_of_a_flying_stack_to_a_f
     try:
         launcher.start()
         with ServiceProcess(["view", "--connect", endpoint, "--prefix", PREFIX,
-                             "--port", str(ws_port), "--d-min", str(D_MIN_M)],
+                             "--port", str(ws_port), "--d-min", str(VIEW_GUESS_D_MIN_M)],
                             tmp_path / "view.log") as view:
             wait_for(lambda: "serving ws://" in view.log_text(), 30, "the view to serve")
             got = collect(f"ws://127.0.0.1:{ws_port}", TOPICS, duration_s=90.0, until=_enough)
@@ -90,11 +90,13 @@ def test_that_the_live_view_serves_the_scene_and_series_of_a_flying_stack_to_a_f
 
     t_scene_ns, scene = got.messages[ViewTopic.SCENE.value][-1]
     ents = {e["id"]: e for e in scene["entities"]}
+    rows = [m for _, m in got.messages[ViewTopic.FILTER.value]]
+    # The sphere is the d_min the filter reports using, not the view's own guess (--d-min).
+    assert rows[-1]["d_min_reported"] == 1 and rows[-1]["d_min_m"] != VIEW_GUESS_D_MIN_M
     sphere = ents["d_min"]["spheres"][0]
-    assert [sphere["size"][k] for k in "xyz"] == [2 * D_MIN_M] * 3
+    assert [sphere["size"][k] for k in "xyz"] == [2 * rows[-1]["d_min_m"]] * 3
     assert sphere["pose"]["position"] == ents["target"]["cubes"][0]["pose"]["position"]
     assert ents["track_uncertainty"]["spheres"][0]["size"]
-    rows = [m for _, m in got.messages[ViewTopic.FILTER.value]]
     assert {r["status"] for r in rows} <= {s.value for s in FilterStatus}
     assert all(np.isfinite(r["h_m"]) for r in rows)
     # λ in the series is the distance between the vehicles the scene draws (at the nearest

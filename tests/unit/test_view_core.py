@@ -212,3 +212,29 @@ def test_that_a_bad_view_config_is_refused() -> None:
         ViewConfig(d_min_m=0.0)
     with pytest.raises(ValueError):
         ViewConfig(scene_rate_hz=math.nan)
+
+
+def test_that_the_d_min_drawn_is_the_one_the_filter_reports_once_it_has() -> None:
+    from schemas.models import FilterParameters, ServiceState, ServiceStatus
+
+    core, _ = flying_core(ViewConfig(d_min_m=3.0))
+    params = FilterParameters.model_validate({
+        "mode": "robust", "d_min_m": 4.5, "alpha_per_s": 1.0, "robust_alpha_per_s": 8.0,
+        "k_sigma_pos": 2.5, "k_sigma_vel": 1.5, "v_target_max_mps": 4.0,
+        "a_target_max_mps2": 3.5, "j_target_max_mps3": 10.0, "a_target_used_mps2": 3.5,
+        "target_out_of_bounds": False, "out_of_bounds_ticks": 0, "v_target_seen_mps": 0.0,
+        "a_target_seen_mps2": 0.0})
+    before = core.on_message("safefollow/follower/cmd/safe", safe(T0 + 0.11, (1, 0, 0),
+                                                                  (1, 0, 0)))[0].message
+    assert before["d_min_m"] == 3.0 and before["d_min_reported"] == 0
+    core.on_message("safefollow/follower/status/safety-filter", ServiceStatus(
+        stamp=T0 + 0.12, service="safety-filter", instance="sf-1", state=ServiceState.OK,
+        filter_parameters=params))
+    row = core.on_message("safefollow/follower/cmd/safe", safe(T0 + 0.13, (1, 0, 0),
+                                                               (1, 0, 0)))[0].message
+    assert row["d_min_m"] == 4.5 and row["d_min_reported"] == 1
+    out = core.on_message("safefollow/follower/truth", state("follower", T0 + 0.3, (4, 2, -12)))
+    ents = entities(SCENE(encode_output([o for o in out if o.topic is ViewTopic.SCENE][-1])))
+    assert np.allclose(xyz(ents["d_min"]["spheres"][0]["size"]), (9.0, 9.0, 9.0))
+    # 6 m apart, outside 4.5 m: the sphere stays faint.
+    assert ents["d_min"]["spheres"][0]["color"]["a"] == pytest.approx(0.12)
