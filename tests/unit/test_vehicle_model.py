@@ -190,3 +190,29 @@ def test_rejects_bad_input() -> None:
         model.step(-0.1, None, armed=True)
     with pytest.raises(ValueError):
         model.step(0.1, np.array([np.inf, 0.0, 0.0]), armed=True)
+
+
+def test_that_gusts_do_not_depend_on_how_the_caller_splits_time() -> None:
+    # The gusts are drawn per step in one batch: the same substeps must see the same draws
+    # whether the caller steps 2.5 ms or 100 ms at a time.
+    wind = WindModel(mean_ned_mps=(0.5, -1.0, 0.0), gust_std_mps=1.5, gust_time_constant_s=0.5)
+
+    def run(dt_s: float) -> np.ndarray:
+        m = MulticopterModel(initial_position_ned_m=(0.0, 0.0, -10.0), wind=wind, seed=3)
+        for _ in range(round(3.0 / dt_s)):
+            m.step(dt_s, np.array([1.0, 1.0, 0.0]), armed=True)
+        return np.concatenate([m.state.position_ned_m, m.state.wind_ned_mps])
+
+    assert np.allclose(run(0.0025), run(0.1), atol=1e-9)
+    assert np.ptp(run(0.1)[3:]) > 0.0  # the gusts are there
+
+
+def test_that_a_held_setpoint_at_the_tilt_limit_stays_finite() -> None:
+    # At the 45° limit the attitude setpoint equals the attitude to rounding: the slerp must not
+    # divide by the vanishing angle (it raised ZeroDivisionError once).
+    model = MulticopterModel(initial_position_ned_m=(0.0, 0.0, -50.0))
+    for _ in range(2000):
+        model.step(0.0025, np.array([15.0, 0.0, 0.0]), armed=True)
+    s = model.state
+    assert np.all(np.isfinite(s.position_ned_m)) and math.isfinite(s.pitch_rad)
+    assert model.tilt_rad == pytest.approx(math.radians(45.0), abs=math.radians(0.5))
