@@ -85,10 +85,12 @@ Failure policy (a defined result, never an exception, never an unfiltered comman
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 import math
 import time
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
@@ -175,6 +177,8 @@ class FilterResult:
     solver_iterations: int
     cbf_margin_mps: float  # min over barrier rows of b − a·u (≥ 0 safe; nan if no rows)
     barrier_satisfied: bool
+    # robust: the backup certificate (m past d_min the best escape keeps; ≥ 0 certified)
+    certificate_m: float = math.nan
 
     @property
     def cbf_margin(self) -> float:
@@ -344,6 +348,451 @@ def _robust_barrier_row(
     b = min(t.b_brake_mps, t.b_aware_mps)
     h = float(np.linalg.norm(other_ned_m - follower_ned_m)) - d_min_m
     return ConstraintRow(name=f"cbf:{name}", a=n, b=b, kind="barrier"), h, coincident
+
+
+# --------------------------------------------------------------------------- robust: backup
+# The 3-D robust barrier (docs/robust-cbf.md, "Backup certificate"). A command u is safe when
+# the plan "the commands already sent during the dead time, then u for one hold, then flee at
+# full speed along some direction e" keeps the follower's reachable positions at least d_min
+# from the target's reachable set for all future time. The flight model, the target's reachable
+# set and the error bounds are closed forms, evaluated on a τ grid for every e at once.
+
+_GRID_TOL_M = 0.1  # L may dip between grid points by at most this much (see the doc)
+
+
+@dataclass(frozen=True)
+class BackupCertificate:
+    """One evaluation of the backup certificate for a set of (candidate, direction) pairs."""
+
+    value_m: np.ndarray  # (P,) min over τ and vehicles of the distance left over d_min
+    tau_s: np.ndarray  # (P,) where that minimum is
+    vehicle: np.ndarray  # (P,) which vehicle (0 = target) it is for
+
+
+@dataclass(frozen=True)
+class _Other:
+    """Another vehicle's estimate as the certificate needs it (all at the tick)."""
+
+    name: str
+    position_ned_m: np.ndarray
+    velocity_ned_mps: np.ndarray
+    margin_m: float  # m = k_p σ_p + ½ A age² (the largest σ over all directions)
+    vel_err_mps: float  # e_v = k_v σ_v + A age
+    d_min_m: float
+
+
+def _tau_grid(config: FilterConfig) -> np.ndarray:
+    """τ ≥ 0: fine steps over the first 2 s (where the minima are), coarser to the horizon."""
+    return _tau_grid_cached(config.backup_step_s, config.backup_horizon_s)
+
+
+@functools.lru_cache(maxsize=8)
+def _tau_grid_cached(step_s: float, horizon_s: float) -> np.ndarray:
+    fine_end = min(2.0, horizon_s)
+    fine = np.arange(0.0, fine_end + 1e-9, step_s)
+    coarse = np.arange(fine[-1] + 2.5 * step_s, horizon_s + 1e-9, 2.5 * step_s)
+    return np.concatenate([fine, coarse])
+
+
+@functools.lru_cache(maxsize=8)
+def _fixed_directions() -> np.ndarray:
+    """Escape directions tried every tick: level ring, rings 20° up and down, straight up."""
+    dirs = []
+    for elev_deg, count in ((0.0, 12), (-20.0, 6), (20.0, 6)):  # NED: negative z is up
+        el = math.radians(elev_deg)
+        for k in range(count):
+            az = 2.0 * math.pi * k / count
+            dirs.append((math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)))
+    dirs.append((0.0, 0.0, -1.0))
+    return np.array(dirs)
+
+
+def _directions(n_ned: np.ndarray) -> np.ndarray:
+    """Fixed directions plus the ones the geometry suggests: −n, level −n, level ⊥ n."""
+    extra = [-n_ned]
+    nxy = np.array([n_ned[0], n_ned[1], 0.0])
+    if float(np.linalg.norm(nxy)) > 1e-3:
+        nxy /= np.linalg.norm(nxy)
+        extra += [-nxy, np.array([-nxy[1], nxy[0], 0.0]), np.array([nxy[1], -nxy[0], 0.0])]
+    return np.vstack([_fixed_directions(), np.array(extra)])
+
+
+def _max_speed_along(config: FilterConfig, e: np.ndarray) -> np.ndarray:
+    """Largest w with w·e inside the input limits (the backup command is w·e), shape (E,)."""
+    exy = np.hypot(e[:, 0], e[:, 1])
+    if config.limit_shape == "norm":
+        vxy = config.v_xy_max_mps * math.cos(math.pi / config.polygon_sides)
+        w_xy = np.where(exy > 1e-9, vxy / np.maximum(exy, 1e-9), np.inf)
+    elif config.limit_shape == "box":
+        m = np.maximum(np.abs(e[:, 0]), np.abs(e[:, 1]))
+        w_xy = np.where(m > 1e-9, config.v_xy_max_mps / np.maximum(m, 1e-9), np.inf)
+    else:
+        w_xy = np.where(exy > 1e-9, config.v_xy_max_mps / np.maximum(exy, 1e-9), np.inf)
+    ez = e[:, 2]
+    w_z = np.where(
+        ez > 1e-9,
+        config.v_z_dn_max_mps / np.maximum(ez, 1e-9),
+        np.where(ez < -1e-9, config.v_z_up_max_mps / np.maximum(-ez, 1e-9), np.inf),
+    )
+    w_cap = np.where(exy > 1e-9, config.backup_speed_xy_mps / np.maximum(exy, 1e-9), np.inf)
+    return np.minimum(np.minimum(w_xy, w_cap), w_z)
+
+
+def _clamp_setpoint(config: FilterConfig, u: np.ndarray) -> np.ndarray:
+    """What PX4 does to a velocity setpoint: xy norm and z limits (shape (..., 3))."""
+    u = np.array(u, dtype=float)
+    sxy = np.hypot(u[..., 0], u[..., 1])
+    scale = np.where(sxy > config.v_xy_max_mps, config.v_xy_max_mps / np.maximum(sxy, 1e-12), 1.0)
+    u[..., 0] *= scale
+    u[..., 1] *= scale
+    u[..., 2] = np.clip(u[..., 2], -config.v_z_up_max_mps, config.v_z_dn_max_mps)
+    return u
+
+
+def _loop_modes(config: FilterConfig) -> tuple[np.ndarray, ...]:
+    """Per-axis PX4 velocity loop with drag: v̇ = K(u − v) + I − c_d v, İ = k_i(u − v).
+
+    Returns (K, a = K + c_d, s1, s2) with s1 < s2 < 0 the eigenvalues of the error dynamics
+    ż = [[−a, 1], [−k_i, 0]] z, z = (v − u, I − c_d u)."""
+    return _loop_modes_cached(
+        config.follower_gain_per_s,
+        config.follower_gain_z_per_s,
+        config.follower_integral_per_s2,
+        config.follower_integral_z_per_s2,
+        config.follower_drag_per_s,
+    )
+
+
+@functools.lru_cache(maxsize=8)
+def _loop_modes_cached(
+    k_xy: float, k_z: float, i_xy: float, i_z: float, cd: float
+) -> tuple[np.ndarray, ...]:
+    K = np.array([k_xy, k_xy, k_z])
+    ki = np.array([i_xy, i_xy, i_z])
+    a = K + cd
+    disc = np.sqrt(np.maximum(a * a - 4.0 * ki, 0.0))
+    s1 = (-a - disc) / 2.0
+    s2 = np.minimum((-a + disc) / 2.0, -1e-6)  # k_i = 0: the slow mode is a pure integrator
+    s1 = np.where(np.abs(s1 - s2) < 1e-9, s1 - 1e-6, s1)
+    return K, a, s1, s2
+
+
+def _flow(
+    config: FilterConfig,
+    x0: np.ndarray,
+    v0: np.ndarray,
+    i0: np.ndarray,
+    u: np.ndarray,
+    t: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Position, velocity and integrator after t ≥ 0 at a fixed setpoint u (broadcasting;
+    t has the leading shape). First a saturated phase if the demanded acceleration exceeds
+    ``follower_accel_max_mps2`` (constant |a| along the demand, integrator frozen, as PX4's
+    anti-windup does), then the linear loop in closed form."""
+    K, a, s1, s2 = _loop_modes(config)
+    cd = config.follower_drag_per_s
+    a_s = config.follower_accel_max_mps2
+    u = _clamp_setpoint(config, u)
+    t = np.asarray(t, dtype=float)[..., None]
+    demand = K * (u - v0) + i0 - cd * v0
+    dn = np.linalg.norm(demand, axis=-1, keepdims=True)
+    # |demand| shrinks at (K + c_d)·a_s while saturated; the slowest axis bounds the phase.
+    t_sat = np.maximum(dn - a_s, 0.0) / (float(np.min(a)) * a_s)
+    ts = np.minimum(t, t_sat)
+    acc = demand * (a_s / np.maximum(dn, 1e-12))
+    x1 = x0 + v0 * ts + 0.5 * acc * ts * ts
+    v1 = v0 + acc * ts
+    tl = np.maximum(t - t_sat, 0.0)
+    zv, zi = v1 - u, i0 - cd * u
+    c1 = ((a + s2) * zv - zi) / (s2 - s1)
+    c2 = (zi - (a + s1) * zv) / (s2 - s1)
+    e1, e2 = np.exp(s1 * tl), np.exp(s2 * tl)
+    x = x1 + u * tl + c1 * (e1 - 1.0) / s1 + c2 * (e2 - 1.0) / s2
+    v = u + c1 * e1 + c2 * e2
+    i = cd * u + c1 * (a + s1) * e1 + c2 * (a + s2) * e2
+    return x, v, i
+
+
+@functools.lru_cache(maxsize=16)
+def _segment_map(config: FilterConfig, length_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The unsaturated loop over ``length_s`` at a fixed setpoint, per axis: the state
+    s = (x, v, I) maps as s' = Φ s + Γ u (Φ: (3 axes, 3, 3), Γ: (3 axes, 3)). Exact for the
+    linear loop of :func:`_flow` (used for the dead time and the one-hold candidate)."""
+    phi = np.empty((3, 3, 3))
+    gam = np.empty((3, 3))
+    for ax in range(3):
+        for col in range(4):  # x, v, I basis states, then the unit input
+            s0 = np.zeros(3)
+            uu = np.zeros(3)
+            if col < 3:
+                s0[col] = 1.0
+            else:
+                uu[ax] = 1.0
+            x0 = np.zeros(3)
+            v0 = np.zeros(3)
+            i0 = np.zeros(3)
+            x0[ax], v0[ax], i0[ax] = s0
+            x, v, i = _flow_linear(config, x0, v0, i0, uu, np.array(length_s))
+            out = np.array([x[ax], v[ax], i[ax]])
+            if col < 3:
+                phi[ax, :, col] = out
+            else:
+                gam[ax] = out
+    return phi, gam
+
+
+def _flow_linear(
+    config: FilterConfig,
+    x0: np.ndarray,
+    v0: np.ndarray,
+    i0: np.ndarray,
+    u: np.ndarray,
+    t: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The linear loop's closed form (no saturation, no setpoint clamp)."""
+    _, a, s1, s2 = _loop_modes(config)
+    cd = config.follower_drag_per_s
+    tl = np.asarray(t, dtype=float)[..., None]
+    zv, zi = v0 - u, i0 - cd * u
+    c1 = ((a + s2) * zv - zi) / (s2 - s1)
+    c2 = (zi - (a + s1) * zv) / (s2 - s1)
+    e1, e2 = np.exp(s1 * tl), np.exp(s2 * tl)
+    x = x0 + u * tl + c1 * (e1 - 1.0) / s1 + c2 * (e2 - 1.0) / s2
+    v = u + c1 * e1 + c2 * e2
+    i = cd * u + c1 * (a + s1) * e1 + c2 * (a + s2) * e2
+    return x, v, i
+
+
+@functools.lru_cache(maxsize=8)
+def _history_operator(
+    config: FilterConfig, n_hist: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The dead time as linear maps: the state at boundary k (k·seg) is A[k] s0 + Σ_j B[k, j]
+    u_j (A: (n+1, axis, 3, 3), B: (n+1, n, axis, 3)); W interpolates the grid points inside."""
+    seg = config.dead_time_s / n_hist
+    phi, gam = _segment_map(config, seg)
+    A = np.empty((n_hist + 1, 3, 3, 3))
+    B = np.zeros((n_hist + 1, n_hist, 3, 3))
+    A[0] = np.broadcast_to(np.eye(3), (3, 3, 3))
+    for k in range(1, n_hist + 1):
+        A[k] = np.einsum("aij,ajk->aik", phi, A[k - 1])
+        B[k, : k - 1] = np.einsum("aij,naj->nai", phi, B[k - 1, : k - 1])
+        B[k, k - 1] = gam
+    taus = _tau_grid(config)
+    inside = taus[taus < config.dead_time_s - 1e-12]
+    t_bound = np.arange(n_hist + 1) * seg
+    W = np.stack([np.interp(inside, t_bound, np.eye(n_hist + 1)[i]) for i in range(n_hist + 1)], 1)
+    return A, B, W
+
+
+class _Plan:
+    """The follower's planned motion: history (dead time), candidate (one hold), backup."""
+
+    def __init__(
+        self,
+        config: FilterConfig,
+        p_f: np.ndarray,
+        v_f: np.ndarray,
+        history_ned_mps: Sequence[np.ndarray],
+    ) -> None:
+        self.config = config
+        c = config
+        self.taus = _tau_grid(c)
+        self.t_c = c.dead_time_s  # the candidate starts acting here
+        self.t_b = c.dead_time_s + c.hold_s  # the backup starts acting here
+        n_hist = max(1, round(c.dead_time_s / c.tick_s))
+        hist = [np.asarray(h, dtype=float) for h in list(history_ned_mps)[-n_hist:]]
+        hist = [v_f.copy()] * (n_hist - len(hist)) + hist  # unknown past: "it kept v_f"
+        # PX4's integrator holds the drag of the current speed (its steady state). The dead
+        # time and the candidate's hold use the linear loop (precomputed maps), the backup
+        # the saturated one: its first command is the large step.
+        A, B, W = _history_operator(c, n_hist)
+        s0 = np.stack([p_f, v_f, c.follower_drag_per_s * v_f], axis=1).astype(float)  # (3, 3)
+        U = _clamp_setpoint(c, np.array(hist))  # (n_hist, axis)
+        st = np.einsum("aij,aj->ai", A[-1], s0) + np.einsum("jai,ja->ai", B[-1], U)
+        x_b = np.einsum("kai,ai->ka", A[:, :, 0, :], s0) + np.einsum(
+            "kja,ja->ka", B[:, :, :, 0], U
+        )
+        self.x_hist = W @ x_b  # grid points inside the dead time, from the boundaries
+        self.state_c0 = st  # (axis, [x, v, I]) when the candidate starts acting
+        self.x_c0, self.v_c0, self.i_c0 = st[:, 0], st[:, 1], st[:, 2]
+        self._phi_h, self._gam_h = _segment_map(c, c.hold_s)
+        self.mask_c = (self.taus >= self.t_c - 1e-12) & (self.taus < self.t_b - 1e-12)
+        self.mask_b = self.taus >= self.t_b - 1e-12
+        # Error ball: the velocity estimate's error e_f and the loop's unmodelled acceleration
+        # δ (a velocity error of δ/a through the loop), not assumed to decay.
+        k_fast = float(np.min(_loop_modes(c)[1]))
+        self.vel_err = c.v_follower_err_mps + c.backup_accel_err_mps2 / k_fast
+        self.rho = self.vel_err * self.taus
+
+    def positions(self, u_cand: np.ndarray, u_backup: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Follower positions (P, T, 3) on the grid and its velocity at the horizon (P, 3)."""
+        c = self.config
+        P = u_cand.shape[0]
+        T = self.taus.shape[0]
+        out = np.empty((P, T, 3))
+        n_h = self.x_hist.shape[0]
+        out[:, :n_h] = self.x_hist
+        # The candidate's hold: the linear map to t_b (P, axis, state), positions inside it
+        # along the velocity at t_c (the hold is short: the error is below ½·a·hold²).
+        st_b = (
+            np.einsum("aij,aj->ai", self._phi_h, self.state_c0)[None]
+            + self._gam_h[None] * _clamp_setpoint(c, u_cand)[:, :, None]
+        )
+        tc = self.taus[self.mask_c] - self.t_c
+        if tc.size:
+            out[:, self.mask_c] = self.x_c0 + self.v_c0 * tc[:, None]
+        x_b0, v_b0, i_b0 = st_b[:, :, 0], st_b[:, :, 1], st_b[:, :, 2]
+        tb = self.taus[self.mask_b] - self.t_b
+        xs, vs, _ = _flow(
+            c,
+            x_b0[:, None, :],
+            v_b0[:, None, :],
+            i_b0[:, None, :],
+            u_backup[:, None, :],
+            np.tile(tb, (P, 1)),
+        )
+        out[:, self.mask_b] = xs
+        return out, vs[:, -1, :]
+
+
+def _others_for_backup(config: FilterConfig, inputs: FilterInputs) -> list[_Other]:
+    """Target first, then obstacles, with their margins (the covariance's largest σ)."""
+    a_t = config.a_target_max_mps2
+
+    def one(name: str, p: object, v: object, cov: object, age: object, d: float) -> _Other:
+        pp, vv = _vec3(p), _vec3(v)
+        if pp is None or vv is None:
+            raise ValueError(f"{name} position/velocity must be finite 3-vectors")
+        c6 = _cov6(cov)
+        a = _age(age)
+        # The worst direction is not known in advance: the largest eigenvalue bounds every n.
+        sp = math.sqrt(max(0.0, float(np.linalg.eigvalsh(c6[:3, :3])[-1])))
+        sv = math.sqrt(max(0.0, float(np.linalg.eigvalsh(c6[3:, 3:])[-1])))
+        return _Other(
+            name,
+            pp,
+            vv,
+            config.k_sigma_pos * sp + 0.5 * a_t * a * a,
+            config.k_sigma_vel * sv + a_t * a,
+            d,
+        )
+
+    others = [
+        one(
+            "target",
+            inputs.target_position_ned_m,
+            inputs.target_velocity_ned_mps,
+            getattr(inputs, "target_covariance", None),
+            getattr(inputs, "target_age_s", 0.0),
+            config.d_min_m,
+        )
+    ]
+    for obs in inputs.obstacles:
+        d = config.d_min_m if obs.d_min_m is None else obs.d_min_m
+        others.append(
+            one(
+                obs.name,
+                obs.position_ned_m,
+                obs.velocity_ned_mps,
+                getattr(obs, "covariance", None),
+                getattr(obs, "age_s", 0.0),
+                d,
+            )
+        )
+    return others
+
+
+def _gap_to_sets(
+    config: FilterConfig, plan: _Plan, others: Sequence[_Other], x_f: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """L (P, V, T): distance from the follower's error ball to each vehicle's reachable set,
+    less d_min; plus which ball is the tighter bound (0: accel-bounded, 1: speed-bounded) and
+    its centre (P, V, T, 3) for the linearised rows."""
+    t = plan.taus
+    A, S = config.a_target_max_mps2, config.v_target_max_mps
+    Ls, which, centres = [], [], []
+    for o in others:
+        c1 = o.position_ned_m + o.velocity_ned_mps * t[:, None]  # (T, 3)
+        r1 = o.margin_m + o.vel_err_mps * t + 0.5 * A * t * t
+        r2 = o.margin_m + S * t
+        l1 = np.linalg.norm(c1 - x_f, axis=-1) - r1
+        l2 = np.linalg.norm(o.position_ned_m - x_f, axis=-1) - r2
+        use2 = l2 > l1
+        Ls.append(np.maximum(l1, l2) - plan.rho - o.d_min_m - _GRID_TOL_M)
+        which.append(use2)
+        centres.append(np.where(use2[..., None], o.position_ned_m, c1))
+    return np.stack(Ls, 1), np.stack(which, 1), np.stack(centres, 1)
+
+
+def backup_certificate(
+    config: FilterConfig,
+    plan: _Plan,
+    others: Sequence[_Other],
+    u_cand: np.ndarray,
+    u_backup: np.ndarray,
+    floor_z_ned_m: float | None,
+) -> tuple[BackupCertificate, np.ndarray]:
+    """Certificate value per (candidate, backup) pair; −inf where the backup is not safe for
+    ever (too slow to outrun the target, or descending into the altitude floor)."""
+    x_f, v_end = plan.positions(u_cand, u_backup)
+    L, _, centres = _gap_to_sets(config, plan, others, x_f)  # (P, V, T)
+    P = u_cand.shape[0]
+    flat = L.reshape(P, -1)
+    idx = np.argmin(flat, axis=1)
+    value = flat[np.arange(P), idx]
+    T = plan.taus.shape[0]
+    veh, ti = np.divmod(idx, T)
+    # Beyond the horizon: the backup must open the gap to every speed-bounded ball.
+    x_end = x_f[:, -1, :]
+    slack_v = plan.vel_err + config.v_target_max_mps + 1e-3
+    ok = np.ones(P, dtype=bool)
+    for o in others:
+        away = x_end - o.position_ned_m
+        unit = away / np.maximum(np.linalg.norm(away, axis=-1), 1e-9)[:, None]
+        ok &= np.einsum("pi,pi->p", unit, v_end) >= slack_v
+    if floor_z_ned_m is not None:
+        ok &= (np.max(x_f[:, :, 2], axis=1) <= floor_z_ned_m) & (u_backup[:, 2] <= 1e-9)
+    value = np.where(ok, value, -np.inf)
+    return BackupCertificate(value, plan.taus[ti], veh), (x_f, L, centres)
+
+
+_FD_STEP_MPS = 0.1  # finite-difference step for the rows' sensitivity to u
+
+
+def certificate_and_rows(
+    config: FilterConfig,
+    plan: _Plan,
+    others: Sequence[_Other],
+    u0: np.ndarray,
+    u_backup: np.ndarray,
+    floor_z_ned_m: float | None,
+) -> tuple[float, list[ConstraintRow]]:
+    """The certificate of (u0, backup) and its rows ``cbf:<name>``, one per vehicle: the gap at
+    the vehicle's critical τ linearised in u at u0 (``a·u ≤ b``, |a| = 1, slack in m/s of
+    command). n̂·(c − x_f(u)) is a lower bound of |c − x_f(u)| for any unit n̂, so a command on
+    the rows' side keeps the bound up to the plan's curvature in u; the filter re-checks the
+    certificate itself on what it returns. Sensitivity: one finite difference per axis."""
+    cands = np.vstack([u0[None, :], u0[None, :] + _FD_STEP_MPS * np.eye(3)])
+    cert, (x_f, L, centres) = backup_certificate(
+        config, plan, others, cands, np.tile(u_backup, (4, 1)), floor_z_ned_m
+    )
+    rows: list[ConstraintRow] = []
+    for k, o in enumerate(others):
+        ti = int(np.argmin(L[0, k]))
+        gap = centres[0, k, ti] - x_f[0, ti]
+        n_hat = gap / max(float(np.linalg.norm(gap)), 1e-9)
+        J = (x_f[1:, ti] - x_f[0, ti]) / _FD_STEP_MPS  # row i: ∂x_f/∂u_i
+        a = J @ n_hat  # ∂(n̂·x_f)/∂u
+        na = float(np.linalg.norm(a))
+        lk = float(L[0, k, ti])
+        if na < 1e-3:  # the critical τ is inside the dead time: no command changes it
+            d = o.position_ned_m - plan.x_c0
+            a, na = d / max(float(np.linalg.norm(d)), 1e-9), 1e-3
+        else:
+            a = a / na
+        rows.append(ConstraintRow(f"cbf:{o.name}", a, float(a @ u0) + lk / na, "barrier"))
+    return float(cert.value_m[0]), rows
 
 
 def _wall_row(
@@ -540,6 +989,11 @@ class SafetyFilter:
         self._solver: piqp.DenseSolver | None = None
         self._solver_rows = -1
         self.setup_count = 0  # how often the main solver was (re)built; for tests/telemetry
+        # robust: the commands sent during the last dead time, one per tick (the plan replays
+        # them: they are what the vehicle will still do before a new command acts).
+        n_hist = max(1, round(config.dead_time_s / config.tick_s))
+        self._history: deque[np.ndarray] = deque(maxlen=n_hist)
+        self._last_escape: np.ndarray | None = None
 
     @property
     def config(self) -> FilterConfig:
@@ -578,6 +1032,14 @@ class SafetyFilter:
     # -- internals ------------------------------------------------------------------------
     def _filter(self, inputs: FilterInputs) -> FilterResult:
         u_des = _vec3(inputs.u_des_ned_mps)
+        if self._config.mode == "robust":
+            if u_des is None:
+                return self._retreat_from_inputs(inputs, FilterStatus.RETREAT_BAD_INPUT)
+            try:
+                return self._filter_backup(inputs, u_des)
+            except ValueError:
+                _log.warning("safety filter: non-finite or malformed input; retreating")
+                return self._retreat_from_inputs(inputs, FilterStatus.RETREAT_BAD_INPUT)
         try:
             barriers, h_m, coincident = _barrier_rows_detail(self._config, inputs)
         except ValueError:
@@ -620,6 +1082,114 @@ class SafetyFilter:
 
         _log.warning("piqp status %s; retreating", status)
         return self._retreat(barriers, h_m, FilterStatus.RETREAT_SOLVER_ERROR, solve_us, iters)
+
+    # -- robust mode: the backup certificate ------------------------------------------------
+    def _filter_backup(self, inputs: FilterInputs, u_des: np.ndarray) -> FilterResult:
+        """Robust mode (docs/robust-cbf.md, "Backup certificate"). Keep u_des if, after it,
+        a flight along some escape direction stays clear of every vehicle's reachable set for
+        ever; else the QP on the certificate's rows linearised at u_des; else the largest step
+        from the best certified escape toward u_des; else that escape (uncertified: reported).
+        Every returned command's certificate is evaluated exactly, never assumed."""
+        c = self._config
+        t0 = time.perf_counter()
+        pf = _vec3(inputs.follower_position_ned_m)
+        vf = _vec3(getattr(inputs, "follower_velocity_ned_mps", None))
+        if pf is None or vf is None:
+            raise ValueError("robust mode needs finite follower position and velocity")
+        others = _others_for_backup(c, inputs)
+        r = others[0].position_ned_m - pf
+        lam = float(np.linalg.norm(r))
+        coincident = lam < c.coincident_tol_m
+        n = _COINCIDENT_N_NED.copy() if coincident else r / lam
+        h_m = lam - c.d_min_m
+        planes = safety_plane_rows(c, pf, vf)
+        floor_z = None if c.altitude_floor_m is None else -float(c.altitude_floor_m)
+        plan = _Plan(c, pf, vf, self._history)
+        dirs = _directions(n)
+        if self._last_escape is not None:  # last tick's escape first: usually still good
+            dirs = np.vstack([self._last_escape[None], dirs])
+        ub = dirs * _max_speed_along(c, dirs)[:, None]
+        fixed = planes + self._limit_rows
+        iters = 0
+
+        def cert_all(u: np.ndarray) -> np.ndarray:
+            cert, _ = backup_certificate(
+                c, plan, others, np.tile(u, (ub.shape[0], 1)), ub, floor_z
+            )
+            return cert.value_m
+
+        def done(
+            u: np.ndarray,
+            j: int,
+            status: FilterStatus,
+            value: float,
+            rows_t: list[ConstraintRow],
+        ) -> FilterResult:
+            ok = math.isfinite(value) and value >= 0.0
+            self._history.append(np.array(u, dtype=float))
+            self._last_escape = dirs[j].copy() if ok else None
+            us = (time.perf_counter() - t0) * 1e6
+            if coincident and status in (FilterStatus.UNCHANGED, FilterStatus.FILTERED):
+                status = FilterStatus.RETREAT_COINCIDENT
+            res = self._result(u, h_m, status, rows_t + fixed, us, iters, ok)
+            return dataclasses.replace(res, certificate_m=value)
+
+        def try_qp(j: int) -> FilterResult | None:
+            """QP on the rows of escape j linearised at u_des; kept if its certificate holds."""
+            nonlocal iters
+            _, rows_lin = certificate_and_rows(c, plan, others, u_des, ub[j], floor_z)
+            G, h = _stack(rows_lin + fixed)
+            status, x, it = self._solve(G, h, u_des)
+            iters += it
+            if status != piqp.PIQP_SOLVED or x is None:
+                return None
+            v_x, rows_x = certificate_and_rows(c, plan, others, x, ub[j], floor_z)
+            if v_x >= 0.0:
+                return done(x, j, FilterStatus.FILTERED, v_x, rows_x)
+            return None
+
+        fixed_ok = _max_violation(fixed, u_des) <= _UNCHANGED_TOL
+        if self._last_escape is not None:
+            v0, rows0 = certificate_and_rows(c, plan, others, u_des, ub[0], floor_z)
+            if v0 >= 0.0 and fixed_ok:
+                return done(u_des, 0, FilterStatus.UNCHANGED, v0, rows0)
+        v_des = cert_all(u_des)
+        j_des = int(np.argmax(v_des))
+        if v_des[j_des] >= 0.0 and fixed_ok:
+            v, rows_j = certificate_and_rows(c, plan, others, u_des, ub[j_des], floor_z)
+            return done(u_des, j_des, FilterStatus.UNCHANGED, v, rows_j)
+        if math.isfinite(v_des[j_des]):
+            res = try_qp(j_des)
+            if res is not None:
+                return res
+        cert_b, _ = backup_certificate(c, plan, others, ub, ub, floor_z)
+        vb = cert_b.value_m
+        jb = int(np.argmax(np.where(np.isfinite(vb), vb, -1e9)))
+        if jb != j_des and math.isfinite(vb[jb]):
+            res = try_qp(jb)
+            if res is not None:
+                return res
+        if not (math.isfinite(vb[jb]) and vb[jb] >= 0.0):
+            # No escape is certified from here (outside the certified set): flee along the
+            # best one anyway; the result says the barrier is not satisfied.
+            v, rows_b = certificate_and_rows(c, plan, others, ub[jb], ub[jb], floor_z)
+            return done(ub[jb], jb, FilterStatus.RETREAT_INFEASIBLE, v, rows_b)
+        # Largest step from the certified escape toward u_des (bounded into the limits) that
+        # keeps it certified: the closed-form interpolation of backup CBFs, by bisection.
+        target_u = self._bounded(u_des)
+        lo, hi = 0.0, 1.0
+        for _ in range(6):
+            mid = 0.5 * (lo + hi)
+            cand = ub[jb] + mid * (target_u - ub[jb])
+            cert_m, _ = backup_certificate(c, plan, others, cand[None], ub[jb][None], floor_z)
+            if cert_m.value_m[0] >= 0.0 and _max_violation(planes, cand) <= c.barrier_tol:
+                lo = mid
+            else:
+                hi = mid
+        u = ub[jb] + lo * (target_u - ub[jb])
+        v, rows_u = certificate_and_rows(c, plan, others, u, ub[jb], floor_z)
+        st = FilterStatus.FILTERED if lo > 0.0 else FilterStatus.RETREAT_INFEASIBLE
+        return done(u, jb, st, v, rows_u)
 
     def _solve(
         self, G: np.ndarray, h: np.ndarray, u_des: np.ndarray

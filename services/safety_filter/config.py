@@ -112,7 +112,7 @@ class FilterConfig(BaseModel):
         2.0, le=50.0, description="vertical velocity-loop integral gain (MPC_Z_VEL_I_ACC)"
     )
     backup_speed_xy_mps: Positive = Field(
-        8.0, le=50.0, description="horizontal speed of the backup flight (below drag/tilt limit)"
+        11.0, le=50.0, description="horizontal speed of the backup flight's setpoint (m/s)"
     )
     follower_drag_per_s: NonNegative = Field(
         1.0, le=20.0, description="linear drag per mass the loop fights (SIH_KDV/SIH_MASS, 1/s)"
@@ -121,7 +121,7 @@ class FilterConfig(BaseModel):
         8.0, le=50.0, description="|acceleration| the backup plan may count on (tilt, thrust)"
     )
     backup_accel_err_mps2: NonNegative = Field(
-        3.0, le=50.0, description="unmodelled acceleration the backup plan's error ball covers"
+        1.5, le=50.0, description="unmodelled acceleration the backup plan's error ball covers"
     )
     tick_s: Positive = Field(
         0.02, le=1.0, description="filter period: the core replays its last commands per tick"
@@ -133,7 +133,7 @@ class FilterConfig(BaseModel):
         6.0, le=60.0, description="backup rollout length; beyond it the gap must be opening"
     )
     backup_step_s: Positive = Field(
-        0.05, le=0.5, description="backup rollout grid step over the first 2 s (s)"
+        0.1, le=0.5, description="backup rollout grid step over the first 2 s (s)"
     )
     # --- live target-bounds monitor (node.py) ---------------------------------------------------
     bounds_k_sigma: NonNegative = Field(
