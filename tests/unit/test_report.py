@@ -138,7 +138,7 @@ def test_that_faults_and_source_switches_become_marked_events() -> None:
     assert row.quantity == "dropout:gps@5s+3s" and "3.71 m" in row.ours and "0.35 s" in row.ours
 
 
-@pytest.mark.fast
+@pytest.mark.integration  # renders five matplotlib figures: seconds, not milliseconds
 def test_that_the_plots_include_the_filter_status_over_time(tmp_path: Path) -> None:
     events = [Event(EventKind.FAULT, 5.0, "dropout:gps@5s+3s", 8.0),
               Event(EventKind.SOURCE, 12.0, "gps → mocap")]
