@@ -240,6 +240,11 @@ class SafeCommand(Message):
     target_out_of_bounds: bool = Field(
         default=False, description="the track breaks the filter's configured target bounds"
     )
+    a_target_used_mps2: PositiveFloat | None = Field(
+        default=None,
+        description="target acceleration bound the barrier planned this command with (m/s²; "
+        "above the configured one while a breach widens it)",
+    )
     status: FilterStatus
     h_m: FiniteFloat = Field(description="barrier value lambda - d_min (m)")
     active_constraints: tuple[Annotated[str, StringConstraints(max_length=64)], ...] = Field(

@@ -399,7 +399,7 @@ def run_scenario(
                     ):
                         f_row.append(
                             recorded_row_violation(
-                                node_cfg, now, track, telemetry, out.velocity_ned_mps
+                                node.filter.config, now, track, telemetry, out.velocity_ned_mps
                             )
                         )
                 elif track is not None and telemetry is not None:

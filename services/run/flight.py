@@ -698,7 +698,10 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
         if tr is None or st is None or row_config is None:
             continue
         if row_config.mode is FilterMode.ROBUST:
-            v = recorded_row_violation(row_config, c.stamp, tr, st, c.velocity_ned_mps)
+            used = row_config
+            if c.a_target_used_mps2 is not None:  # planned with a widened bound: check that
+                used = row_config.model_copy(update={"a_target_max_mps2": c.a_target_used_mps2})
+            v = recorded_row_violation(used, c.stamp, tr, st, c.velocity_ned_mps)
         else:
             v = barrier_row_violation(
                 np.array(st.position_ned_m),

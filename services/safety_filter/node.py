@@ -15,6 +15,7 @@ partition is stale however recently it arrived), and returns the command to publ
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -29,7 +30,7 @@ from schemas.models import (
     VehicleState,
     VelocityCommand,
 )
-from services.safety_filter.cbf import FilterInputs, FilterResult, SafetyFilter, barrier_rows
+from services.safety_filter.cbf import FilterInputs, FilterResult, SafetyFilter
 from services.safety_filter.config import FilterConfig
 
 # The node and the core share one configuration (services/safety_filter/config.py); the old
@@ -112,6 +113,7 @@ class NodeOutput:
     track_seq: int | None = None
     state_seq: int | None = None
     target_out_of_bounds: bool = False
+    a_target_used_mps2: float | None = None  # the bound the barrier planned with
 
 
 ZERO = (0.0, 0.0, 0.0)
@@ -165,9 +167,11 @@ class FilterNode:
     ) -> NodeOutput:
         self._plan_with(self.bounds.update(now_unix_s, track))
         out = self._step(now_unix_s, track, follower, desired)
-        if self.bounds.out_of_bounds:
-            out = dataclasses.replace(out, target_out_of_bounds=True)
-        return out
+        return dataclasses.replace(
+            out,
+            target_out_of_bounds=self.bounds.out_of_bounds,
+            a_target_used_mps2=self.filter.config.a_target_max_mps2,
+        )
 
     def _step(
         self,
@@ -384,11 +388,22 @@ def recorded_row_violation(
     follower: VehicleState,
     command_ned_mps: tuple[float, float, float],
 ) -> float:
-    """How far a recorded command breaks the barrier rows of its filter's mode (m/s; ≤ 0 when
-    every one holds), rebuilt from the recorded track and telemetry it was computed from. The
-    acceleration bound is the configured one: a widened bound only tightens the rows."""
+    """How far a recorded command is from what the filter's own safety condition, in its
+    mode, accepts on the recorded inputs (m/s; 0 when it accepts it as it is).
+
+    The inputs are rebuilt from the recorded track and telemetry the command was computed
+    from, and the command is put to a fresh core as the desired velocity: a safe command comes
+    back unchanged (the core returns a u_des that meets its conditions exactly), an unsafe one
+    is moved, by the distance returned. This holds whatever the mode's condition is (rows, or
+    the robust backup certificate). Give ``config`` the acceleration bound the command reports
+    it was planned with.
+    """
     age_s = max(0.0, command_stamp - track.newest_measurement_stamp)
-    inputs = filter_inputs(config, command_stamp, track, follower, (0.0, 0.0, 0.0), age_s)
-    u = np.asarray(command_ned_mps, dtype=float)
-    rows = barrier_rows(config, inputs)
-    return max((float(r.a @ u - r.b) for r in rows), default=-math.inf)
+    inputs = filter_inputs(config, command_stamp, track, follower, command_ned_mps, age_s)
+    result = _checker(config).filter(inputs)
+    return float(np.linalg.norm(result.u_safe_ned_mps - np.asarray(command_ned_mps, float)))
+
+
+@functools.lru_cache(maxsize=8)
+def _checker(config: FilterConfig) -> SafetyFilter:
+    return SafetyFilter(config)

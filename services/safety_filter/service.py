@@ -111,6 +111,7 @@ def main(argv: Sequence[str]) -> int:
                     track_seq=result.track_seq,
                     state_seq=result.state_seq,
                     target_out_of_bounds=result.target_out_of_bounds,
+                    a_target_used_mps2=result.a_target_used_mps2,
                 )
             )
             if result.target_out_of_bounds:
