@@ -13,8 +13,9 @@ it holds its last state. The target's ``VehicleState.mode`` says which: ``waitin
 ``flying``, ``finished``.
 
 The target is placed relative to where the follower really is: the trajectory's frame is
-anchored so the scenario's follower start point is the follower's true position (horizontally
-while it climbs, in 3-D once it is ready), and frozen when the target starts to fly.
+anchored once, on the follower's first true state, so that the scenario's follower start (at
+ground level) is where the follower stands; the target is published only from then on and never
+jumps (a jump would show the tracker a speed the target never flew).
 
 With an external autopilot the follower's true state (HIL_STATE_QUATERNION, geodetic) is
 converted to NED against the origin of the autopilot's own local frame, as the MAVLink bridge
@@ -144,6 +145,10 @@ class SimConfig(BaseModel):
         return f"{self.follower}-{i + 1}", f"{self.target}-{i + 1}"
 
 
+# Without the follower's true state this long, the target is placed by the autopilot's estimate.
+ANCHOR_TRUTH_WAIT_S = 20.0
+
+
 class TargetClock:
     """Starts the trajectory once the follower has been ready for ``hold_s``."""
 
@@ -183,20 +188,33 @@ class Pair:
     endpoint: MavlinkUdpEndpoint | None  # None: the follower is flown by an external autopilot
     clock: TargetClock
     offset_ned_m: np.ndarray  # the pair's home in the world frame
-    # The trajectory's frame in the world: FOLLOWER_START_NED_M + anchor is where the follower
-    # is; follows the follower until the target flies, then frozen.
+    # The trajectory's frame in the world: the scenario's follower start (at ground level) +
+    # anchor is where the follower stood when first seen. Set once and never moved: a target
+    # that jumped would show the tracker a speed it never flew. No target before it is set.
     anchor_ned_m: np.ndarray | None = None
+    first_reading_mono: float | None = None
     # where the scenario has the follower start (start_distance_m south of the target's start)
     follower_start_ned_m: tuple[float, float, float] = FOLLOWER_START_NED_M
     takeoff_altitude_m: float | None = None  # estimate (or truth) altitude while on the ground
 
-    def update_anchor(self, f: FollowerReading, ready: bool) -> None:
-        if self.clock.t0_mono is not None:
+    def update_anchor(self, f: FollowerReading, now_mono: float) -> None:
+        """Anchor on the follower's first true state (the autopilot's estimate only if no
+        truth came for ``ANCHOR_TRUTH_WAIT_S``, e.g. hardware without a HIL port)."""
+        if self.anchor_ned_m is not None:
             return
-        anchor = np.asarray(f.position_ned_m, float) - np.asarray(self.follower_start_ned_m)
-        if not ready:  # climbing: follow horizontally, keep the scenario's altitude
-            anchor[2] = self.offset_ned_m[2]
-        self.anchor_ned_m = anchor
+        if self.first_reading_mono is None:
+            self.first_reading_mono = now_mono
+        if f.source is not StateSource.SIM and now_mono - self.first_reading_mono < (
+            ANCHOR_TRUTH_WAIT_S
+        ):
+            return
+        start = np.asarray(self.follower_start_ned_m, float)
+        if f.landed:
+            start[2] = 0.0  # on the ground: the scenario's altitudes are above this point
+        self.anchor_ned_m = np.asarray(f.position_ned_m, float) - start
+        log.info("%s: target frame anchored at %s (follower %s, %s)", self.target,
+                 np.round(self.anchor_ned_m, 2), "landed" if f.landed else "airborne",
+                 f.source.value)
 
     def target_offset_ned_m(self) -> np.ndarray:
         return self.offset_ned_m if self.anchor_ned_m is None else self.anchor_ned_m
@@ -509,7 +527,7 @@ def main(argv: Sequence[str]) -> int:
                     )
                     if f is not None:
                         ready = f.armed and not f.landed and f.offboard
-                        p.update_anchor(f, ready)
+                        p.update_anchor(f, tick.now_mono_s)
                         p.clock.update(tick.now_mono_s, ready, p.altitude_above_takeoff_m(f))
                         pub_f.put(
                             VehicleState(
@@ -527,6 +545,9 @@ def main(argv: Sequence[str]) -> int:
                             )
                         )
                     phase, t_traj = p.clock.phase(tick.now_mono_s)
+                    if p.anchor_ned_m is None:  # where the follower is, is not known yet
+                        phases.append("unanchored")
+                        continue
                     phases.append(f"{phase}:{t_traj:.1f}")
                     sample = p.clock.trajectory.sample(t_traj)
                     pub_t.put(

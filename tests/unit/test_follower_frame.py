@@ -62,18 +62,32 @@ def make_pair() -> Pair:
     return Pair("follower", "target", None, TargetClock(traj, 10.0, 1.0, 1.0), np.zeros(3))
 
 
-def test_that_the_target_is_placed_relative_to_where_the_follower_really_is() -> None:
+def test_that_the_target_is_placed_once_relative_to_where_the_follower_really_stands() -> None:
     pair = make_pair()
-    # Climbing 60 m off the origin (PX4's estimate drifted before its GPS fix): the target
-    # follows horizontally and keeps the scenario's altitude.
-    pair.update_anchor(reading((60.0, -20.0, -4.0)), ready=False)
-    assert pair.target_offset_ned_m() == pytest.approx([60.0, -20.0, 0.0])
-    # Ready at 11.8 m true altitude: anchored in 3-D, frozen once the target flies.
-    pair.update_anchor(reading((60.5, -20.0, -11.8)), ready=True)
-    assert pair.target_offset_ned_m() == pytest.approx([60.5, -20.0, -1.8])
-    pair.clock.t0_mono = 0.0
-    pair.update_anchor(reading((80.0, 0.0, -11.0)), ready=True)
-    assert pair.target_offset_ned_m() == pytest.approx([60.5, -20.0, -1.8])
+    # The autopilot's estimate (60 m off before its GPS fix) does not place the target.
+    est = FollowerReading(np.array([60.0, -20.0, 0.0]), np.zeros(3), np.zeros(3),
+                          (0.0, 0.0, 0.0), False, "POSCTL", False, True, StateSource.AUTOPILOT)
+    pair.update_anchor(est, 0.0)
+    assert pair.anchor_ned_m is None  # no target published yet
+    # The truth: standing 1.3 m below PX4's origin, 3 m east of it.
+    pair.update_anchor(reading((0.0, 3.0, 1.3), armed=False, landed=True, offboard=False), 0.5)
+    assert pair.target_offset_ned_m() == pytest.approx([0.0, 3.0, 1.3])
+    # Never moved again (a jump is a speed the target never flew), whatever the follower does.
+    pair.update_anchor(reading((8.0, 0.0, -11.0)), 5.0)
+    assert pair.target_offset_ned_m() == pytest.approx([0.0, 3.0, 1.3])
+
+
+def test_that_without_truth_the_estimate_places_the_target_after_a_while() -> None:
+    from services.sim.service import ANCHOR_TRUTH_WAIT_S
+
+    pair = make_pair()
+    est = FollowerReading(np.array([60.0, -20.0, 0.5]), np.zeros(3), np.zeros(3),
+                          (0.0, 0.0, 0.0), False, "POSCTL", False, True, StateSource.AUTOPILOT)
+    pair.update_anchor(est, 0.0)
+    pair.update_anchor(est, ANCHOR_TRUTH_WAIT_S - 0.1)
+    assert pair.anchor_ned_m is None
+    pair.update_anchor(est, ANCHOR_TRUTH_WAIT_S + 0.1)
+    assert pair.target_offset_ned_m() == pytest.approx([60.0, -20.0, 0.5])
 
 
 @pytest.mark.parametrize("estimate_error_m", [-2.0, -1.1, 0.0, 1.8, 2.0])
