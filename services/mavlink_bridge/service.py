@@ -22,7 +22,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from pymavlink import mavutil
 
-from schemas import OperatorRequest, SafeCommand, ServiceState, StateSource, VehicleState
+from schemas import OperatorRequest, ServiceState, StateSource, VehicleState
 from schemas.keys import check_chunk
 from schemas.models import AutopilotParams, GeoOrigin, ParamPolicy
 from services.mavlink_bridge.clock import BootClock
@@ -147,10 +147,8 @@ class MavlinkBridge:
         self.sm.params_block = None  # no take-off before the check has run
         # Only the safety filter may steer: with a command key configured, anything on
         # cmd/safe or operator without a valid tag is refused and counted.
-        self._cmd = rt.mailbox(keys.cmd_safe(cfg.follower), SafeCommand, authenticated=True)
-        rt.subscribe(
-            keys.operator(cfg.follower), OperatorRequest, self._on_operator, authenticated=True
-        )
+        self._cmd = rt.mailbox(rt.topics.safe_command(cfg.follower), authenticated=True)
+        rt.subscribe(rt.topics.operator(cfg.follower), self._on_operator, authenticated=True)
         if rt.signer is None:
             rt.log.warning("no command_key_file: cmd/safe is NOT authenticated (development only)")
 

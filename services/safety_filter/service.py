@@ -12,14 +12,7 @@ from collections.abc import Mapping, Sequence
 
 from pydantic import BaseModel, ConfigDict, field_validator
 
-from schemas import (
-    FilterStatus,
-    SafeCommand,
-    ServiceState,
-    TrackState,
-    VehicleState,
-    VelocityCommand,
-)
+from schemas import FilterStatus, SafeCommand, ServiceState
 from schemas.keys import check_chunk
 from services.runtime import RuntimeSettings, ServiceRuntime, load_config
 from services.runtime.args import runtime_overrides, service_parser
@@ -75,11 +68,11 @@ def main(argv: Sequence[str]) -> int:
     node = FilterNode(cfg.filter)
     with ServiceRuntime("safety-filter", cfg.runtime, scope=cfg.follower) as rt:
         rt.raise_priority()
-        keys = rt.keys
-        track_box = rt.mailbox(keys.track(cfg.follower, cfg.target), TrackState)
-        state_box = rt.mailbox(keys.telemetry(cfg.follower), VehicleState)
-        desired_box = rt.mailbox(keys.cmd_desired(cfg.follower), VelocityCommand)
-        out = rt.publisher(keys.cmd_safe(cfg.follower), SafeCommand, signed=True)
+        topics = rt.topics  # typed: each mailbox holds, and the publisher takes, one model
+        track_box = rt.mailbox(topics.track(cfg.follower, cfg.target))
+        state_box = rt.mailbox(topics.telemetry(cfg.follower))
+        desired_box = rt.mailbox(topics.desired_command(cfg.follower))
+        out = rt.publisher(topics.safe_command(cfg.follower), signed=True)
         solve_us = LatencyStats()
         # Every status says which parameters the filter is using (runs record these).
         rt.status_fields["filter_parameters"] = node.parameters()
