@@ -203,7 +203,8 @@ def test_that_every_subscriber_survives_100k_random_and_mutated_payloads(
         def newest_truth_seen() -> bool:
             now = time.time()
             zsession.put(KEYS.truth("target"), encode(SAMPLES["truth"].model_copy(
-                update={"stamp": now, "position_ned_m": probe_ned_m})))
+                update={"stamp": now, "position_ned_m": probe_ned_m})),
+                encoding=encoding_for(VehicleState))
             return any(abs(p.position_ned_m[0] - probe_ned_m[0]) < 1.0 and p.stamp >= now - 5.0
                        for p in poses.snapshot())
 
