@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import signal
+import sys
 import threading
 from collections import Counter
 from collections.abc import Sequence
@@ -113,8 +114,13 @@ def main(argv: Sequence[str]) -> int:
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, lambda *_: stop.set())
     context = foxglove.Context()
-    ws = foxglove.start_server(name="safefollow", host=config.server.host,
-                               port=config.server.port, context=context)
+    try:
+        ws = foxglove.start_server(name="safefollow", host=config.server.host,
+                                   port=config.server.port, context=context)
+    except RuntimeError as exc:  # the port is taken, or the address is not ours
+        print(f"safefollow view: cannot serve on {config.server.host}:{config.server.port}: "
+              f"{exc}", file=sys.stderr)
+        return 1
     live = LiveView(config.view, foxglove_channels(context))
     session = zenoh.open(build_zenoh_config(config.runtime.zenoh))
     sub = session.declare_subscriber(config.runtime.keys().everything(), live.on_sample)
