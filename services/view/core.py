@@ -128,13 +128,16 @@ class ViewConfig:
     source_period_s: float = 1.0
     arrow_time_s: float = 1.0  # an arrow is as long as the path flown in this time at v
     trail_points: int = 300
-    trail_period_s: float = 0.1
+    trail_period_s: float = 0.1  # one trail point per this
+    # Trails are most of a scene's bytes: resent this often only (an entity left out of an
+    # update stays as it was), which keeps a recording's scene a fraction of its messages.
+    trail_update_period_s: float = 0.5
     frame_id: str = "world"
 
     def __post_init__(self) -> None:
         Keys(self.prefix)  # raises on a bad prefix
         for name in ("d_min_m", "sigma_k", "scene_rate_hz", "source_period_s", "arrow_time_s",
-                     "trail_period_s"):
+                     "trail_period_s", "trail_update_period_s"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ValueError(f"ViewConfig.{name} must be a finite number > 0, not {value!r}")
@@ -220,6 +223,22 @@ def ellipsoid_enu(cov_ned_m2: np.ndarray, sigma_k: float) -> tuple[np.ndarray, t
     return diameters, quaternion_from_matrix(vectors)
 
 
+class _Every:
+    """Due once per period on a grid of message time, so a stream whose rate is the period's
+    (with jitter) keeps every frame instead of every other; resyncs after a gap."""
+
+    def __init__(self, period_s: float) -> None:
+        self.period_s = period_s
+        self._next = -math.inf
+
+    def due(self, stamp: float) -> bool:
+        if stamp < self._next - 1e-3 * self.period_s:
+            return False
+        behind = stamp - self._next >= self.period_s
+        self._next = stamp + self.period_s if behind else self._next + self.period_s
+        return True
+
+
 @dataclass
 class _VehicleView:
     position_enu: np.ndarray
@@ -255,7 +274,8 @@ class ViewCore:
         self._safe: SafeCommand | None = None
         self._selection: SourceSelection | None = None
         self._source: str | None = None
-        self._last_scene = -math.inf
+        self._scene_clock = _Every(1.0 / self.config.scene_rate_hz)
+        self._trail_clock = _Every(self.config.trail_update_period_s)
         self._last_source = -math.inf
         self.counts: dict[ViewTopic, int] = dict.fromkeys(ViewTopic, 0)
 
@@ -370,9 +390,8 @@ class ViewCore:
     # --- scene ------------------------------------------------------------------------------
 
     def _maybe_scene(self, stamp: float) -> list[ViewOutput]:
-        if stamp - self._last_scene < 1.0 / self.config.scene_rate_hz:
+        if not self._scene_clock.due(stamp):
             return []
-        self._last_scene = stamp
         return [
             ViewOutput(ViewTopic.SCENE, self.scene(stamp), stamp),
             ViewOutput(ViewTopic.TF, self.transforms(stamp), stamp),
@@ -399,10 +418,12 @@ class ViewCore:
         target_pos, target_yaw = self._target_position()
         d_min = self.d_min_m
         inside = (d := self.distance_m()) is not None and d < d_min
+        trails = self._trail_clock.due(stamp)
         if f is not None:
             entities.append(self._body(stamp, "follower", f.position_enu, f.yaw_ned_rad,
                                        _FOLLOWER_RGBA, self._follower_label()))
-            entities.append(self._trail(stamp, "follower_trail", f.trail, _FOLLOWER_RGBA))
+            if trails:
+                entities.append(self._trail(stamp, "follower_trail", f.trail, _FOLLOWER_RGBA))
         if target_pos is not None:
             entities.append(self._body(stamp, "target", target_pos, target_yaw, _TARGET_RGBA,
                                        "target"))
@@ -413,7 +434,7 @@ class ViewCore:
                 color=_color((0.84, 0.15, 0.16, 0.40 if inside else 0.12)),
             )]))
             t = self._vehicles.get(c.target)
-            if t is not None:
+            if t is not None and trails:
                 entities.append(self._trail(stamp, "target_trail", t.trail, _TARGET_RGBA))
         if self._track is not None:
             cov = np.asarray(self._track.covariance, dtype=float).reshape(6, 6)[:3, :3]

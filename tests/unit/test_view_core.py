@@ -238,3 +238,19 @@ def test_that_the_d_min_drawn_is_the_one_the_filter_reports_once_it_has() -> Non
     assert np.allclose(xyz(ents["d_min"]["spheres"][0]["size"]), (9.0, 9.0, 9.0))
     # 6 m apart, outside 4.5 m: the sphere stays faint.
     assert ents["d_min"]["spheres"][0]["color"]["a"] == pytest.approx(0.12)
+
+
+def test_that_trails_are_resent_only_every_trail_update_period() -> None:
+    core = ViewCore(ViewConfig(scene_rate_hz=20.0, trail_update_period_s=0.5))
+    with_trail = scenes = 0
+    for k in range(200):  # 100 Hz for 2 s
+        t = T0 + k * 0.01
+        core.on_message("safefollow/target/truth", state("target", t, (8.0 + k * 0.02, 0, -5)))
+        out = core.on_message("safefollow/follower/truth", state("follower", t, (k * 0.02, 0, -5)))
+        for o in out:
+            if o.topic is ViewTopic.SCENE:
+                scenes += 1
+                ids = set(entities(SCENE(encode_output(o))))
+                assert {"follower", "target", "d_min"} <= ids  # every scene
+                with_trail += "follower_trail" in ids and "target_trail" in ids
+    assert scenes == 40 and with_trail == 4
