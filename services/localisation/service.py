@@ -174,10 +174,10 @@ def main(argv: Sequence[str]) -> int:
     adapter = Adapter(cfg, time.time())
     name = f"localisation-{cfg.source}"
     with ServiceRuntime(name, cfg.runtime, scope="system") as rt:
-        keys = rt.keys
-        pubs = {v: rt.publisher(keys.pose(v, cfg.source), PoseEstimate) for v in cfg.vehicles}
+        topics = rt.topics
+        pubs = {v: rt.publisher(topics.pose(v, cfg.source)) for v in cfg.vehicles}
         for v in cfg.vehicles:
-            rt.subscribe(keys.truth(v), VehicleState, adapter.on_truth)
+            rt.subscribe(topics.truth(v), adapter.on_truth)
         rt.set_state(ServiceState.OK, f"source={cfg.source} vehicles={','.join(cfg.vehicles)}")
         last_status = time.monotonic()
         while not rt.stopping:

@@ -494,20 +494,17 @@ def main(argv: Sequence[str]) -> int:
     except ValueError as exc:  # a bad track file: its name and line, one clear line
         raise ConfigError(f"track: {exc}") from None
     with ServiceRuntime("sim", cfg.runtime, scope=cfg.follower) as rt:
-        keys = rt.keys
+        topics = rt.topics
         pubs = [
-            (
-                rt.publisher(keys.truth(p.follower), VehicleState),
-                rt.publisher(keys.truth(p.target), VehicleState),
-            )
+            (rt.publisher(topics.truth(p.follower)), rt.publisher(topics.truth(p.target)))
             for p in pairs
         ]
         started: list[MavlinkUdpEndpoint] = []
         external = None
-        telemetry = [rt.mailbox(keys.telemetry(p.follower), VehicleState) for p in pairs]
+        telemetry = [rt.mailbox(topics.telemetry(p.follower)) for p in pairs]
         if cfg.follower_autopilot == "external":
             external = ExternalFollower(
-                cfg, telemetry[0], rt.mailbox(keys.origin(cfg.follower), GeoOrigin)
+                cfg, telemetry[0], rt.mailbox(topics.origin(cfg.follower))
             )
         try:
             for p in pairs:

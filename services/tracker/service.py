@@ -25,18 +25,7 @@ import numpy as np
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from schemas import (
-    PayloadError,
-    PoseEstimate,
-    ServiceState,
-    SourceSelection,
-    TrackState,
-    VehicleState,
-    VelocityCommand,
-    decode,
-    encode,
-    encoding_for,
-)
+from schemas import PayloadError, ServiceState, SourceSelection, TrackState, VelocityCommand
 from schemas.keys import check_chunk
 from services.runtime import RuntimeSettings, ServiceRuntime, load_config
 from services.runtime.args import runtime_overrides, service_parser
@@ -179,12 +168,12 @@ def main(argv: Sequence[str]) -> int:
     switch = SourceSwitch(tracker, cfg.source, cfg.source_live_s, lock)
 
     with ServiceRuntime("tracker", cfg.runtime, scope=cfg.follower) as rt:
-        keys = rt.keys
-        poses = rt.inbox(keys.pose(cfg.target, "*"), PoseEstimate, maxlen=4096)
-        follower_box = rt.mailbox(keys.telemetry(cfg.follower), VehicleState)
-        track_pub = rt.publisher(keys.track(cfg.follower, cfg.target), TrackState)
-        desired_pub = rt.publisher(keys.cmd_desired(cfg.follower), VelocityCommand)
-        config_key = keys.config_localisation(cfg.follower)
+        topics = rt.topics  # typed: the model of each key comes from its topic
+        poses = rt.inbox(topics.pose(cfg.target, "*"), maxlen=4096)
+        follower_box = rt.mailbox(topics.telemetry(cfg.follower))
+        track_pub = rt.publisher(topics.track(cfg.follower, cfg.target))
+        desired_pub = rt.publisher(topics.desired_command(cfg.follower))
+        selection = topics.source_selection(cfg.follower)
 
         def on_selection(sel: SourceSelection, _key: str) -> None:
             if sel.follower != cfg.follower:
@@ -198,7 +187,7 @@ def main(argv: Sequence[str]) -> int:
             payload = query.payload
             if payload is not None:
                 try:
-                    sel = decode(payload.to_bytes(), SourceSelection)
+                    sel = selection.decode(payload.to_bytes())
                 except PayloadError as exc:
                     query.reply_err(f"bad SourceSelection: {exc}".encode())
                     return
@@ -209,10 +198,10 @@ def main(argv: Sequence[str]) -> int:
                     query.reply_err(detail.encode())
                     return
             current = switch.selection(cfg.follower)
-            query.reply(config_key, encode(current), encoding=encoding_for(SourceSelection))
+            query.reply(selection.key, selection.encode(current), encoding=selection.encoding)
 
-        rt.subscribe(config_key, SourceSelection, on_selection)
-        rt.queryable(config_key, on_query)
+        rt.subscribe(selection, on_selection)
+        rt.queryable(selection.key, on_query)
         rt.set_state(ServiceState.OK, f"source={cfg.source} law={cfg.nominal.law}")
 
         for seq, _tick in enumerate(rt.every(cfg.rate_hz), start=1):
