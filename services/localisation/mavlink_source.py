@@ -1038,7 +1038,7 @@ def run_mavlink_source(cfg: MavlinkSourceConfig) -> int:
         )
     with ServiceRuntime(SERVICE_NAME, cfg.runtime, scope=cfg.scope) as rt:
         source = cfg.converter.source
-        pubs = {v: rt.publisher(rt.keys.pose(v, source), PoseEstimate) for v in names}
+        pubs = {v: rt.publisher(rt.topics.pose(v, source)) for v in names}
         try:
             reader = _Reader(cfg.listen_mavlink)
         except (OSError, ValueError) as exc:  # port taken, bad URL, no such device

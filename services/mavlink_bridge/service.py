@@ -133,9 +133,9 @@ class MavlinkBridge:
         self.latency = LatencyStats()
         self._max_gap_s = 0.0
         self._last_setpoint_mono: float | None = None
-        keys = rt.keys
-        self._telemetry = rt.publisher(keys.telemetry(cfg.follower), VehicleState)
-        self._origin_pub = rt.publisher(keys.origin(cfg.follower), GeoOrigin)
+        topics = rt.topics
+        self._telemetry = rt.publisher(topics.telemetry(cfg.follower))
+        self._origin_pub = rt.publisher(topics.origin(cfg.follower))
         self._origin: Origin | None = None
         self._origin_seq = 0
         self._origin_requested_mono = -math.inf
@@ -143,7 +143,7 @@ class MavlinkBridge:
         self._params_lock = threading.Lock()
         self._params_reported = False
         self._params_seq = 0
-        self._params_pub = rt.publisher(keys.autopilot_params(cfg.follower), AutopilotParams)
+        self._params_pub = rt.publisher(topics.autopilot_params(cfg.follower))
         self.sm.params_block = None  # no take-off before the check has run
         # Only the safety filter may steer: with a command key configured, anything on
         # cmd/safe or operator without a valid tag is refused and counted.
