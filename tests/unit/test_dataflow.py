@@ -326,6 +326,16 @@ def test_that_each_shell_publishes_and_subscribes_only_declared_topics() -> None
             assert any(u.direction in ("in", "out") for u in uses), f"{node.service}: no calls"
 
 
+def test_that_no_service_shell_names_a_model_beside_a_key() -> None:
+    """Shells build their publishers and subscriptions from Topics, so the model cannot be
+    named wrong (``rt.mailbox(rt.topics.track(f, t))``, not ``rt.mailbox(key, TrackState)``)."""
+    for node in NODES[:-1]:
+        folder = REPO / node.package.replace(".", "/")
+        paths = [p for p in sorted(folder.rglob("*.py")) if p.name != "dataflow.py"]
+        untyped = [f"{u.where}: {u.spec.name} with {u.model}" for u in sources_of(paths) if u.model]
+        assert untyped == [], f"{node.service}: use rt.topics.<topic>(...) instead"
+
+
 def test_that_the_operator_side_uses_only_what_the_cli_node_declares() -> None:
     node_packages = {REPO / n.package.replace(".", "/") for n in NODES[:-1]}
     skip = node_packages | {REPO / "services" / "runtime"}
