@@ -1,8 +1,10 @@
 """``safefollow service tracker``: where the target is *now*, and the nominal following command.
 
 Takes every ``pose/<source>`` of the target (each at its own stamp: late and out-of-order
-samples are handled by the Kalman core), predicts to the present at a steady rate, publishes
-``track/<target>`` and, from the track and the follower's telemetry, ``cmd/desired``.
+samples are handled by the Kalman core) and, as soon as one is fused, predicts to the present
+and publishes ``track/<target>`` and, from the track and the follower's telemetry,
+``cmd/desired``: the sample's latency is the hop plus this work, not a loop period. Without
+new samples a predicted track still goes out every ``1/rate_hz`` (a deadline, not a clock).
 
 Runtime source switching (``config/<follower>/localisation``, docs/architecture.md):
 
@@ -20,6 +22,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Sequence
+from enum import StrEnum
 
 import numpy as np
 import zenoh
@@ -29,7 +32,7 @@ from schemas import PayloadError, ServiceState, SourceSelection, TrackState, Vel
 from schemas.keys import check_chunk
 from services.runtime import RuntimeSettings, ServiceRuntime, load_config
 from services.runtime.args import runtime_overrides, service_parser
-from services.tracker.kalman import TrackerConfig, TrackEstimate, VehicleTracker
+from services.tracker.kalman import TrackerConfig, TrackEstimate, UpdateOutcome, VehicleTracker
 from services.tracker.nominal import NominalConfig, nominal_command
 
 # A sample stamped further in the future than this is refused (hosts are NTP-synchronised;
@@ -39,13 +42,33 @@ MAX_FUTURE_STAMP_S = 1.0
 MAX_PAST_STAMP_S = 10.0
 
 
+class TrackerTrigger(StrEnum):
+    """What makes the tracker publish ``track`` and ``cmd/desired``."""
+
+    MEASUREMENT = "measurement"  # each fused sample at once; ``rate_hz`` is only a deadline
+    CLOCK = "clock"  # a fixed-rate loop (the design before issue 15; the e2e bench's floor)
+
+
+# What a sample did that changes the estimate, so is worth publishing at once.
+FUSED_OUTCOMES = frozenset(
+    {UpdateOutcome.INITIALISED, UpdateOutcome.ACCEPTED, UpdateOutcome.SWITCHED, UpdateOutcome.RESET}
+)
+
+
 class TrackerServiceConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     follower: str = "follower"
     target: str = "target"
     source: str = Field("gps", description="localisation source used at start")
-    rate_hz: float = Field(50.0, ge=1.0, le=1000.0)
+    rate_hz: float = Field(
+        50.0,
+        ge=1.0,
+        le=1000.0,
+        description="deadline: without a new sample a predicted track goes out this often "
+        "(with trigger=clock: the loop rate)",
+    )
+    trigger: TrackerTrigger = TrackerTrigger.MEASUREMENT
     source_live_s: float = Field(1.0, gt=0.0, description="a source is live if heard this recently")
     state_deadline_s: float = Field(
         0.3, gt=0.0, description="oldest follower state for cmd/desired"
@@ -204,7 +227,24 @@ def main(argv: Sequence[str]) -> int:
         rt.queryable(selection.key, on_query)
         rt.set_state(ServiceState.OK, f"source={cfg.source} law={cfg.nominal.law}")
 
-        for seq, _tick in enumerate(rt.every(cfg.rate_hz), start=1):
+        clock = rt.every(cfg.rate_hz) if cfg.trigger is TrackerTrigger.CLOCK else None
+        period_s = 1.0 / cfg.rate_hz
+        deadline_mono = time.monotonic()
+        next_detail_mono = 0.0
+        seq = 0
+        while not rt.stopping:
+            if clock is not None:
+                if next(clock, None) is None:
+                    break
+            else:
+                # A pose wakes the loop at once; the period is only a deadline: without new
+                # samples a predicted track still goes out this often (and ages visibly).
+                wait_s = deadline_mono - time.monotonic()
+                if wait_s > 0.0:
+                    poses.ready.wait(wait_s)
+                if rt.stopping:
+                    break
+            fused = False
             for pose in poses.drain():
                 if pose.vehicle != cfg.target:  # misrouted: never fuse another vehicle
                     rt.count("rejected.vehicle")
@@ -231,6 +271,16 @@ def main(argv: Sequence[str]) -> int:
                     rt.log.error("tracker update failed on %s sample: %r", pose.source, exc)
                     continue
                 rt.count(f"update.{outcome.name.lower()}")
+                fused = fused or outcome in FUSED_OUTCOMES
+            now_mono = time.monotonic()
+            if clock is None:
+                late_s = now_mono - deadline_mono
+                if not fused and late_s < 0.0:
+                    continue  # woken by a sample that changed nothing: wait for the deadline
+                if late_s > period_s:  # starved for whole periods (as rt.every counts them)
+                    rt.count("ticks.missed", int(late_s // period_s))
+                deadline_mono = now_mono + period_s
+            seq += 1
             now = time.time()
             with lock:
                 est = tracker.predict_to(now)
@@ -247,6 +297,10 @@ def main(argv: Sequence[str]) -> int:
                     switch.rebind(tracker)
                 continue
             track_pub.put(track)
+            if now_mono >= next_detail_mono:
+                next_detail_mono = now_mono + 1.0
+                rt.set_gauges({"track.age_ms": int(est.age_s * 1000)})
+                rt.detail = f"source={switch.active} age={est.age_s * 1000:.0f}ms"
             follower = follower_box.get()
             if follower is None or now - follower.stamp > cfg.state_deadline_s:
                 continue  # no nominal command without a fresh follower state
@@ -270,7 +324,4 @@ def main(argv: Sequence[str]) -> int:
                     input_stamp=min(track.oldest_input_stamp, follower.stamp),
                 )
             )
-            if seq % int(cfg.rate_hz) == 0:
-                rt.set_gauges({"track.age_ms": int(est.age_s * 1000)})
-                rt.detail = f"source={switch.active} age={est.age_s * 1000:.0f}ms"
     return 0

@@ -516,8 +516,9 @@ def test_that_the_tracker_follows_the_moving_target_with_each_source(
            vel_rms_mps=f.vel_rms_mps, vel_max_mps=f.vel_max_mps, max_step_m=f.max_step_m,
            source_bias_m=raw.error_mean_ned_m, sigterm_s=(took_trk, took_loc))
 
-    # 50 Hz output; 5 % covers a missed tick or two on a loaded machine.
-    assert f.rate_hz == pytest.approx(50.0, rel=0.05)
+    # A track per fused sample, and the 50 Hz deadline between samples: at least 50 Hz, at most
+    # 50 Hz plus the source's rate; 5 % covers a missed deadline or two on a loaded machine.
+    assert 0.95 * 50.0 <= f.rate_hz <= 1.05 * (50.0 + cfg.rate_hz)
     b = TRACK_BOUNDS[source]
     if source == "gps":
         noise_norm_m = float(np.linalg.norm(cfg.noise_std_ned_m))
@@ -780,17 +781,19 @@ def test_that_bad_pose_payloads_are_rejected_and_counted_without_disturbing_the_
     # none reset the filter (a good sample came between two gate rejections)
     assert delta(final, "update.reset") == 0
     # every decoded pose went through the filter, except the ones rejected before it; rx.*.ok
-    # counts on arrival, update.* at the next 50 Hz tick, so each of the two statuses (base and
-    # final) may hold up to one tick of mocap samples (≤ 3 at 120 Hz) received, not drained
+    # counts on arrival, update.* when the tracker next drains (at once, or by the 50 Hz
+    # deadline), so each of the two statuses (base and final) may hold up to a few mocap samples
+    # (≤ 3 at 120 Hz) received, not drained
     outcomes = {k: n for k, n in counters.items() if k.startswith("update.") and n}
     assert set(outcomes) <= {"update.accepted", "update.rejected"}, outcomes
     undrained = (delta(final, "rx.PoseEstimate.ok") - sum(outcomes.values())
                  - expected["rejected.covariance"] - expected["rejected.vehicle"])
     assert -3 <= undrained <= 3, counters
     assert "rejected payload" in log  # logged (rate-limited) too
-    # The tracker kept publishing at 50 Hz (5 %: a missed tick on a loaded machine), and its
-    # estimate stayed within the mocap bounds of test 2 throughout: no jump.
-    assert f.rate_hz == pytest.approx(50.0, rel=0.05)
+    # The tracker kept publishing (a track per fused mocap sample, the 50 Hz deadline between
+    # them; 5 %: a missed deadline on a loaded machine), and its estimate stayed within the
+    # mocap bounds of test 2 throughout: no jump.
+    assert 0.95 * 50.0 <= f.rate_hz <= 1.05 * (50.0 + default_config("mocap").rate_hz)
     assert f.pos_max_m <= TRACK_BOUNDS["mocap"].pos_max_m
     assert f.max_step_m <= TRACK_BOUNDS["mocap"].pos_max_m
 
