@@ -66,6 +66,8 @@ def _parser() -> argparse.ArgumentParser:
     sp.add_argument("--hop-json", default="out/bench-hop/hop.json",
                     help="bench hop result to compare with (measured now if missing)")
     sp.add_argument("--timeout", type=float, default=150.0, help="per run (s)")
+    sp.add_argument("--triggers", type=_csv(str), default=["measurement", "clock"],
+                    help="tracker triggers to run (clock: the old fixed-rate loop, the before)")
     sp = sub.add_parser("scale", help="N follower/target pairs at 50 Hz, CPU per process")
     sp.add_argument("--out", help="output directory (default out/bench-scale)")
     sp.add_argument("--pairs", type=_csv(int), default=[1, 2, 4, 8])
@@ -114,7 +116,7 @@ def run_one(what: str, args: argparse.Namespace) -> int:
         from tools import bench_e2e as mod  # type: ignore[no-redef]
 
         doc = mod.run(rates=args.rates, out_dir=out_dir, hop_json=Path(args.hop_json),
-                      timeout_s=args.timeout)
+                      timeout_s=args.timeout, triggers=args.triggers)
         extra = mod.summary(doc)
     elif what == "scale":
         from tools import bench_scale as mod  # type: ignore[no-redef]

@@ -1,17 +1,20 @@
 """Bench ``e2e``: localisation sample → tracker → filter → bridge → MAVLink setpoint.
 
 One ``safefollow run --scenario forward --source mocap --filter-rate R --no-land --quiet`` per
-rate, every service its own process. From each run: ``metrics.json`` (``e2e_latency_ms``,
-measured by the bridge as setpoint send time − stamp of the localisation sample the command
-rests on, and ``commands.safe_command_max_gap_ms``) and, from ``recording.mcap``, the last
-``ServiceStatus`` counters of every service (the filter's ``ticks.missed``).
+rate and tracker trigger (``--config`` with ``[tracker] trigger = ...``: ``measurement``, the
+event-driven tracker, and ``clock``, the fixed-rate loop it replaced, run interleaved so the
+before/after is measured on the same machine state), every service its own process. From each
+run: ``metrics.json`` (``e2e_latency_ms``, measured by the bridge as setpoint send time − stamp
+of the localisation sample the command rests on, and ``commands.safe_command_max_gap_ms``) and,
+from ``recording.mcap``, the last ``ServiceStatus`` counters of every service (the filter's
+``ticks.missed``).
 
 Baseline, measured in the same invocation: the one-way hop p50 of ``bench hop`` (read from
 ``--hop-json``, or measured now) × 3 hops, plus the mocap latency and the pipeline's tick
-periods. The services are free-running fixed-rate loops, so a sample waits for the next
-tracker tick, the next filter tick and the next bridge tick (20 Hz); the model gives the
-floor (hops + sensor latency), the mean with uniformly random phases (half of every period)
-and the worst case (every period in full).
+periods. A stage that runs on a clock makes a sample wait for its next tick (the filter, the
+bridge at 20 Hz, and the tracker with ``trigger = clock``); an event-driven stage adds no wait.
+The model gives the floor (hops + sensor latency), the mean with uniformly random phases (half
+of every clocked period) and the worst case (every clocked period in full).
 """
 
 from __future__ import annotations
@@ -54,10 +57,12 @@ def _hop_us(hop_json: Path) -> tuple[float, float, str]:
     return float(codec["p50"]), float(codec["p99"]), "measured now (bench hop --n 300)"
 
 
-def model_ms(rate_hz: float, hop_us: float) -> dict[str, float]:
+def model_ms(rate_hz: float, hop_us: float, trigger: str = "clock") -> dict[str, float]:
     m_rate, m_lat = _mocap()
     floor = m_lat * 1e3 + HOPS * hop_us / 1e3
-    periods = [1e3 / m_rate, 1e3 / TRACKER_RATE_HZ, 1e3 / rate_hz, 1e3 / BRIDGE_RATE_HZ]
+    periods = [1e3 / m_rate, 1e3 / rate_hz, 1e3 / BRIDGE_RATE_HZ]
+    if trigger == "clock":
+        periods.append(1e3 / TRACKER_RATE_HZ)
     return {
         "floor": floor,
         "sum_of_hops": HOPS * hop_us / 1e3,
@@ -80,14 +85,18 @@ def _statuses(path: Path) -> dict[str, dict[str, int]]:
     return last
 
 
-def run(*, rates: list[float], out_dir: Path, hop_json: Path, timeout_s: float) -> dict[str, Any]:
+def run(*, rates: list[float], out_dir: Path, hop_json: Path, timeout_s: float,
+        triggers: list[str] | None = None) -> dict[str, Any]:
     hop_p50, hop_p99, hop_src = _hop_us(hop_json)
     results = []
-    for rate in rates:
-        run_dir = out_dir / f"rate-{rate:g}"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for rate, trigger in [(r, t) for r in rates for t in (triggers or ["measurement"])]:
+        run_dir = out_dir / f"rate-{rate:g}-{trigger}"
+        config = (out_dir / f"tracker-{trigger}.toml").resolve()
+        config.write_text(f'[tracker]\ntrigger = "{trigger}"\n')
         cmd = [sys.executable, "-m", "services.cli", "run", "--scenario", "forward",
                "--source", "mocap", "--filter-rate", f"{rate:g}", "--no-land", "--quiet",
-               "--out", str(run_dir)]
+               "--config", str(config), "--out", str(run_dir)]
         t0 = time.perf_counter()
         try:
             proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True,
@@ -96,8 +105,9 @@ def run(*, rates: list[float], out_dir: Path, hop_json: Path, timeout_s: float) 
         except subprocess.TimeoutExpired:
             rc, tail = -1, "timeout"
         wall = time.perf_counter() - t0
-        entry: dict[str, Any] = {"rate_hz": rate, "rc": rc, "wall_s": wall, "out": str(run_dir),
-                                 "model_ms": model_ms(rate, hop_p50)}
+        entry: dict[str, Any] = {"rate_hz": rate, "tracker_trigger": trigger, "rc": rc,
+                                 "wall_s": wall, "out": str(run_dir),
+                                 "model_ms": model_ms(rate, hop_p50, trigger)}
         mpath = run_dir / "metrics.json"
         if mpath.is_file():
             m = json.loads(mpath.read_text())
@@ -120,6 +130,12 @@ def run(*, rates: list[float], out_dir: Path, hop_json: Path, timeout_s: float) 
         entry["ratio_p50_to_mean_model"] = (
             None if p50 is None else p50 / entry["model_ms"]["mean_random_phase"])
         results.append(entry)
+    for r in results:  # the same rate's clock-triggered run is this one's "before"
+        before = next((b for b in results if b["rate_hz"] == r["rate_hz"]
+                       and b["tracker_trigger"] == "clock"), None)
+        p50 = (r.get("e2e_latency_ms") or {}).get("p50")
+        b50 = ((before or {}).get("e2e_latency_ms") or {}).get("p50")
+        r["ratio_p50_to_clock_tracker"] = None if p50 is None or not b50 else p50 / b50
     ok = [r["rate_hz"] for r in results if r.get("filter_ticks_missed") == 0 and r["rc"] == 0]
     doc = {
         "baseline": f"{HOPS} × bench hop codec one-way p50 + mocap latency + tick periods",
@@ -142,12 +158,16 @@ def _plot(doc: dict[str, Any], out_dir: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    x = [r["rate_hz"] for r in rows]
     fig, ax = plt.subplots(figsize=(6, 4))
-    for key, style in (("p50", "o-"), ("p99", "s-"), ("max", "^:")):
-        ax.plot(x, [r["e2e_latency_ms"][key] for r in rows], style, label=f"measured {key}")
-    ax.plot(x, [r["model_ms"]["mean_random_phase"] for r in rows], "k--",
-            label="model: hops + latency + ½ periods")
+    for trigger in dict.fromkeys(r.get("tracker_trigger", "clock") for r in rows):
+        sel = [r for r in rows if r.get("tracker_trigger", "clock") == trigger]
+        x = [r["rate_hz"] for r in sel]
+        for key, style in (("p50", "o-"), ("p99", "s-")):
+            ax.plot(x, [r["e2e_latency_ms"][key] for r in sel], style,
+                    label=f"tracker {trigger}: measured {key}")
+        ax.plot(x, [r["model_ms"]["mean_random_phase"] for r in sel], "--",
+                label=f"tracker {trigger}: model, hops + latency + ½ clocked periods")
+    x = [r["rate_hz"] for r in rows]
     ax.plot(x, [r["model_ms"]["floor"] for r in rows], "k:", label="floor: 3 hops + latency")
     ax.set_xlabel("filter rate (Hz)")
     ax.set_ylabel("e2e latency (ms)")
@@ -167,14 +187,17 @@ def summary(doc: dict[str, Any]) -> str:
 
 
 def table_rows(doc: dict[str, Any]) -> tuple[list[str], list[list[Any]]]:
-    headers = ["filter Hz", "e2e p50 ms", "p99", "max", "model mean ms", "floor ms",
-               "×model", "×3 hops", "cmd max gap ms", "filter missed", "sim missed", "rc"]
+    headers = ["filter Hz", "tracker", "e2e p50 ms", "p99", "max", "model mean ms", "floor ms",
+               "×model", "×3 hops", "×clock tracker", "cmd max gap ms", "filter missed",
+               "sim missed", "rc"]
     rows = []
     for r in doc["cases"]:
         e = r.get("e2e_latency_ms") or {}
-        rows.append([f"{r['rate_hz']:g}", e.get("p50"), e.get("p99"), e.get("max"),
+        rows.append([f"{r['rate_hz']:g}", r.get("tracker_trigger", "clock"), e.get("p50"),
+                     e.get("p99"), e.get("max"),
                      r["model_ms"]["mean_random_phase"], r["model_ms"]["floor"],
                      r.get("ratio_p50_to_mean_model"), r.get("ratio_p50_to_hops"),
+                     r.get("ratio_p50_to_clock_tracker"),
                      r.get("safe_command_max_gap_ms"), str(r.get("filter_ticks_missed")),
                      str(r.get("sim_ticks_missed")), str(r["rc"])])
     return headers, rows

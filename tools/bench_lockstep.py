@@ -40,9 +40,42 @@ def _profile(run_scenario: Any, scenario: str, mode: str) -> dict[str, Any]:
     top_tot = sorted(rows, key=lambda r: -r["tottime_s"])[:15]
     buf = io.StringIO()
     pstats.Stats(prof, stream=buf).sort_stats("cumulative").print_stats(30)
+    shares: dict[str, float] = {}
+    for (file, _line, _func), (_cc, _nc, tt, _ct, _callers) in st.stats.items():  # type: ignore[attr-defined]
+        comp = _component(file)
+        shares[comp] = shares.get(comp, 0.0) + tt / total
     return {"scenario": scenario, "mode": mode, "profiled_wall_s": total,
             "sim_s": res.metrics.get("sim_s"), "top_cumulative": top_cum,
-            "top_tottime": top_tot, "text": buf.getvalue()[-12000:]}
+            "top_tottime": top_tot, "component_share": dict(sorted(shares.items(),
+                                                                   key=lambda kv: -kv[1])),
+            "text": buf.getvalue()[-12000:]}
+
+
+# Self time (cProfile tottime) grouped by where the code lives: numpy/pydantic time is charged
+# to the library, not to the caller; ``component_share`` sums to 1.
+_COMPONENTS = (
+    ("services/sim/vehicle", "vehicle model"),
+    ("services/safety_filter/", "safety filter (cbf, node)"),
+    ("services/tracker/", "tracker (kalman, nominal)"),
+    ("services/localisation/", "sensing model"),
+    ("services/sim/trajectories", "target trajectory"),
+    ("services/mavlink_bridge/", "bridge gate"),
+    ("services/lockstep/", "lock-step loop"),
+    ("services/run/", "metrics"),
+    ("/pydantic", "pydantic (message construction)"),
+    ("/numpy/", "numpy (python-level wrappers)"),
+    ("/piqp", "piqp"),
+)
+
+
+def _component(file: str) -> str:
+    f = file.replace("\\", "/")
+    for needle, name in _COMPONENTS:
+        if needle in f:
+            return name
+    if f.startswith("~") or f.startswith("<"):
+        return "builtins / C (numpy kernels, math, ...)"
+    return "other python"
 
 
 def run(*, scenarios: list[str], modes: list[str], repeat: int, warmup: int, profile: bool,
@@ -56,12 +89,15 @@ def run(*, scenarios: list[str], modes: list[str], repeat: int, warmup: int, pro
     reps: dict[tuple[str, str], list[list[float]]] = {k: [] for k in keys}
     sim_s: dict[tuple[str, str], float] = {}
     walls: dict[tuple[str, str], list[float]] = {k: [] for k in keys}
+    # CPU time of this process too: on a shared machine wall time includes waiting for a core.
+    cpus: dict[tuple[str, str], list[float]] = {k: [] for k in keys}
     extra: dict[tuple[str, str], dict[str, Any]] = {}
     for _ in range(repeat):
         for k in keys:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = run_scenario(k[0], mode=k[1], seed=0)
             wall = time.perf_counter() - t0
+            cpus[k].append(time.process_time() - c0)
             sim = float(res.metrics.get("sim_s", 0.0))
             sim_s[k] = sim
             walls[k].append(wall)
@@ -81,6 +117,7 @@ def run(*, scenarios: list[str], modes: list[str], repeat: int, warmup: int, pro
             "name": f"{k[0]}/{k[1]}", "scenario": k[0], "mode": k[1], "sim_s": sim_s[k],
             "unit": "sim_s_per_wall_s", **stats(spw),
             "wall_s": stats(walls[k]),
+            "sim_s_per_cpu_s": stats([sim_s[k] / c for c in cpus[k] if c > 0]),
             "ratio_to_baseline": r["ratio_p50"], "ratio_range": r["ratio_p50_range"],
             **extra[k],
         })
@@ -105,16 +142,20 @@ def summary(doc: dict[str, Any]) -> str:
              f"wall for {p['sim_s']:.0f} sim-s), top cumulative:"]
     for r in p["top_cumulative"][:15]:
         lines.append(f"  {r['cum_share'] * 100:5.1f}%  {r['calls']:>8}  {r['function']}")
+    lines.append("self time by component:")
+    for name, share in p.get("component_share", {}).items():
+        lines.append(f"  {share * 100:5.1f}%  {name}")
     return "\n".join(lines)
 
 
 def table_rows(doc: dict[str, Any]) -> tuple[list[str], list[list[Any]]]:
-    headers = ["case", "sim s", "sim-s/wall-s p50", "min", "max", "wall s p50",
-               "× baseline speed [range]", "filter ticks", "qp solve p50 µs"]
+    headers = ["case", "sim s", "sim-s/wall-s p50", "min", "max", "sim-s/cpu-s p50",
+               "wall s p50", "× baseline speed [range]", "filter ticks", "qp solve p50 µs"]
     rows = []
     for c in doc["cases"]:
         lo, hi = c["ratio_range"]
-        rows.append([c["name"], c["sim_s"], c["p50"], c["min"], c["max"], c["wall_s"]["p50"],
+        rows.append([c["name"], c["sim_s"], c["p50"], c["min"], c["max"],
+                     (c.get("sim_s_per_cpu_s") or {}).get("p50"), c["wall_s"]["p50"],
                      f"{c['ratio_to_baseline']:.2f} [{lo:.2f}–{hi:.2f}]", str(c["filter_ticks"]),
                      (c.get("qp_solve_us") or {}).get("p50")])
     return headers, rows
