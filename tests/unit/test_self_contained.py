@@ -7,6 +7,7 @@ may know where CI keeps things beside the clone (the PX4 SITL checkout).
 
 from __future__ import annotations
 
+import re
 import subprocess
 from pathlib import Path
 
@@ -47,4 +48,42 @@ def test_that_the_check_finds_a_pointer_outside(tmp_path: Path) -> None:
     (tmp_path / "bad.md").write_text("intro\nsee " + FORBIDDEN[0] + "/paper/\n")
     assert offending_lines(["ok.md", "bad.md"], tmp_path) == [
         f"bad.md:2: see {FORBIDDEN[0]}/paper/"
+    ]
+
+
+MARKDOWN_LINK = re.compile(r"\]\(([^)\s]+)\)")
+
+
+def broken_links(files: list[str], root: Path = REPO) -> list[str]:
+    """Relative Markdown links whose file is missing or outside ``root``."""
+    found = []
+    for name in files:
+        path = root / name
+        for match in MARKDOWN_LINK.finditer(path.read_text()):
+            target = match.group(1).split("#", 1)[0]
+            if not target or re.match(r"^[a-z][a-z0-9+.-]*:", target):  # anchor only, or a URL
+                continue
+            resolved = (path.parent / target).resolve()
+            if not resolved.exists() or not resolved.is_relative_to(root.resolve()):
+                found.append(f"{name}: {match.group(1)}")
+    return found
+
+
+def test_that_every_relative_link_in_the_documents_resolves_inside_the_repository() -> None:
+    docs = [f for f in tracked_files() if f.endswith(".md") and (REPO / f).is_file()]
+    assert "docs/paper.md" in docs
+    assert broken_links(docs) == []
+
+
+def test_that_the_link_check_finds_a_missing_or_outside_file(tmp_path: Path) -> None:
+    root = tmp_path / "repo"
+    (root / "docs").mkdir(parents=True)
+    (tmp_path / "elsewhere.md").write_text("# exists, but outside the repository\n")
+    (root / "docs" / "a.md").write_text(
+        "[ok](b.md#x) [web](https://zenoh.io) [gone](missing.md) [out](../../elsewhere.md)\n"
+    )
+    (root / "docs" / "b.md").write_text("# x\n")
+    assert broken_links(["docs/a.md"], root) == [
+        "docs/a.md: missing.md",
+        "docs/a.md: ../../elsewhere.md",
     ]
