@@ -8,6 +8,7 @@ subscribe calls the shells actually make (read from their source by ``ast``).
 from __future__ import annotations
 
 import ast
+import functools
 import itertools
 from dataclasses import dataclass
 from pathlib import Path
@@ -309,11 +310,14 @@ def problems(node: ServiceDataflow, uses: list[Use]) -> list[str]:
     return found
 
 
+@functools.cache
+def _scan_file(path: Path) -> tuple[Use, ...]:
+    return tuple(scan(path.read_text(), str(path.relative_to(REPO))))
+
+
 def sources_of(paths: list[Path]) -> list[Use]:
-    uses = []
-    for path in paths:
-        uses += scan(path.read_text(), str(path.relative_to(REPO)))
-    return uses
+    """Every use in these files (each parsed once per test session)."""
+    return [use for path in paths for use in _scan_file(path)]
 
 
 def test_that_each_shell_publishes_and_subscribes_only_declared_topics() -> None:
