@@ -11,7 +11,6 @@ machine-readable :class:`PayloadErrorKind`; nothing else escapes :func:`decode`.
 
 from __future__ import annotations
 
-import functools
 import threading
 from collections.abc import Callable
 from enum import Enum, StrEnum
@@ -99,19 +98,24 @@ def encode(message: Message) -> bytes:
     return prefix + packer.pack(message.__dict__)  # type: ignore[no-any-return]
 
 
-# msgpack.unpackb with the limits, bound once (a C partial: no Python frame per call).
-_unpackb_limited = functools.partial(
-    msgpack.unpackb,
-    raw=False,
-    strict_map_key=True,
-    use_list=False,  # arrays as tuples: every array field is a tuple (and is faster)
-    # Bound nested containers so a tiny hostile payload cannot allocate much.
-    max_str_len=MAX_PAYLOAD_BYTES,
-    max_bin_len=MAX_PAYLOAD_BYTES,
-    max_array_len=4096,
-    max_map_len=4096,
-    max_ext_len=0,
-)
+_MAX_ARRAY_LEN = 4096
+_MAX_MAP_LEN = 4096
+
+
+def _unpackb_limited(payload: bytes) -> Any:
+    """msgpack.unpackb with the limits (the fast path in :func:`decode` inlines this call)."""
+    return msgpack.unpackb(
+        payload,
+        raw=False,
+        strict_map_key=True,
+        use_list=False,  # arrays as tuples: every array field is a tuple (and is faster)
+        # Bound nested containers so a tiny hostile payload cannot allocate much.
+        max_str_len=MAX_PAYLOAD_BYTES,
+        max_bin_len=MAX_PAYLOAD_BYTES,
+        max_array_len=_MAX_ARRAY_LEN,
+        max_map_len=_MAX_MAP_LEN,
+        max_ext_len=0,
+    )
 
 
 def _not_msgpack(exc: Exception) -> PayloadError:
@@ -202,7 +206,17 @@ def decode(
         # The envelope is exactly {"schema": <expected id>, "data": ...}: unpack only the data
         # (same limits, same errors); any other envelope takes the general path below.
         try:
-            data = _unpackb_limited(payload[len(prefix) :])
+            data = msgpack.unpackb(  # _unpackb_limited, inlined (a frame is ~5 % of a decode)
+                payload[len(prefix) :],
+                raw=False,
+                strict_map_key=True,
+                use_list=False,
+                max_str_len=MAX_PAYLOAD_BYTES,
+                max_bin_len=MAX_PAYLOAD_BYTES,
+                max_array_len=_MAX_ARRAY_LEN,
+                max_map_len=_MAX_MAP_LEN,
+                max_ext_len=0,
+            )
         except Exception as exc:
             raise _not_msgpack(exc) from None
         if type(data) is not dict:
