@@ -12,6 +12,7 @@ from __future__ import annotations
 import html
 import json
 import math
+import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -45,6 +46,8 @@ SOURCE_NAMES = {"mocap": "motion capture", "gps": "GPS", "uips": "ultrasound (UI
 # would otherwise dominate the acceleration.
 ACCEL_RATE_HZ = 10.0
 FOXGLOVE_LAYOUT = "deploy/foxglove/safefollow-layout.json"
+# This run's metrics, kept by the report for the next run in the same folder to compare with.
+LAST_METRICS = "report-last-metrics.json"
 
 
 class EventKind(StrEnum):
@@ -569,7 +572,8 @@ table { border-collapse: collapse; margin-bottom: 1em; }
 th, td { border: 1px solid #ccc; padding: 3px 8px; text-align: left; vertical-align: top; }
 td.num { text-align: right; font-variant-numeric: tabular-nums; white-space: nowrap; }
 tr.group th { background: #f3f3f3; font-size: 1.05em; }
-td.note { color: #666; font-size: 0.9em; }
+td.note, p.note { color: #666; font-size: 0.9em; }
+td.prev { color: #666; }
 #figures td:first-child { min-width: 19em; }
 figure { display: inline-block; margin: 0.4em; vertical-align: top; max-width: 540px; }
 img { max-width: 530px; } figcaption { font-size: 0.9em; color: #555; }
@@ -581,9 +585,29 @@ def _e(text: Any) -> str:
     return html.escape(str(text))
 
 
+def _previous_by_quantity(previous: Mapping[str, Any] | None) -> dict[tuple[str, str], str]:
+    if not previous:
+        return {}
+    return {(g, r.quantity): r.ours for g, rows in figure_groups(previous, None).items()
+            for r in rows}
+
+
+def _previous_line(previous: Mapping[str, Any] | None, when: str | None) -> str:
+    if not previous:
+        return ""
+    cfg = previous.get("config", {})
+    what = " / ".join(str(cfg.get(k, "?")) for k in ("scenario", "source", "mode"))
+    return (f"Previous run in this folder ({what}{', ' + when if when else ''}): "
+            f"{verdict(previous, None).headline}")
+
+
 def render_html(title: str, images: Sequence[str], metrics: Mapping[str, Any],
-                series: RunSeries | None = None, whole: Closest | None = None) -> str:
+                series: RunSeries | None = None, whole: Closest | None = None,
+                previous: Mapping[str, Any] | None = None, previous_when: str | None = None,
+                ) -> str:
+    """The page; ``previous``: the metrics of the run before in the same folder (a column)."""
     v = verdict(metrics, series, whole)
+    before = _previous_by_quantity(previous)
     cls = "none" if v.kept is None else ("kept" if v.kept else "broke")
     cmds = metrics.get("commands", {})
     run = metrics.get("run", {}) or {}
@@ -598,13 +622,15 @@ def render_html(title: str, images: Sequence[str], metrics: Mapping[str, Any],
         sub.append(f"run error: {run['error']}")
     rows = []
     for group, items in figure_groups(metrics, series, whole).items():
-        rows.append(f'<tr class="group"><th colspan="5">{_e(group)}</th></tr>')
+        rows.append(f'<tr class="group"><th colspan="6">{_e(group)}</th></tr>')
         rows += [
             f"<tr><td>{_e(r.quantity)}</td><td class='num'>{_e(r.ours)}</td>"
+            f"<td class='num prev'>{_e(before.get((group, r.quantity), ''))}</td>"
             f"<td class='num'>{_e(r.paper)}</td><td>{_e(r.unit)}</td>"
             f"<td class='note'>{_e(r.note)}</td></tr>"
             for r in items
         ]
+    prev_line = _previous_line(previous, previous_when)
     figures = "\n".join(
         f'<figure><img src="{_e(name)}" alt="{_e(CAPTIONS.get(name, name))}">'
         f"<figcaption>{_e(CAPTIONS.get(name, name))}</figcaption></figure>"
@@ -618,8 +644,9 @@ def render_html(title: str, images: Sequence[str], metrics: Mapping[str, Any],
 <p id="verdict" class="verdict {cls}">{_e(v.headline)}</p>
 <p class="sub">{_e(title)}{" · " if sub else ""}{_e("; ".join(sub))}</p>
 <h2>Figures</h2>
-<table id="figures"><tr><th>quantity</th><th>ours</th><th>paper</th><th>unit</th><th>note</th>
-</tr>{"".join(rows)}</table>
+<table id="figures"><tr><th>quantity</th><th>ours</th><th>previous run</th><th>paper</th>
+<th>unit</th><th>note</th></tr>{"".join(rows)}</table>
+<p class="note" id="previous">{_e(prev_line or "No previous run in this folder.")}</p>
 <p class="note">Paper: the CBF-QP following paper's Section VI (d = 3 m); Table I is the
 straight-line forward scenario per α, Table II per localisation source. Distances are
 between the vehicles' true positions (simulator truth), never a service's own claim.</p>
@@ -642,5 +669,14 @@ def write_html(out_dir: Path, title: str, images: list[str], metrics: dict[str, 
                series: RunSeries | None = None) -> Path:
     path = out_dir / "report.html"
     whole = whole_run_closest(out_dir / "recording.mcap", series)
-    path.write_text(render_html(title, images, metrics, series, whole))
+    last = out_dir / LAST_METRICS
+    previous, when = None, None
+    try:
+        previous = json.loads(last.read_text())
+        when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(last.stat().st_mtime))
+    except (OSError, ValueError):
+        pass  # first run here, or a damaged copy: no comparison
+    path.write_text(render_html(title, images, metrics, series, whole,
+                                previous if isinstance(previous, dict) else None, when))
+    last.write_text(json.dumps(metrics) + "\n")  # the next run's "previous run"
     return path

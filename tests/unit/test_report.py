@@ -111,7 +111,7 @@ def test_that_the_page_has_the_verdict_first_rounded_figures_with_units_and_no_j
     assert "{" not in body and '":' not in body, "raw JSON on the page"
     assert not re.search(r"\d\.\d{5,}", body), "unrounded number on the page"
     for group in ("Safety", "Closeness", "Smoothness", "Latency", "Solver", "Faults", "Run"):
-        assert f"<th colspan=\"5\">{group}</th>" in body
+        assert f"<th colspan=\"6\">{group}</th>" in body
     assert "387 / 901" in body and "µs" in body  # QP p50/p99 rounded to the microsecond
     assert "3.41" in body and f"{PAPER_TABLE_II['gps'][2]:.2f}" in body  # λ_mean vs Table II
     assert "0.112" in body and f"{PAPER_TABLE_II['gps'][1]:.3f}" in body  # response time
@@ -167,3 +167,21 @@ def test_that_the_report_renders_in_a_real_browser_with_every_image_and_the_verd
     assert len(images) == 5 and all(ok and w > 100 for _, ok, w in images), images
     assert first_line == shown == verdict(m, s).headline
     assert shown.startswith("BROKE d_min = 3 m: inside for 0.84 s")
+
+
+@pytest.mark.fast
+def test_that_a_second_run_in_the_same_folder_is_shown_beside_the_first(tmp_path: Path) -> None:
+    first = metrics(2.5, 0.84)
+    write_html(tmp_path, "run", [], first, None)
+    page = (tmp_path / "report.html").read_text()
+    assert "No previous run in this folder." in page
+    second = metrics(3.4, 0.0)
+    second["mean_distance"] = 4.25
+    write_html(tmp_path, "run", [], second, None)
+    page = (tmp_path / "report.html").read_text()
+    row = page[page.index("Mean distance λ_mean"):].split("</tr>")[0]
+    cells = re.findall(r"<td class='num[^']*'>([^<]*)</td>", row)
+    assert cells[:2] == ["4.25", "3.41"]  # ours, then the previous run's
+    prev = page[page.index('id="previous"'):].split("</p>")[0]
+    assert "Previous run in this folder (backward / gps / robust" in prev
+    assert "BROKE d_min = 3 m: inside for 0.84 s" in prev
