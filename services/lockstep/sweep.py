@@ -69,7 +69,12 @@ from services.run.metrics import (
     summarise,
 )
 from services.safety_filter.config import FilterConfig
-from services.safety_filter.node import FilterNode, FilterNodeConfig, recorded_row_violation
+from services.safety_filter.node import (
+    CommandReplay,
+    FilterNode,
+    FilterNodeConfig,
+    computed_by_core,
+)
 from services.sim import trajectories
 from services.sim.vehicle import MulticopterModel, Px4MulticopterParams
 from services.tracker.kalman import TrackerConfig, VehicleTracker
@@ -222,12 +227,15 @@ def run_scenario(
     t_end = t0 + dur_s
     ss = np.random.SeedSequence([seed & 0xFFFFFFFF, 0x5AFE])
     vehicle_seed = int(ss.generate_state(1)[0])
-    start = np.asarray(trajectories.initial_follower_position_ned_m(traj.name), dtype=float)
+    # the follower starts at the stand-off when that is beyond the scenarios' 5 m (d_min 6 m)
+    start_d = trajectories.start_distance_m(nom_cfg.stand_off_m)
+    start = np.asarray(trajectories.initial_follower_position_ned_m(traj.name, start_d), float)
     vehicle = MulticopterModel(vehicle_params, initial_position_ned_m=start, seed=vehicle_seed)
     sensing = SensingModel(sens_cfg, seed=seed, vehicle=TARGET)
     delay = DelayLine()
     tracker = VehicleTracker(trk_cfg, vehicle=TARGET)
     node = FilterNode(node_cfg)
+    replay = CommandReplay(node_cfg)
     gate = OffboardStateMachine(bridge_cfg)
 
     # Latest message on each "key", as each subscriber's mailbox would hold it.
@@ -383,6 +391,15 @@ def run_scenario(
             safe_arrival_s = now
             if track is not None:
                 safe_track_stamp = {safe.seq: track.oldest_input_stamp}
+            # the robust condition, replayed on the inputs from the first tick (CommandReplay)
+            replay_v = None
+            if (
+                node_cfg.mode is FilterMode.ROBUST
+                and track is not None
+                and telemetry is not None
+                and computed_by_core(out.solver_status)
+            ):
+                replay_v = replay.check(now, track, telemetry, out.velocity_ned_mps)
             if now >= t0:
                 f_t.append(now - t0)
                 f_status.append(out.status.value)
@@ -392,16 +409,11 @@ def run_scenario(
                 if out.solve_time_us > 0.0:
                     f_solve.append(out.solve_time_us)
                 if node_cfg.mode is FilterMode.ROBUST:
-                    # the robust rows, rebuilt from the inputs, on the ticks that solved them
-                    if track is not None and telemetry is not None and out.status in (
+                    if replay_v is not None and out.status in (
                         FilterStatus.UNCHANGED,
                         FilterStatus.FILTERED,
                     ):
-                        f_row.append(
-                            recorded_row_violation(
-                                node.filter.config, now, track, telemetry, out.velocity_ned_mps
-                            )
-                        )
+                        f_row.append(replay_v)
                 elif track is not None and telemetry is not None:
                     f_row.append(
                         barrier_row_violation(

@@ -73,7 +73,7 @@ from services.safety_filter.config import (
     safety_compose_variables,
     safety_overrides,
 )
-from services.safety_filter.node import recorded_row_violation
+from services.safety_filter.node import CommandReplay, computed_by_core
 from services.safety_filter.service import SafetyFilterServiceConfig
 from services.sim.trajectories import read_track_csv, start_distance_m
 from services.tracker.nominal import NominalConfig
@@ -682,8 +682,8 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
     active = [c.status.value != "unchanged" for c in scored]
     solve = [c.solve_time_us for c in scored if c.solve_time_us > 0]
     # The barrier rows of the mode the filter reported, checked from the recorded inputs:
-    # paper/aware derived independently of the filter; robust rebuilt by the filter's own row
-    # code from the recorded track and telemetry (the command the shell published is checked).
+    # paper/aware derived independently of the filter; robust by replaying the recorded
+    # commands through a fresh core on the recorded inputs (services/safety_filter/node.py).
     row_config = (
         args.filter.model_copy(update=reported.model_dump(include=set(FilterConfig.model_fields)))
         if reported is not None
@@ -691,17 +691,16 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
     )
     checked = violated = 0
     worst = -float("inf")
-    for c in scored:
-        if c.status.value not in ("unchanged", "filtered"):
-            continue
+    replay = CommandReplay(row_config) if row_config is not None else None
+    for c in commands:
         tr, st = tracks.get(c.track_seq or -1), telemetry.get(c.state_seq or -1)
-        if tr is None or st is None or row_config is None:
+        if tr is None or st is None or row_config is None or replay is None:
             continue
         if row_config.mode is FilterMode.ROBUST:
-            used = row_config
-            if c.a_target_used_mps2 is not None:  # planned with a widened bound: check that
-                used = row_config.model_copy(update={"a_target_max_mps2": c.a_target_used_mps2})
-            v = recorded_row_violation(used, c.stamp, tr, st, c.velocity_ned_mps)
+            if not computed_by_core(c.solver_status):
+                continue  # the node's own brake: the core did not run
+            # every command the core computed goes through the replay, in order (its history)
+            v = replay.check(c.stamp, tr, st, c.velocity_ned_mps)
         else:
             v = barrier_row_violation(
                 np.array(st.position_ned_m),
@@ -712,6 +711,8 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
                 row_config.d_min_m,
                 row_config.mode.value,
             )
+        if not (t0 <= c.stamp <= t1) or c.status.value not in ("unchanged", "filtered"):
+            continue
         checked += 1
         worst = max(worst, v)
         violated += v > 1e-4

@@ -15,7 +15,6 @@ partition is stale however recently it arrived), and returns the command to publ
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -154,9 +153,15 @@ class FilterNode:
         """Rebuild the core when the acceleration bound it plans with changes (rare: on a
         breach of the configured bound, and when the widening expires)."""
         if a_target_mps2 != self.filter.config.a_target_max_mps2:
+            old = self.filter
             self.filter = SafetyFilter(
                 self.config.model_copy(update={"a_target_max_mps2": a_target_mps2})
             )
+            # The core's memory (commands still in flight through the dead time, last escape)
+            # is about the vehicle, not the bound: it carries over.
+            for attr in ("_history", "_last_escape"):
+                if hasattr(old, attr):
+                    setattr(self.filter, attr, getattr(old, attr))
 
     def step(
         self,
@@ -381,29 +386,41 @@ def filter_inputs(
     )
 
 
-def recorded_row_violation(
-    config: FilterConfig,
-    command_stamp: float,
-    track: TrackState,
-    follower: VehicleState,
-    command_ned_mps: tuple[float, float, float],
-) -> float:
-    """How far a recorded command is from what the filter's own safety condition, in its
-    mode, accepts on the recorded inputs (m/s; 0 when it accepts it as it is).
+class CommandReplay:
+    """Checks recorded commands against the filter's own safety condition, in its mode.
 
-    The inputs are rebuilt from the recorded track and telemetry the command was computed
-    from, and the command is put to a fresh core as the desired velocity: a safe command comes
-    back unchanged (the core returns a u_des that meets its conditions exactly), an unsafe one
-    is moved, by the distance returned. This holds whatever the mode's condition is (rows, or
-    the robust backup certificate). Give ``config`` the acceleration bound the command reports
-    it was planned with.
+    The robust core is stateful (it replays the commands still in flight through the dead
+    time, and tries last tick's escape first), so a command is checked by replaying the
+    recorded commands, in order, through a fresh core with the inputs rebuilt from the
+    recorded track and telemetry each was computed from: each recorded command is put to the
+    core as the desired velocity. A safe one comes back unchanged (the core keeps a u_des that
+    meets its conditions, and so builds the same history the live core had); an unsafe one is
+    moved, by the distance :meth:`check` returns (m/s; 0 when accepted as it is). Feed every
+    command the live core computed (all but the node's own brakes), in order. The configured
+    target bounds are used: a widened bound only shrinks what the core accepts.
     """
-    age_s = max(0.0, command_stamp - track.newest_measurement_stamp)
-    inputs = filter_inputs(config, command_stamp, track, follower, command_ned_mps, age_s)
-    result = _checker(config).filter(inputs)
-    return float(np.linalg.norm(result.u_safe_ned_mps - np.asarray(command_ned_mps, float)))
+
+    def __init__(self, config: FilterConfig) -> None:
+        self.config = config
+        self.filter = SafetyFilter(config)
+
+    def check(
+        self,
+        command_stamp: float,
+        track: TrackState,
+        follower: VehicleState,
+        command_ned_mps: tuple[float, float, float],
+    ) -> float:
+        age_s = max(0.0, command_stamp - track.newest_measurement_stamp)
+        inputs = filter_inputs(self.config, command_stamp, track, follower, command_ned_mps, age_s)
+        result = self.filter.filter(inputs)
+        u = np.asarray(command_ned_mps, dtype=float)
+        history = getattr(self.filter, "_history", None)
+        if history:  # what flew is the recorded command, whatever the replay made of it
+            history[-1] = u.copy()
+        return float(np.linalg.norm(result.u_safe_ned_mps - u))
 
 
-@functools.lru_cache(maxsize=8)
-def _checker(config: FilterConfig) -> SafetyFilter:
-    return SafetyFilter(config)
+def computed_by_core(solver_status: str) -> bool:
+    """Whether the live core computed a command (the node's own brakes it did not)."""
+    return not solver_status.startswith("not_run")
