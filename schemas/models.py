@@ -218,6 +218,9 @@ class FilterParameters(BaseModel):
         description="acceleration bound the barrier plans with now (widened when the track "
         "breaks the configured one)"
     )
+    v_target_used_mps: PositiveFloat = Field(
+        description="speed bound the barrier plans with now (widened like the acceleration)"
+    )
     target_out_of_bounds: bool = Field(description="the track breaks a configured bound now")
     out_of_bounds_ticks: int = Field(ge=0, description="ticks with the track out of bounds")
     v_target_seen_mps: NonNegFloat = Field(

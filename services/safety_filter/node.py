@@ -44,8 +44,9 @@ class BoundsMonitor:
     more than ``bounds_k_sigma`` of its own velocity uncertainty (speed: |v̂| − k·σ_v;
     acceleration: the velocity change over ``bounds_window_s``, less k·σ of both ends). The
     figures are lower bounds on what the target did, so a breach is a fact, not noise. On a
-    breach the barrier plans with ``max(bound, seen) × bounds_widen_factor`` for
-    ``bounds_hold_s`` after the last breach (never less than the configured bound). Jerk is
+    breach the barrier plans with ``max(bound, seen) × bounds_widen_factor``, for speed and
+    acceleration both, for ``bounds_hold_s`` after the last breach (never less than the
+    configured bounds). Jerk is
     not observable from a velocity estimate at these rates; it is checked against the truth
     only (services/evaluation/bounds.py).
     """
@@ -60,9 +61,11 @@ class BoundsMonitor:
         self.v_seen_mps = 0.0
         self.a_seen_mps2 = 0.0
         self.a_used_mps2 = config.a_target_max_mps2
+        self.v_used_mps = config.v_target_max_mps
 
-    def update(self, now_s: float, track: TrackState | None) -> float:
-        """Feed the latest track (once per new seq); returns the acceleration bound to use."""
+    def update(self, now_s: float, track: TrackState | None) -> tuple[float, float]:
+        """Feed the latest track (once per new seq); returns the (speed, acceleration) bounds
+        the barrier is to plan with."""
         c = self.config
         if track is not None and track.seq != self._last_seq:
             self._last_seq = track.seq
@@ -90,11 +93,14 @@ class BoundsMonitor:
                 # A target that breaks its speed bound breaks the model behind the accel one.
                 seen = max(accel_lo, c.a_target_max_mps2)
                 self.a_used_mps2 = max(self.a_used_mps2, seen * c.bounds_widen_factor)
+                fast = max(speed_lo, c.v_target_max_mps)
+                self.v_used_mps = max(self.v_used_mps, fast * c.bounds_widen_factor)
         if self.out_of_bounds:
             self.out_of_bounds_ticks += 1
         if now_s - self._last_breach_s > c.bounds_hold_s:
             self.a_used_mps2 = c.a_target_max_mps2
-        return self.a_used_mps2
+            self.v_used_mps = c.v_target_max_mps
+        return self.v_used_mps, self.a_used_mps2
 
 
 @dataclass(frozen=True)
@@ -143,19 +149,24 @@ class FilterNode:
             a_target_max_mps2=c.a_target_max_mps2,
             j_target_max_mps3=c.j_target_max_mps3,
             a_target_used_mps2=self.filter.config.a_target_max_mps2,
+            v_target_used_mps=self.filter.config.v_target_max_mps,
             target_out_of_bounds=b.out_of_bounds,
             out_of_bounds_ticks=b.out_of_bounds_ticks,
             v_target_seen_mps=b.v_seen_mps,
             a_target_seen_mps2=b.a_seen_mps2,
         )
 
-    def _plan_with(self, a_target_mps2: float) -> None:
-        """Rebuild the core when the acceleration bound it plans with changes (rare: on a
-        breach of the configured bound, and when the widening expires)."""
-        if a_target_mps2 != self.filter.config.a_target_max_mps2:
+    def _plan_with(self, bounds: tuple[float, float]) -> None:
+        """Rebuild the core when the target bounds it plans with change (rare: on a breach of
+        the configured bounds, and when the widening expires)."""
+        v_target_mps, a_target_mps2 = bounds
+        used = self.filter.config
+        if (v_target_mps, a_target_mps2) != (used.v_target_max_mps, used.a_target_max_mps2):
             old = self.filter
             self.filter = SafetyFilter(
-                self.config.model_copy(update={"a_target_max_mps2": a_target_mps2})
+                self.config.model_copy(
+                    update={"v_target_max_mps": v_target_mps, "a_target_max_mps2": a_target_mps2}
+                )
             )
             # The core's memory (commands still in flight through the dead time, last escape)
             # is about the vehicle, not the bound: it carries over.

@@ -37,8 +37,8 @@ from schemas import (
     encoding_for,
 )
 from schemas.export import JSON_DIR, expected_files
-from schemas.models import AutopilotParams, GeoOrigin, OriginSource, ParamPolicy
 from schemas.keys import InvalidKeyError
+from schemas.models import AutopilotParams, GeoOrigin, OriginSource, ParamPolicy
 
 finite = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False, allow_infinity=False)
 nonneg = st.floats(min_value=0.0, max_value=1e6, allow_nan=False, allow_infinity=False)
@@ -108,6 +108,7 @@ STRATEGIES = {
             robust_alpha_per_s=st.floats(0.1, 10.0), k_sigma_pos=nonneg, k_sigma_vel=nonneg,
             v_target_max_mps=st.floats(0.1, 50.0), a_target_max_mps2=st.floats(0.1, 50.0),
             j_target_max_mps3=st.floats(0.1, 50.0), a_target_used_mps2=st.floats(0.1, 50.0),
+            v_target_used_mps=st.floats(0.1, 50.0),
             target_out_of_bounds=st.booleans(), out_of_bounds_ticks=st.integers(0, 2**31),
             v_target_seen_mps=nonneg, a_target_seen_mps2=nonneg,
         ),

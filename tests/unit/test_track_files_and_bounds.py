@@ -5,7 +5,6 @@ the acceleration bound it plans with."""
 
 from __future__ import annotations
 
-import math
 import subprocess
 import sys
 from pathlib import Path
@@ -149,9 +148,10 @@ def _track(stamp: float, v: tuple[float, float, float], seq: int, sigma_v: float
 
 
 def _feed(monitor: BoundsMonitor, speeds: list[float], sigma_v: float, t0: float = 100.0) -> float:
+    """Feed tracks at 50 Hz; the acceleration bound the barrier then plans with."""
     used = monitor.config.a_target_max_mps2
     for i, s in enumerate(speeds):
-        used = monitor.update(t0 + 0.02 * i, _track(t0 + 0.02 * i, (s, 0.0, 0.0), i, sigma_v))
+        _v, used = monitor.update(t0 + 0.02 * i, _track(t0 + 0.02 * i, (s, 0.0, 0.0), i, sigma_v))
     return used
 
 
@@ -170,6 +170,7 @@ def test_that_the_monitor_flags_a_fast_target_and_widens_the_acceleration_bound(
     assert m.out_of_bounds_ticks > 0
     assert m.v_seen_mps > 4.0 and m.a_seen_mps2 > 3.5
     assert used >= 1.5 * 3.5 and used >= m.a_seen_mps2
+    assert m.v_used_mps >= 1.5 * 4.0  # the speed bound is widened too
 
 
 def test_that_the_monitor_does_not_flag_noise_it_cannot_be_sure_of() -> None:
@@ -185,5 +186,32 @@ def test_that_a_widened_bound_expires_after_the_hold() -> None:
     _feed(m, [min(6.0, 6.0 * 0.02 * i) for i in range(100)], sigma_v=0.05)
     assert m.a_used_mps2 > 3.5
     calm = _feed(m, [3.0] * 200, sigma_v=0.05, t0=200.0)  # 4 s inside the bounds
-    assert calm == 3.5 or math.isclose(calm, 3.5)
+    assert calm == 3.5 and m.v_used_mps == 4.0
 
+
+
+def test_that_the_node_reports_a_breach_and_plans_with_the_widened_bounds() -> None:
+    from schemas import VehicleState, VelocityCommand
+    from services.safety_filter.node import FilterNode
+
+    node = FilterNode(FilterConfig())
+    out = None
+    for i in range(100):
+        t = 100.0 + 0.02 * i
+        speed = min(6.0, 6.0 * 0.02 * i)  # 6 m/s², up to 6 m/s: outside 3.5 m/s², 4 m/s
+        track = _track(t, (speed, 0.0, 0.0), i, 0.05)
+        track = track.model_copy(update={"position_ned_m": (20.0 + 0.1 * i, 0.0, -10.0)})
+        follower = VehicleState(
+            stamp=t, seq=i, vehicle="f", source="autopilot", position_ned_m=(0.0, 0.0, -10.0),
+            velocity_ned_mps=(0.0, 0.0, 0.0),
+        )
+        desired = VelocityCommand(
+            stamp=t, follower="f", velocity_ned_mps=(1.0, 0.0, 0.0), law="follow", input_stamp=t
+        )
+        out = node.step(t, track, follower, desired)
+    assert out is not None and out.target_out_of_bounds is True
+    p = node.parameters()
+    assert p.target_out_of_bounds and p.out_of_bounds_ticks > 0
+    assert p.a_target_max_mps2 == 3.5 and p.a_target_used_mps2 >= 1.5 * 3.5  # configured kept
+    assert p.v_target_used_mps >= 6.0 * 0.9 and out.a_target_used_mps2 == p.a_target_used_mps2
+    assert node.filter.config.a_target_max_mps2 == p.a_target_used_mps2
