@@ -645,16 +645,19 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
     tf, pf, vf = arrays(truth["follower"])
     tt, pt, vt = arrays(truth["target"])
     # Scored and checked with the parameters the filter reported it used, never the CLI's.
+    # ``args.filter``: what the command asked for (resolve_stack_arguments), when it knows.
+    expected: FilterConfig | None = getattr(args, "filter", None)
+    base = expected if expected is not None else FilterConfig()
     if reported is None:
         facts.setdefault("error", "the safety filter reported no parameters")
-    elif (reported.mode, reported.d_min_m, reported.alpha_per_s) != (
-        args.filter.mode, args.filter.d_min_m, args.filter.alpha_per_s
+    elif expected is not None and (reported.mode, reported.d_min_m, reported.alpha_per_s) != (
+        expected.mode, expected.d_min_m, expected.alpha_per_s
     ):
         facts.setdefault(
             "error",
             f"the filter used mode={reported.mode} d_min={reported.d_min_m} "
-            f"alpha={reported.alpha_per_s}, not the requested mode={args.filter.mode} "
-            f"d_min={args.filter.d_min_m} alpha={args.filter.alpha_per_s}",
+            f"alpha={reported.alpha_per_s}, not the requested mode={expected.mode} "
+            f"d_min={expected.d_min_m} alpha={expected.alpha_per_s}",
         )
     d_min = reported.d_min_m if reported is not None else float("nan")
     series = distance_series(tf, pf, tt, pt) if tf.size and tt.size else None
@@ -672,9 +675,9 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
         np.array([s.velocity_ned_mps for s in in_window]).reshape(-1, 3),
         np.array([s.acceleration_ned_mps2 for s in in_window]).reshape(-1, 3),
         TargetBounds(
-            args.filter.v_target_max_mps if reported is None else reported.v_target_max_mps,
-            args.filter.a_target_max_mps2 if reported is None else reported.a_target_max_mps2,
-            args.filter.j_target_max_mps3 if reported is None else reported.j_target_max_mps3,
+            base.v_target_max_mps if reported is None else reported.v_target_max_mps,
+            base.a_target_max_mps2 if reported is None else reported.a_target_max_mps2,
+            base.j_target_max_mps3 if reported is None else reported.j_target_max_mps3,
         ),
     )
 
@@ -685,7 +688,7 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
     # paper/aware derived independently of the filter; robust by replaying the recorded
     # commands through a fresh core on the recorded inputs (services/safety_filter/node.py).
     row_config = (
-        args.filter.model_copy(update=reported.model_dump(include=set(FilterConfig.model_fields)))
+        base.model_copy(update=reported.model_dump(include=set(FilterConfig.model_fields)))
         if reported is not None
         else None
     )
@@ -755,7 +758,7 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
         },
         "config": {
             "scenario": args.scenario,
-            "track": args.track,
+            "track": getattr(args, "track", None),
             "source": args.source,
             # as the safety filter reported them in its status (None: it never did)
             "mode": reported.mode.value if reported is not None else None,
