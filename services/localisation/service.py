@@ -4,7 +4,7 @@ For the simulated sources it reads ``truth`` of every configured vehicle, sample
 the source's sensing model (:mod:`services.localisation.sensing`: rate, latency with jitter,
 noise plus bias, burst dropouts, range limit, fix loss) and publishes ``pose/<source>`` when
 each sample is *delivered*, stamped with when the position was *true*. ``--source mavlink``
-reads real MAVLink positions instead (:mod:`services.localisation.mavlink_source`).
+reads real MAVLink positions instead (:mod:`services.localisation.mavlink`).
 
 Faults for tests and users (``--fault``-style knobs in config): a scripted dropout window and an
 extra latency spike, both in seconds from start.
@@ -155,7 +155,7 @@ class Adapter:
 def main(argv: Sequence[str]) -> int:
     args_list = list(argv)
     if "--source" in args_list and args_list[args_list.index("--source") + 1 :][:1] == ["mavlink"]:
-        from services.localisation.mavlink_source import main_mavlink
+        from services.localisation.mavlink.cli import main_mavlink
 
         return main_mavlink(args_list)
     parser = service_parser("safefollow service localisation", "one localisation source")

@@ -318,7 +318,7 @@ def test_mavlink_positions_arrive_on_zenoh_and_bad_packets_are_counted(
 
 def test_the_module_runs_on_its_own_and_rejects_a_bad_command_line(tmp_path: Path) -> None:
     with ServiceProcess(
-        ["--map", "2=target"], tmp_path / "bad.log", module="services.localisation.mavlink_source"
+        ["--map", "2=target"], tmp_path / "bad.log", module="services.localisation.mavlink.cli"
     ) as proc:
         assert proc.proc.wait(20) == 2
         assert "--origin" in proc.log_text()

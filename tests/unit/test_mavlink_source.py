@@ -16,25 +16,24 @@ import pymap3d
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from services.localisation.mavlink_source import (
+from services.localisation.mavlink.cli import build_parser, main_mavlink, overrides_from_args
+from services.localisation.mavlink.clock import SenderClock
+from services.localisation.mavlink.config import MavlinkSourceConfig, converter_from_config
+from services.localisation.mavlink.converter import (
     ADSB_FLAGS_VALID_ALTITUDE,
     ADSB_FLAGS_VALID_COORDS,
     ADSB_FLAGS_VALID_HEADING,
     ADSB_FLAGS_VALID_VELOCITY,
     ADSB_FLAGS_VERTICAL_VELOCITY_VALID,
     INT32_MAX,
-    ConverterSettings,
-    DatagramParser,
-    LocalFrame,
     MavlinkPoseConverter,
-    MavlinkSourceConfig,
-    SenderClock,
+)
+from services.localisation.mavlink.datagram import DatagramParser
+from services.localisation.mavlink.geometry import (
     adsb_velocity_ned,
-    build_parser,
-    main_mavlink,
-    parse_icao,
     position_cov_from_upper_triangle,
 )
+from services.localisation.mavlink.settings import ConverterSettings, LocalFrame, parse_icao
 
 LAT0, LON0, ALT0 = 47.397742, 8.545594, 488.0  # PX4 SITL home
 NAN = float("nan")
@@ -619,8 +618,6 @@ def test_mavlink1_packets_parse_too() -> None:
 
 
 def test_cli_flags_build_the_config() -> None:
-    from services.localisation.mavlink_source import _overrides
-
     args = build_parser().parse_args(
         [
             "--source",
@@ -641,14 +638,14 @@ def test_cli_flags_build_the_config() -> None:
             "30",
         ]
     )
-    cfg = MavlinkSourceConfig.model_validate(_overrides(args))
+    cfg = MavlinkSourceConfig.model_validate(overrides_from_args(args))
     assert cfg.listen_mavlink == "udpin:127.0.0.1:14999"
     assert cfg.origin == (47.1, 8.2, 400.0)
     assert cfg.vehicles == {2: "target", 1: "follower"}
     assert cfg.icao_vehicles == {"ABCDEF": "target"}
     assert cfg.local_frames["target"] == LocalFrame(offset_ned_m=(1, 2, 3), yaw_deg=45)
     assert cfg.converter.max_speed_mps == 30.0
-    conv = MavlinkPoseConverter.from_config(cfg)
+    conv = converter_from_config(cfg)
     assert conv.icao_vehicles == {0xABCDEF: "target"}
 
 
