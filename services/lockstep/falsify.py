@@ -130,6 +130,14 @@ def build_track(
     return traj
 
 
+def random_track(
+    seed: int, bounds: Bounds = Bounds(), *, duration_s: float = 12.0
+) -> trajectories.GridTrajectory:
+    """A seeded 3-D erratic target from the same family (θ ~ N(0, 1)): the Monte Carlo's."""
+    theta = np.random.default_rng([seed & 0xFFFFFFFF, 0x3D]).normal(0.0, 1.0, DIM)
+    return build_track(theta, bounds, duration_s=duration_s)
+
+
 @dataclass(frozen=True)
 class EvalSpec:
     mode: str
@@ -188,8 +196,11 @@ def falsify(
     sigma0: float = 1.0,
     popsize: int | None = None,
     progress: bool = True,
+    checkpoint: Path | None = None,
 ) -> dict[str, Any]:
-    """CMA-ES over θ for ``budget`` evaluations; the worst (smallest min λ) candidate found."""
+    """CMA-ES over θ for ``budget`` evaluations; the worst (smallest min λ) candidate found.
+    ``checkpoint``: after every generation the search so far is written there (JSON + CSV),
+    so a long search stopped early still leaves its worst track."""
     import cma
     from tqdm import tqdm
 
@@ -204,6 +215,7 @@ def falsify(
     if popsize is not None:
         opts["popsize"] = popsize
     es = cma.CMAEvolutionStrategy(x0, sigma0, opts)
+    t0 = time.perf_counter()
     best: dict[str, Any] = {"objective": math.inf}
     history: list[float] = []
     evals = 0
@@ -229,6 +241,8 @@ def falsify(
             history.append(float(best["objective"]))
             bar.update(len(xs))
             bar.set_postfix(min_lambda=f"{best['objective']:.3f}")
+            if checkpoint is not None:
+                _write_checkpoint(checkpoint, spec, best, evals, history, time.perf_counter() - t0)
             if len(xs) == es.popsize:
                 es.tell(xs, fs)
             else:
@@ -238,6 +252,34 @@ def falsify(
         if pool is not None:
             pool.shutdown()
     return {"best": best, "evaluations": evals, "history_best_m": history}
+
+
+def _write_checkpoint(
+    out: Path, spec: EvalSpec, best: dict[str, Any], evals: int, history: list[float], wall_s: float
+) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    summary = {
+        "mode": spec.mode,
+        "source": spec.source,
+        "d_min_m": spec.d_min_m,
+        "evaluations": evals,
+        "wall_s": wall_s,
+        "worst_min_distance_m": best.get("objective"),
+        "worst_theta": best.get("theta"),
+        "worst_metrics": best.get("metrics"),
+        "history_best_m": history,
+        "complete": False,
+    }
+    (out / "falsify_checkpoint.json").write_text(json.dumps(summary, indent=2, default=str))
+    if best.get("theta") is not None:
+        _write_track(out / "worst_track.csv", best["theta"], spec)
+
+
+def _write_track(path: Path, theta: Sequence[float], spec: EvalSpec) -> None:
+    traj = build_track(theta, spec.bounds, duration_s=spec.duration_s)
+    t = np.arange(0.0, traj.duration_s + 1e-9, 0.01)
+    p = np.array([traj.sample(float(x)).position_ned_m for x in t])
+    trajectories.write_track_csv(path, t, p)
 
 
 def _write_outputs(out: Path, spec: EvalSpec, result: dict[str, Any], wall_s: float) -> None:
@@ -265,14 +307,12 @@ def _write_outputs(out: Path, spec: EvalSpec, result: dict[str, Any], wall_s: fl
         "worst_metrics": best.get("metrics"),
         "history_best_m": result["history_best_m"],
         "track_csv": "worst_track.csv",
+        "complete": True,
     }
     theta = best.get("theta")
     if theta is not None:
         traj = build_track(theta, spec.bounds, duration_s=spec.duration_s)
-        t = np.arange(0.0, traj.duration_s + 1e-9, 0.01)
-        samples = [traj.sample(float(x)) for x in t]
-        p = np.array([s.position_ned_m for s in samples])
-        trajectories.write_track_csv(out / "worst_track.csv", t, p)
+        _write_track(out / "worst_track.csv", theta, spec)
         r = run_scenario(
             "replay",
             source=spec.source,
@@ -289,7 +329,9 @@ def _write_outputs(out: Path, spec: EvalSpec, result: dict[str, Any], wall_s: fl
         ax[0].set_xlabel("t (s)")
         ax[0].set_ylabel("distance (m)")
         ax[0].legend()
-        ax[0].set_title(f"worst track: {spec.mode}/{spec.source}, min {r.metrics['min_distance']:.2f} m")
+        ax[0].set_title(
+            f"worst track: {spec.mode}/{spec.source}, min {r.metrics['min_distance']:.2f} m"
+        )
         ax[1].plot(r.target_position_ned_m[:, 1], -r.target_position_ned_m[:, 2], label="target")
         ax[1].plot(r.follower_position_ned_m[:, 1], -r.follower_position_ned_m[:, 2],
                    label="follower")
@@ -360,6 +402,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         sigma0=args.sigma0,
         popsize=args.popsize,
         progress=not args.no_progress,
+        checkpoint=out,
     )
     wall_s = time.perf_counter() - t0
     _write_outputs(out, spec, result, wall_s)

@@ -98,6 +98,7 @@ from typing import Literal
 
 import numpy as np
 import piqp
+from numba import njit
 
 # The one configuration (its defaults and validation): services/safety_filter/config.py.
 from services.safety_filter.config import FilterConfig, FilterMode, LimitShape  # noqa: F401 (re-exported)
@@ -322,32 +323,6 @@ def robust_terms(
     b_brake = _robust_b(config, n, follower_velocity_ned_mps, h, closing, accel_err)
     b_aware = float(n @ other_velocity_ned_mps) + config.alpha_per_s * (lam - d_min_m)
     return n, RobustTerms(margin, closing, phi, h, b_brake, b_aware), coincident
-
-
-def _robust_barrier_row(
-    config: FilterConfig,
-    name: str,
-    follower_ned_m: np.ndarray,
-    follower_velocity_ned_mps: np.ndarray,
-    other_ned_m: np.ndarray,
-    other_velocity_ned_mps: np.ndarray,
-    covariance: np.ndarray,
-    age_s: float,
-    d_min_m: float,
-) -> tuple[ConstraintRow, float, bool]:
-    n, t, coincident = robust_terms(
-        config,
-        follower_ned_m,
-        follower_velocity_ned_mps,
-        other_ned_m,
-        other_velocity_ned_mps,
-        covariance,
-        age_s,
-        d_min_m,
-    )
-    b = min(t.b_brake_mps, t.b_aware_mps)
-    h = float(np.linalg.norm(other_ned_m - follower_ned_m)) - d_min_m
-    return ConstraintRow(name=f"cbf:{name}", a=n, b=b, kind="barrier"), h, coincident
 
 
 # --------------------------------------------------------------------------- robust: backup
@@ -656,6 +631,131 @@ class _Plan:
         return out, vs[:, -1, :]
 
 
+# The certificate's arithmetic compiled (numba, as the vehicle model): the same closed forms
+# as ``_flow`` / ``_Plan.positions`` / ``_gap_to_sets`` (a unit test checks they agree), one
+# pass per (candidate, escape) pair without temporaries. ``cache=True``: compiled once.
+_JIT = njit(cache=True, nogil=True)
+
+
+@_JIT
+def _cert_kernel(
+    taus, n_h, x_hist, x_c0, v_c0, state_c0, phi_h, gam_h,
+    cands, backs,
+    K, a, s1, s2, cd, a_s, a_min, vxy, vup, vdn, t_c, t_b,
+    op, ov, om, oe, od,
+    acc_t, speed_t, rho, vel_err, grid_tol, floor_z, has_floor,
+    want, x_out, l_out, c_out, value, ti_out, veh_out,
+):  # pragma: no cover - compiled
+    P = cands.shape[0]
+    T = taus.shape[0]
+    V = op.shape[0]
+    for p in range(P):
+        uc = np.empty(3)
+        ub = np.empty(3)
+        for src, dst in ((cands, uc), (backs, ub)):
+            dst[0] = src[p, 0]
+            dst[1] = src[p, 1]
+            dst[2] = src[p, 2]
+            sxy = math.sqrt(dst[0] * dst[0] + dst[1] * dst[1])
+            if sxy > vxy:
+                dst[0] *= vxy / sxy
+                dst[1] *= vxy / sxy
+            dst[2] = min(max(dst[2], -vup), vdn)
+        xb = np.empty(3)
+        vb = np.empty(3)
+        ib = np.empty(3)
+        for ax in range(3):
+            for r in range(3):
+                s = gam_h[ax, r] * uc[ax]
+                for q in range(3):
+                    s += phi_h[ax, r, q] * state_c0[ax, q]
+                if r == 0:
+                    xb[ax] = s
+                elif r == 1:
+                    vb[ax] = s
+                else:
+                    ib[ax] = s
+        # saturated phase of the backup's first step
+        dem = np.empty(3)
+        dn = 0.0
+        for ax in range(3):
+            dem[ax] = K[ax] * (ub[ax] - vb[ax]) + ib[ax] - cd * vb[ax]
+            dn += dem[ax] * dem[ax]
+        dn = math.sqrt(dn)
+        t_sat = max(dn - a_s, 0.0) / (a_min * a_s)
+        best = math.inf
+        bt = 0
+        bv = 0
+        zmax = -math.inf
+        x = np.empty(3)
+        v_end = np.empty(3)
+        for k in range(T):
+            tau = taus[k]
+            if k < n_h:
+                for ax in range(3):
+                    x[ax] = x_hist[k, ax]
+            elif tau < t_b - 1e-12:
+                for ax in range(3):
+                    x[ax] = x_c0[ax] + v_c0[ax] * (tau - t_c)
+            else:
+                t = tau - t_b
+                ts = min(t, t_sat)
+                tl = max(t - t_sat, 0.0)
+                for ax in range(3):
+                    acc = dem[ax] * (a_s / dn) if dn > 1e-12 else 0.0
+                    x1 = xb[ax] + vb[ax] * ts + 0.5 * acc * ts * ts
+                    v1 = vb[ax] + acc * ts
+                    zv = v1 - ub[ax]
+                    zi = ib[ax] - cd * ub[ax]
+                    d = s2[ax] - s1[ax]
+                    c1 = ((a[ax] + s2[ax]) * zv - zi) / d
+                    c2 = (zi - (a[ax] + s1[ax]) * zv) / d
+                    e1 = math.exp(s1[ax] * tl)
+                    e2 = math.exp(s2[ax] * tl)
+                    x[ax] = x1 + ub[ax] * tl + c1 * (e1 - 1.0) / s1[ax] + c2 * (e2 - 1.0) / s2[ax]
+                    v_end[ax] = ub[ax] + c1 * e1 + c2 * e2
+            if want:
+                for ax in range(3):
+                    x_out[p, k, ax] = x[ax]
+            zmax = max(zmax, x[2])
+            for o in range(V):
+                d1 = 0.0
+                d2 = 0.0
+                for ax in range(3):
+                    c = op[o, ax] + ov[o, ax] * tau - x[ax]
+                    d1 += c * c
+                    e = op[o, ax] - x[ax]
+                    d2 += e * e
+                l1 = math.sqrt(d1) - (om[o] + oe[o] * tau + 0.5 * acc_t * tau * tau)
+                l2 = math.sqrt(d2) - (om[o] + speed_t * tau)
+                use2 = l2 > l1
+                gap = (l2 if use2 else l1) - rho[k] - od[o] - grid_tol
+                if want:
+                    l_out[p, o, k] = gap
+                    for ax in range(3):
+                        c_out[p, o, k, ax] = op[o, ax] + (0.0 if use2 else ov[o, ax] * tau)
+                if gap < best:
+                    best = gap
+                    bt = k
+                    bv = o
+        ok = True
+        for o in range(V):
+            dd = 0.0
+            for ax in range(3):
+                dd += (x[ax] - op[o, ax]) ** 2
+            dd = max(math.sqrt(dd), 1e-9)
+            along = 0.0
+            for ax in range(3):
+                along += (x[ax] - op[o, ax]) / dd * v_end[ax]
+            if along < vel_err + speed_t + 1e-3:
+                ok = False
+        if has_floor and (zmax > floor_z or ub[2] > 1e-9):
+            ok = False
+        value[p] = best if ok else -math.inf
+        ti_out[p] = bt
+        veh_out[p] = bv
+
+
 def _others_for_backup(config: FilterConfig, inputs: FilterInputs) -> list[_Other]:
     """Target first, then obstacles, with their margins (the covariance's largest σ)."""
     a_t = config.a_target_max_mps2
@@ -732,29 +832,66 @@ def backup_certificate(
     u_cand: np.ndarray,
     u_backup: np.ndarray,
     floor_z_ned_m: float | None,
-) -> tuple[BackupCertificate, np.ndarray]:
+    *,
+    detail: bool = False,
+) -> tuple[BackupCertificate, tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
     """Certificate value per (candidate, backup) pair; −inf where the backup is not safe for
-    ever (too slow to outrun the target, or descending into the altitude floor)."""
-    x_f, v_end = plan.positions(u_cand, u_backup)
-    L, _, centres = _gap_to_sets(config, plan, others, x_f)  # (P, V, T)
+    ever (too slow to outrun the target, or descending into the altitude floor). ``detail``:
+    also the plan's positions (P, T, 3), the gaps L (P, V, T) and the sets' centres."""
+    c = config
     P = u_cand.shape[0]
-    flat = L.reshape(P, -1)
-    idx = np.argmin(flat, axis=1)
-    value = flat[np.arange(P), idx]
     T = plan.taus.shape[0]
-    veh, ti = np.divmod(idx, T)
-    # Beyond the horizon: the backup must open the gap to every speed-bounded ball.
-    x_end = x_f[:, -1, :]
-    slack_v = plan.vel_err + config.v_target_max_mps + 1e-3
-    ok = np.ones(P, dtype=bool)
+    V = len(others)
+    K, a, s1, s2 = _loop_modes(c)
+    op = np.array([o.position_ned_m for o in others], dtype=float)
+    ov = np.array([o.velocity_ned_mps for o in others], dtype=float)
+    om = np.array([o.margin_m for o in others], dtype=float)
+    oe = np.array([o.vel_err_mps for o in others], dtype=float)
+    od = np.array([o.d_min_m for o in others], dtype=float)
+    x_out = np.empty((P, T, 3) if detail else (1, 1, 3))
+    l_out = np.empty((P, V, T) if detail else (1, 1, 1))
+    c_out = np.empty((P, V, T, 3) if detail else (1, 1, 1, 3))
+    value = np.empty(P)
+    ti = np.empty(P, dtype=np.int64)
+    veh = np.empty(P, dtype=np.int64)
+    _cert_kernel(
+        plan.taus, plan.x_hist.shape[0], plan.x_hist, plan.x_c0, plan.v_c0, plan.state_c0,
+        plan._phi_h, plan._gam_h,
+        np.ascontiguousarray(u_cand, dtype=float), np.ascontiguousarray(u_backup, dtype=float),
+        K, a, s1, s2, float(c.follower_drag_per_s), float(c.follower_accel_max_mps2),
+        float(np.min(a)), float(c.v_xy_max_mps), float(c.v_z_up_max_mps),
+        float(c.v_z_dn_max_mps), float(plan.t_c), float(plan.t_b),
+        op, ov, om, oe, od,
+        float(c.a_target_max_mps2), float(c.v_target_max_mps), plan.rho, float(plan.vel_err),
+        _GRID_TOL_M, 0.0 if floor_z_ned_m is None else float(floor_z_ned_m),
+        floor_z_ned_m is not None,
+        detail, x_out, l_out, c_out, value, ti, veh,
+    )
+    cert = BackupCertificate(value, plan.taus[ti], veh)
+    return cert, ((x_out, l_out, c_out) if detail else None)
+
+
+def backup_certificate_reference(
+    config: FilterConfig,
+    plan: _Plan,
+    others: Sequence[_Other],
+    u_cand: np.ndarray,
+    u_backup: np.ndarray,
+    floor_z_ned_m: float | None,
+) -> np.ndarray:
+    """The same certificate in plain numpy (slow; the kernel's cross-check in the tests)."""
+    x_f, v_end = plan.positions(u_cand, u_backup)
+    L, _, _ = _gap_to_sets(config, plan, others, x_f)
+    value = L.reshape(u_cand.shape[0], -1).min(axis=1)
+    ok = np.ones(u_cand.shape[0], dtype=bool)
     for o in others:
-        away = x_end - o.position_ned_m
+        away = x_f[:, -1, :] - o.position_ned_m
         unit = away / np.maximum(np.linalg.norm(away, axis=-1), 1e-9)[:, None]
-        ok &= np.einsum("pi,pi->p", unit, v_end) >= slack_v
+        ok &= np.einsum("pi,pi->p", unit, v_end) >= plan.vel_err + config.v_target_max_mps + 1e-3
     if floor_z_ned_m is not None:
-        ok &= (np.max(x_f[:, :, 2], axis=1) <= floor_z_ned_m) & (u_backup[:, 2] <= 1e-9)
-    value = np.where(ok, value, -np.inf)
-    return BackupCertificate(value, plan.taus[ti], veh), (x_f, L, centres)
+        ub_z = _clamp_setpoint(config, u_backup)[:, 2]
+        ok &= (np.max(x_f[:, :, 2], axis=1) <= floor_z_ned_m) & (ub_z <= 1e-9)
+    return np.where(ok, value, -np.inf)
 
 
 _FD_STEP_MPS = 0.1  # finite-difference step for the rows' sensitivity to u
@@ -774,9 +911,11 @@ def certificate_and_rows(
     the rows' side keeps the bound up to the plan's curvature in u; the filter re-checks the
     certificate itself on what it returns. Sensitivity: one finite difference per axis."""
     cands = np.vstack([u0[None, :], u0[None, :] + _FD_STEP_MPS * np.eye(3)])
-    cert, (x_f, L, centres) = backup_certificate(
-        config, plan, others, cands, np.tile(u_backup, (4, 1)), floor_z_ned_m
+    cert, detail = backup_certificate(
+        config, plan, others, cands, np.tile(u_backup, (4, 1)), floor_z_ned_m, detail=True
     )
+    assert detail is not None
+    x_f, L, centres = detail
     rows: list[ConstraintRow] = []
     for k, o in enumerate(others):
         ti = int(np.argmin(L[0, k]))
@@ -833,6 +972,37 @@ def safety_plane_rows(
     return rows
 
 
+def _backup_rows_detail(
+    config: FilterConfig,
+    inputs: FilterInputs,
+    pf: np.ndarray,
+    vf: np.ndarray,
+    u_des: np.ndarray,
+    history: Sequence[np.ndarray] = (),
+) -> tuple[list[ConstraintRow], float, bool]:
+    """Robust rows of a filter with no past (``history`` empty): the certificate's rows at
+    u_des for the escape that certifies u_des best (else the best escape), then the planes."""
+    others = _others_for_backup(config, inputs)
+    r = others[0].position_ned_m - pf
+    lam = float(np.linalg.norm(r))
+    coincident = lam < config.coincident_tol_m
+    n = _COINCIDENT_N_NED.copy() if coincident else r / lam
+    floor_z = None if config.altitude_floor_m is None else -float(config.altitude_floor_m)
+    plan = _Plan(config, pf, vf, history)
+    dirs = _directions(n)
+    ub = dirs * _max_speed_along(config, dirs)[:, None]
+    cert, _ = backup_certificate(
+        config, plan, others, np.tile(u_des, (ub.shape[0], 1)), ub, floor_z
+    )
+    v = cert.value_m
+    if not np.any(np.isfinite(v)):
+        v = backup_certificate(config, plan, others, ub, ub, floor_z)[0].value_m
+    j = int(np.argmax(np.where(np.isfinite(v), v, -1e9)))
+    _, rows = certificate_and_rows(config, plan, others, u_des, ub[j], floor_z)
+    rows.extend(safety_plane_rows(config, pf, vf))
+    return rows, lam - config.d_min_m, coincident
+
+
 def _barrier_rows_detail(
     config: FilterConfig, inputs: FilterInputs
 ) -> tuple[list[ConstraintRow], float, bool]:
@@ -850,40 +1020,18 @@ def _barrier_rows_detail(
         raise ValueError("robust mode needs the follower velocity")
     if robust:
         assert vf is not None
-        row, h_target, coincident = _robust_barrier_row(
-            config,
-            "target",
-            pf,
-            vf,
-            pt,
-            vt,
-            _cov6(getattr(inputs, "target_covariance", None)),
-            _age(getattr(inputs, "target_age_s", 0.0)),
-            config.d_min_m,
-        )
-    else:
-        row, h_target, coincident = _barrier_row(config, "target", pf, pt, vt, config.d_min_m)
+        u_des = _vec3(inputs.u_des_ned_mps)
+        if u_des is None:
+            raise ValueError("u_des must be a finite 3-vector")
+        return _backup_rows_detail(config, inputs, pf, vf, u_des)
+    row, h_target, coincident = _barrier_row(config, "target", pf, pt, vt, config.d_min_m)
     rows = [row]
     for obs in inputs.obstacles:
         po, vo = _vec3(obs.position_ned_m), _vec3(obs.velocity_ned_mps)
         if po is None or vo is None:
             raise ValueError(f"obstacle {obs.name!r} position/velocity must be finite 3-vectors")
         d_min = config.d_min_m if obs.d_min_m is None else obs.d_min_m
-        if robust:
-            assert vf is not None
-            row, _, c = _robust_barrier_row(
-                config,
-                obs.name,
-                pf,
-                vf,
-                po,
-                vo,
-                _cov6(getattr(obs, "covariance", None)),
-                _age(getattr(obs, "age_s", 0.0)),
-                d_min,
-            )
-        else:
-            row, _, c = _barrier_row(config, obs.name, pf, po, vo, d_min)
+        row, _, c = _barrier_row(config, obs.name, pf, po, vo, d_min)
         rows.append(row)
         coincident = coincident or c
     rows.extend(safety_plane_rows(config, pf, vf))

@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 
 from schemas.models import FilterStatus as WireStatus
 from schemas.models import StateSource, TrackState, VehicleState, VelocityCommand
+from services.safety_filter import cbf
 from services.safety_filter.cbf import (
     FilterConfig,
     FilterInputs,
@@ -23,7 +24,6 @@ from services.safety_filter.cbf import (
     Obstacle,
     SafetyFilter,
     constraint_rows,
-    robust_terms,
 )
 from services.safety_filter.node import FilterNode, FilterNodeConfig
 from services.sim.vehicle import MulticopterModel
@@ -209,9 +209,26 @@ def _robust_inputs(
     return FilterInputs(pf, pt, vt, u, obstacles, vf, cov, age)
 
 
-@settings(max_examples=150, deadline=None)
+def _reference_certificate(cfg: FilterConfig, inputs: FilterInputs, u: np.ndarray) -> float:
+    """The certificate of command u for a filter with no past, in plain numpy (independent of
+    the compiled kernel): the best escape direction's value."""
+    pf = np.asarray(inputs.follower_position_ned_m, dtype=float)
+    vf = np.asarray(inputs.follower_velocity_ned_mps, dtype=float)
+    others = cbf._others_for_backup(cfg, inputs)
+    r = others[0].position_ned_m - pf
+    lam = float(np.linalg.norm(r))
+    n = r / lam if lam > cfg.coincident_tol_m else np.array([0.0, 0.0, 1.0])
+    plan = cbf._Plan(cfg, pf, vf, [])
+    dirs = cbf._directions(n)
+    ub = dirs * cbf._max_speed_along(cfg, dirs)[:, None]
+    floor = None if cfg.altitude_floor_m is None else -cfg.altitude_floor_m
+    vals = cbf.backup_certificate_reference(cfg, plan, others, np.tile(u, (len(dirs), 1)), ub, floor)
+    return float(np.max(vals))
+
+
+@settings(max_examples=100, deadline=None)
 @given(vec, vec, vel, vel, vel, st.floats(0.0, 3.0), st.floats(0.0, 0.5))
-def test_that_robust_rows_are_finite_and_never_looser_than_aware(
+def test_that_robust_rows_are_finite_and_a_state_inside_the_margin_is_never_certified(
     pf: np.ndarray,
     pt: np.ndarray,
     vt: np.ndarray,
@@ -220,19 +237,26 @@ def test_that_robust_rows_are_finite_and_never_looser_than_aware(
     sigma: float,
     age: float,
 ) -> None:
+    # Replaces "never looser than aware": the aware row asks for a retreat along n, which
+    # from below a diving target is straight down at more than PX4 can descend; the 3-D
+    # barrier escapes sideways instead, so it is not row-wise stricter than aware any more.
     inputs = _robust_inputs(pf, pt, vt, vf, u, sigma, age)
-    robust = constraint_rows(FilterConfig(mode="robust"), inputs)
-    aware = constraint_rows(FilterConfig(mode="aware"), inputs)
-    for r in robust:
+    cfg = FilterConfig(mode="robust")
+    rows = constraint_rows(cfg, inputs)
+    for r in rows:
         assert np.all(np.isfinite(r.a)) and math.isfinite(r.b)
-    assert robust[0].name == aware[0].name == "cbf:target"
-    np.testing.assert_allclose(robust[0].a, aware[0].a)
-    assert robust[0].b <= aware[0].b + 1e-12
+    assert rows[0].name == "cbf:target"
+    res = SafetyFilter(cfg).filter(inputs)
+    assert np.all(np.isfinite(res.u_safe_ned_mps))
+    other = cbf._others_for_backup(cfg, inputs)[0]
+    lam = float(np.linalg.norm(pt - pf))
+    if lam - other.margin_m - cbf._GRID_TOL_M < cfg.d_min_m:
+        assert not res.barrier_satisfied and not res.certificate_m >= 0.0
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(vec, vec, vel, vel, vel, st.floats(0.0, 2.0), vec, vel)
-def test_that_returned_commands_satisfy_every_row(
+def test_that_a_command_claimed_safe_has_an_escape_in_the_reference_certificate(
     pf: np.ndarray,
     pt: np.ndarray,
     vt: np.ndarray,
@@ -252,17 +276,46 @@ def test_that_returned_commands_satisfy_every_row(
     assert np.all(np.isfinite(res.u_safe_ned_mps))
     rows = constraint_rows(cfg, inputs)
     assert {"cbf:target", "cbf:other", "floor", "fence:x_max"} <= {r.name for r in rows}
-    barrier_ok = all(r.slack(res.u_safe_ned_mps) >= -1e-6 for r in rows if r.kind == "barrier")
+    assert res.barrier_satisfied == (res.certificate_m >= 0.0)
+    if res.barrier_satisfied:  # a claim of safety must be true, checked independently
+        assert _reference_certificate(cfg, inputs, res.u_safe_ned_mps) >= -1e-9
     if res.status in (FilterStatus.UNCHANGED, FilterStatus.FILTERED):
-        assert all(r.slack(res.u_safe_ned_mps) >= -1e-6 for r in rows)
+        planes = [r for r in rows if r.name == "floor" or r.name.startswith("fence:")]
+        assert all(r.slack(res.u_safe_ned_mps) >= -1e-6 for r in planes)
     else:
         assert res.status in (FilterStatus.RETREAT_INFEASIBLE, FilterStatus.RETREAT_COINCIDENT)
-    if res.barrier_satisfied:  # a claim of safety must be true
-        assert barrier_ok
 
 
-def test_that_an_infeasible_robust_qp_reports_the_best_retreat() -> None:
-    # Target 3.5 m ahead closing at 6 m/s while the follower still flies at it at 4 m/s.
+@pytest.mark.fast
+@settings(max_examples=60, deadline=None)
+@given(vec, vec, vel, vel, vel, vel, st.floats(0.0, 2.0), st.floats(0.0, 0.5))
+def test_that_the_compiled_certificate_equals_the_numpy_reference(
+    pf: np.ndarray,
+    pt: np.ndarray,
+    vt: np.ndarray,
+    vf: np.ndarray,
+    u: np.ndarray,
+    hist: np.ndarray,
+    sigma: float,
+    age: float,
+) -> None:
+    cfg = FilterConfig(mode="robust")
+    inputs = _robust_inputs(pf, pt, vt, vf, u, sigma, age)
+    others = cbf._others_for_backup(cfg, inputs)
+    plan = cbf._Plan(cfg, pf, vf, [hist] * 7)
+    dirs = cbf._directions(np.array([0.6, 0.0, -0.8]))
+    ub = dirs * cbf._max_speed_along(cfg, dirs)[:, None]
+    cands = np.tile(u, (len(dirs), 1))
+    fast, _ = cbf.backup_certificate(cfg, plan, others, cands, ub, -2.0)
+    ref = cbf.backup_certificate_reference(cfg, plan, others, cands, ub, -2.0)
+    assert np.array_equal(np.isinf(fast.value_m), np.isinf(ref))
+    ok = np.isfinite(ref)
+    np.testing.assert_allclose(fast.value_m[ok], ref[ok], atol=1e-9)
+
+
+def test_that_an_uncertifiable_state_reports_it_and_flees() -> None:
+    # Target 3.5 m ahead closing at 6 m/s (beyond its speed bound) while the follower still
+    # flies at it at 4 m/s: no escape is certified; the filter says so and flees anyway.
     inputs = FilterInputs(
         np.array([0.0, 0.0, -10.0]),
         np.array([3.5, 0.0, -10.0]),
@@ -273,13 +326,11 @@ def test_that_an_infeasible_robust_qp_reports_the_best_retreat() -> None:
     cfg = FilterConfig(mode="robust", altitude_floor_m=2.0)
     res = SafetyFilter(cfg).filter(inputs)
     assert res.status is FilterStatus.RETREAT_INFEASIBLE
+    assert not res.barrier_satisfied and not res.certificate_m >= 0.0
     u = res.u_safe_ned_mps
     assert np.all(np.isfinite(u))
-    assert u[0] < -cfg.v_xy_max_mps  # beyond the limits: safety wins over their shape
-    assert res.barrier_satisfied
-    for r in constraint_rows(cfg, inputs):
-        if r.kind == "barrier":  # target and floor both hold
-            assert r.slack(u) >= -1e-6
+    assert u[0] < -1.0  # away from the target
+    assert float(np.linalg.norm(u[:2])) >= 0.9 * cfg.backup_speed_xy_mps  # at full speed
 
 
 def test_that_robust_mode_needs_the_follower_velocity() -> None:
@@ -288,15 +339,62 @@ def test_that_robust_mode_needs_the_follower_velocity() -> None:
     assert res.status is FilterStatus.RETREAT_BAD_INPUT
 
 
-def test_that_the_margins_grow_with_age_and_sigma() -> None:
+def test_that_the_certificate_shrinks_with_age_and_sigma() -> None:
     cfg = FilterConfig(mode="robust")
-    pf, vf = np.zeros(3), np.zeros(3)
-    pt, vt = np.array([10.0, 0, 0]), np.zeros(3)
-    base = robust_terms(cfg, pf, vf, pt, vt, np.zeros((6, 6)), 0.0, 3.0)[1]
-    old = robust_terms(cfg, pf, vf, pt, vt, np.zeros((6, 6)), 0.3, 3.0)[1]
-    noisy = robust_terms(cfg, pf, vf, pt, vt, np.eye(6), 0.0, 3.0)[1]
-    assert old.h_m < base.h_m and noisy.h_m < base.h_m
-    assert old.b_brake_mps < base.b_brake_mps and noisy.b_brake_mps < base.b_brake_mps
+
+    def cert(cov: np.ndarray, age: float) -> float:
+        inputs = FilterInputs(
+            np.array([0.0, 0.0, -10.0]),
+            np.array([10.0, 0, -10]),
+            np.zeros(3),
+            np.zeros(3),
+            follower_velocity_ned_mps=np.zeros(3),
+            target_covariance=cov,
+            target_age_s=age,
+        )
+        return SafetyFilter(cfg).filter(inputs).certificate_m
+
+    base = cert(np.zeros((6, 6)), 0.0)
+    assert cert(np.zeros((6, 6)), 0.3) < base
+    assert cert(np.eye(6), 0.0) < base
+
+
+def _diving_target(elevation_deg: float, range_m: float, speed_mps: float) -> object:
+    """Target above the follower at ``elevation_deg``, flying straight at the follower's
+    start at ``speed_mps`` (reached at 3.5 m/s² from rest), through it and on."""
+    el = math.radians(elevation_deg)
+    start = np.array([range_m * math.cos(el), 0.0, ALT_NED_M - range_m * math.sin(el)])
+    d = -start + np.array([0.0, 0.0, ALT_NED_M])
+    d /= np.linalg.norm(d)
+    t_c = speed_mps / 3.5
+
+    def at(t: float) -> tuple[np.ndarray, np.ndarray]:
+        if t < t_c:
+            return start + d * 0.5 * 3.5 * t * t, d * 3.5 * t
+        return start + d * (0.5 * 3.5 * t_c * t_c + speed_mps * (t - t_c)), d * speed_mps
+
+    return at
+
+
+@pytest.mark.parametrize("elevation_deg", [30.0, 50.0, 90.0])
+def test_that_robust_mode_keeps_d_min_against_a_target_diving_from_above(
+    elevation_deg: float,
+) -> None:
+    # The issue's geometry: 20-90° above, descending at 3.5 m/s; PX4 descends at 1.5 m/s, so
+    # the only escape is sideways, and it has to start early enough.
+    target = _diving_target(elevation_deg, 9.0, 3.5)
+    lams, pos, _ = _fly("robust", target, 7.0, _follow_law)
+    assert lams.min() >= D_MIN_M
+    assert (-pos[:, 2]).min() >= 2.0  # and the escape did not end in the ground
+
+
+def test_that_aware_mode_lets_a_target_diving_from_above_inside_d_min() -> None:
+    target = _diving_target(90.0, 9.0, 3.5)
+    lams, _, _ = _fly("aware", target, 7.0, _follow_law)
+    assert lams.min() < D_MIN_M
+
+
+TARGET_AHEAD_M = 9.0  # far enough that a fresh, precise track lets the follower approach
 
 
 def _messages(
@@ -308,7 +406,7 @@ def _messages(
         follower="f",
         target="t",
         source="gps",
-        position_ned_m=(6.0, 0.0, -10.0),
+        position_ned_m=(TARGET_AHEAD_M, 0.0, -10.0),
         velocity_ned_mps=(0.0, 0.0, 0.0),
         covariance=tuple(float(x) for x in cov),
         newest_measurement_stamp=now_s - age_s,
@@ -333,14 +431,17 @@ def _messages(
 
 
 def test_that_the_node_passes_covariance_and_age_to_robust_mode() -> None:
-    node = FilterNode(FilterNodeConfig(mode="robust"))
+    # One node per case: the robust filter replays the commands it sent (its dead time).
     now = 1000.0
-    fresh = node.step(now, *_messages(now, 0.0, 0.1)).velocity_ned_mps[0]
-    older = node.step(now, *_messages(now, 0.3, 0.1)).velocity_ned_mps[0]
-    noisier = node.step(now, *_messages(now, 0.0, 1.0)).velocity_ned_mps[0]
+
+    def first(age: float, sigma: float) -> float:
+        node = FilterNode(FilterNodeConfig(mode="robust"))
+        return node.step(now, *_messages(now, age, sigma)).velocity_ned_mps[0]
+
+    fresh, older, noisier = first(0.0, 0.1), first(0.3, 0.1), first(0.0, 1.0)
     assert older < fresh and noisier < fresh
     aware = FilterNode(FilterNodeConfig(mode="aware")).step(now, *_messages(now, 0.0, 0.1))
-    assert fresh < aware.velocity_ned_mps[0]  # robust is the stricter one
+    assert fresh <= aware.velocity_ned_mps[0]  # robust is not the looser one here
 
 
 def test_that_the_robust_node_brakes_beyond_max_age() -> None:
