@@ -79,9 +79,12 @@ def _statuses(path: Path) -> dict[str, dict[str, int]]:
     last: dict[str, dict[str, int]] = {}
     if not path.is_file():
         return last
-    for rec in read_recording(path):
-        if isinstance(rec.message, ServiceStatus):
-            last[rec.message.service] = dict(rec.message.counters)
+    try:
+        for rec in read_recording(path):
+            if isinstance(rec.message, ServiceStatus):
+                last[rec.message.service] = dict(rec.message.counters)
+    except Exception as exc:  # e.g. a recording from another schema version: keep the rest
+        last["_error"] = {f"{type(exc).__name__}: {str(exc)[:200]}": 1}
     return last
 
 
