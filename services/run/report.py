@@ -570,11 +570,11 @@ body { font-family: system-ui, sans-serif; margin: 1.5em 2em; max-width: 1150px;
 .sub { color: #555; margin: 0.2em 0 1em 0; }
 table { border-collapse: collapse; margin-bottom: 1em; }
 th, td { border: 1px solid #ccc; padding: 3px 8px; text-align: left; vertical-align: top; }
-td.num { text-align: right; font-variant-numeric: tabular-nums; white-space: nowrap; }
+td.num { text-align: right; font-variant-numeric: tabular-nums; }
+#figures { width: 100%; table-layout: fixed; } #figures td { overflow-wrap: break-word; }
 tr.group th { background: #f3f3f3; font-size: 1.05em; }
 td.note, p.note { color: #666; font-size: 0.9em; }
 td.prev { color: #666; }
-#figures td:first-child { min-width: 19em; }
 figure { display: inline-block; margin: 0.4em; vertical-align: top; max-width: 540px; }
 img { max-width: 530px; } figcaption { font-size: 0.9em; color: #555; }
 code { background: #f3f3f3; padding: 0 3px; }
@@ -644,7 +644,9 @@ def render_html(title: str, images: Sequence[str], metrics: Mapping[str, Any],
 <p id="verdict" class="verdict {cls}">{_e(v.headline)}</p>
 <p class="sub">{_e(title)}{" · " if sub else ""}{_e("; ".join(sub))}</p>
 <h2>Figures</h2>
-<table id="figures"><tr><th>quantity</th><th>ours</th><th>previous run</th><th>paper</th>
+<table id="figures"><colgroup><col style="width:24%"><col style="width:17%">
+<col style="width:15%"><col style="width:8%"><col style="width:11%"><col style="width:25%">
+</colgroup><tr><th>quantity</th><th>ours</th><th>previous run</th><th>paper</th>
 <th>unit</th><th>note</th></tr>{"".join(rows)}</table>
 <p class="note" id="previous">{_e(prev_line or "No previous run in this folder.")}</p>
 <p class="note">Paper: the CBF-QP following paper's Section VI (d = 3 m); Table I is the
