@@ -695,7 +695,11 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
     checked = violated = 0
     worst = -float("inf")
     replay = CommandReplay(row_config) if row_config is not None else None
+    last_seq = -1
     for c in commands:
+        if row_config is not None and c.seq < last_seq:  # a restarted filter: a fresh core
+            replay = CommandReplay(row_config)
+        last_seq = c.seq
         tr, st = tracks.get(c.track_seq or -1), telemetry.get(c.state_seq or -1)
         if tr is None or st is None or row_config is None or replay is None:
             continue
