@@ -9,8 +9,8 @@ that starts or ends mid-flight holds that state).
 Geometry: altitude 10 m (z = -10); the follower starts at (0, 0, -10) and the target 5 m north
 of it at (5, 0, -10).
 
-* ``forward``: accelerates north to 4 m/s, cruises, brakes hard to a stop at 4.5 s, hovers.
-* ``backward``: hovers 2 s, then flies straight at the follower (-north) at 2.5 m/s, stops.
+* ``forward``: accelerates north to 4 m/s, brakes hard to a stop at 4.5 s, hovers.
+* ``backward``: hovers 1.8 s, then flies straight at the follower (-north) at 2.5 m/s, stops.
 * ``turns``: six legs at 3 m/s with sharp (up to 150°) turns, some heading back toward the
   follower; the velocity vector is blended through each corner (bounded acceleration).
 * ``erratic``: seeded random velocity targets tracked through a jerk-limited acceleration,
@@ -175,21 +175,37 @@ def _ramps_through(
     return ramps
 
 
+# Every built-in scenario stays inside the robust filter's default target bounds (4 m/s,
+# 3.5 m/s², 10 m/s³), so that the product's own runs are inside what it claims to be safe for.
+# (A cosine blend of Δv over T s peaks at π|Δv|/(2T) m/s² and π²|Δv|/(2T²) m/s³.)
+_FORWARD_ACCEL_S = 2.0  # 4 m/s in 2 s: 3.14 m/s², 4.9 m/s³
+_FORWARD_BRAKE_S = 1.85  # 4 m/s to rest in 1.85 s: 3.40 m/s², 5.8 m/s³ (harder than speeding up)
+_BACKWARD_RAMP_S = 1.2  # 2.5 m/s in 1.2 s: 3.27 m/s², 8.6 m/s³
+
+
 def _forward(*, cruise_speed_mps: float = 4.0, stop_time_s: float = 4.5) -> RampTrajectory:
-    # Accelerate 0.5-2.0 s, cruise, brake hard in the last second before ``stop_time_s``.
-    if stop_time_s < 3.0:
-        raise ValueError("forward: stop_time_s must be >= 3 s")
+    # Accelerate from 0.5 s, cruise briefly, brake hard to rest at ``stop_time_s``.
+    if stop_time_s < 0.5 + _FORWARD_ACCEL_S + _FORWARD_BRAKE_S:
+        raise ValueError(
+            f"forward: stop_time_s must be >= {0.5 + _FORWARD_ACCEL_S + _FORWARD_BRAKE_S} s"
+        )
     v = (cruise_speed_mps, 0.0, 0.0)
-    keys = [(0.5, 1.5, v), (stop_time_s - 1.0, 1.0, (0.0, 0.0, 0.0))]
+    keys = [
+        (0.5, _FORWARD_ACCEL_S, v),
+        (stop_time_s - _FORWARD_BRAKE_S, _FORWARD_BRAKE_S, (0.0, 0.0, 0.0)),
+    ]
     return RampTrajectory("forward", TARGET_START_NED_M, _ramps_through(keys), 12.0)
 
 
 def _backward(
-    *, speed_mps: float = 2.5, hover_s: float = 2.0, run_s: float = 7.0
+    *, speed_mps: float = 2.5, hover_s: float = 1.8, run_s: float = 7.2
 ) -> RampTrajectory:
     # Hover, then fly at the follower's start (-north), straight through it, then stop.
     v = (-speed_mps, 0.0, 0.0)
-    keys = [(hover_s, 1.0, v), (hover_s + run_s, 1.0, (0.0, 0.0, 0.0))]
+    keys = [
+        (hover_s, _BACKWARD_RAMP_S, v),
+        (hover_s + run_s, _BACKWARD_RAMP_S, (0.0, 0.0, 0.0)),
+    ]
     return RampTrajectory("backward", TARGET_START_NED_M, _ramps_through(keys), 15.0)
 
 
@@ -204,7 +220,8 @@ _TURNS_LEGS: tuple[tuple[float, float], ...] = (
 )
 
 
-def _turns(*, speed_mps: float = 3.0, corner_s: float = 1.6) -> RampTrajectory:
+def _turns(*, speed_mps: float = 3.0, corner_s: float = 2.7) -> RampTrajectory:
+    # The 150° reversal changes velocity by 5.8 m/s: over 2.7 s that is 3.37 m/s², 3.9 m/s³.
     t = 1.0
     keys: list[tuple[float, float, tuple[float, float, float]]] = []
     for heading_deg, leg_s in _TURNS_LEGS:
@@ -212,7 +229,7 @@ def _turns(*, speed_mps: float = 3.0, corner_s: float = 1.6) -> RampTrajectory:
         keys.append((t, corner_s, (speed_mps * math.cos(h), speed_mps * math.sin(h), 0.0)))
         t += corner_s + leg_s
     keys.append((t, corner_s, (0.0, 0.0, 0.0)))
-    return RampTrajectory("turns", TARGET_START_NED_M, _ramps_through(keys), 25.0)
+    return RampTrajectory("turns", TARGET_START_NED_M, _ramps_through(keys), t + corner_s + 2.0)
 
 
 # --------------------------------------------------------------------- grid trajectories

@@ -111,7 +111,7 @@ def test_forward_brakes_to_a_stop_about_4_5_s() -> None:
     ts, _, v, a = _series(traj)
     speed = np.linalg.norm(v, axis=1)
     assert speed.max() >= 3.0
-    assert traj.sample(4.0).velocity_ned_mps[0] > 1.0  # still moving half a second before
+    assert traj.sample(4.0).velocity_ned_mps[0] > 0.5  # still moving half a second before
     stopped = ts[np.flatnonzero(speed > 1e-6)[-1]]
     assert 4.3 <= stopped <= 4.7
     assert np.all(v[:, 0] >= -1e-12)  # only ever moves north
@@ -152,7 +152,7 @@ def test_turns_has_several_sharp_turns_some_back_toward_the_follower() -> None:
         np.linalg.norm(follower - p, axis=1)
     )
     assert toward.sum() * 0.05 > 2.0  # seconds spent heading back toward the follower's start
-    assert 20.0 <= traj.duration_s <= 30.0
+    assert 20.0 <= traj.duration_s <= 35.0
 
 
 def test_replay_round_trips_a_csv(tmp_path: Path) -> None:
@@ -200,3 +200,14 @@ def test_factory_rejects_unknown_names_and_options() -> None:
         initial_follower_position_ned_m("loop-the-loop")
     with pytest.raises(TypeError):
         make_trajectory("forward", warp_factor=9)
+
+
+@pytest.mark.parametrize("name", ["forward", "backward", "turns", "erratic"])
+def test_that_every_built_in_scenario_is_inside_the_robust_filters_default_bounds(name: str) -> None:
+    from services.safety_filter.config import FilterConfig
+
+    cfg = FilterConfig()
+    b = make_trajectory(name).bounds
+    assert b.speed_mps <= cfg.v_target_max_mps + 1e-9, b
+    assert b.accel_mps2 <= cfg.a_target_max_mps2, b
+    assert b.jerk_mps3 <= cfg.j_target_max_mps3, b
