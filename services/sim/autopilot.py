@@ -18,7 +18,6 @@ import dataclasses
 import enum
 import logging
 import math
-import os
 import struct
 from collections import Counter, deque
 from collections.abc import Callable, Mapping
@@ -28,9 +27,24 @@ from typing import Any, ClassVar
 import numpy as np
 import pymap3d
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink2
-
+from services.mavlink_common import mavlink2
+from services.px4_modes import (
+    PX4_MAIN_ACRO,
+    PX4_MAIN_ALTCTL,
+    PX4_MAIN_AUTO,
+    PX4_MAIN_MANUAL,
+    PX4_MAIN_OFFBOARD,
+    PX4_MAIN_POSCTL,
+    PX4_MAIN_STABILIZED,
+    PX4_SUB_AUTO_LAND,
+    PX4_SUB_AUTO_LOITER,
+    PX4_SUB_AUTO_MISSION,
+    PX4_SUB_AUTO_READY,
+    PX4_SUB_AUTO_RTL,
+    PX4_SUB_AUTO_TAKEOFF,
+    decode_px4_custom_mode,
+    px4_custom_mode,
+)
 from services.sim.vehicle import MulticopterModel
 
 __all__ = [
@@ -50,22 +64,6 @@ log = logging.getLogger(__name__)
 
 _EARTH_RADIUS_M = 6_378_137.0
 
-# PX4 main modes (src/modules/commander/px4_custom_mode.h)
-PX4_MAIN_MANUAL = 1
-PX4_MAIN_ALTCTL = 2
-PX4_MAIN_POSCTL = 3
-PX4_MAIN_AUTO = 4
-PX4_MAIN_ACRO = 5
-PX4_MAIN_OFFBOARD = 6
-PX4_MAIN_STABILIZED = 7
-# PX4 AUTO sub modes
-PX4_AUTO_READY = 1
-PX4_AUTO_TAKEOFF = 2
-PX4_AUTO_LOITER = 3
-PX4_AUTO_MISSION = 4
-PX4_AUTO_RTL = 5
-PX4_AUTO_LAND = 6
-
 # POSITION_TARGET_TYPEMASK bits (MAVLink common.xml)
 _TM_X, _TM_Y, _TM_Z = 1, 2, 4
 _TM_VX, _TM_VY, _TM_VZ = 8, 16, 32
@@ -81,28 +79,18 @@ MAV_COMP_ID_ALL = 0
 _PX4_SW_VERSION = (1 << 24) | (15 << 16) | (4 << 8) | 0xFF
 
 
-def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
-    """Pack PX4's HEARTBEAT custom_mode: ``(sub_mode << 24) | (main_mode << 16)``."""
-    return ((sub_mode & 0xFF) << 24) | ((main_mode & 0xFF) << 16)
-
-
-def decode_px4_custom_mode(custom_mode: int) -> tuple[int, int]:
-    """Inverse of :func:`px4_custom_mode`: returns ``(main_mode, sub_mode)``."""
-    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-
-
 class FlightMode(enum.Enum):
     """PX4 navigation states that this emulation can report, as (main_mode, sub_mode)."""
 
     MANUAL = (PX4_MAIN_MANUAL, 0)
     ALTCTL = (PX4_MAIN_ALTCTL, 0)
     POSCTL = (PX4_MAIN_POSCTL, 0)
-    AUTO_READY = (PX4_MAIN_AUTO, PX4_AUTO_READY)
-    AUTO_TAKEOFF = (PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF)
-    AUTO_LOITER = (PX4_MAIN_AUTO, PX4_AUTO_LOITER)
-    AUTO_MISSION = (PX4_MAIN_AUTO, PX4_AUTO_MISSION)
-    AUTO_RTL = (PX4_MAIN_AUTO, PX4_AUTO_RTL)
-    AUTO_LAND = (PX4_MAIN_AUTO, PX4_AUTO_LAND)
+    AUTO_READY = (PX4_MAIN_AUTO, PX4_SUB_AUTO_READY)
+    AUTO_TAKEOFF = (PX4_MAIN_AUTO, PX4_SUB_AUTO_TAKEOFF)
+    AUTO_LOITER = (PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER)
+    AUTO_MISSION = (PX4_MAIN_AUTO, PX4_SUB_AUTO_MISSION)
+    AUTO_RTL = (PX4_MAIN_AUTO, PX4_SUB_AUTO_RTL)
+    AUTO_LAND = (PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND)
     ACRO = (PX4_MAIN_ACRO, 0)
     OFFBOARD = (PX4_MAIN_OFFBOARD, 0)
     STABILIZED = (PX4_MAIN_STABILIZED, 0)
@@ -188,7 +176,6 @@ _CONFIG_PARAMS: dict[str, tuple[str, bool]] = {
     "MAV_SYS_ID": ("system_id", True),
     "COM_OF_LOSS_T": ("offboard_loss_timeout_s", False),
     "COM_OBL_RC_ACT": ("offboard_loss_action", True),
-    "COM_FAIL_ACT_T": ("failsafe_action_delay_s", False),
     "COM_DISARM_LAND": ("disarm_land_delay_s", False),
     "COM_DISARM_PRFLT": ("disarm_preflight_s", False),
     "MIS_TAKEOFF_ALT": ("takeoff_alt_m", False),
@@ -209,6 +196,7 @@ _SIH_HOME_PARAMS = ("SIH_LOC_LAT0", "SIH_LOC_LON0", "SIH_LOC_H0")
 # Further PX4 v1.15.4 defaults a companion reads (read from SITL with PARAM_REQUEST_READ);
 # the emulation's behaviour does not depend on them.
 _PX4_EXTRA_PARAMS: dict[str, tuple[float, bool]] = {
+    "COM_FAIL_ACT_T": (5.0, False),  # held and reported; see failsafe_action_delay_s
     "MPC_ACC_HOR": (3.0, False),
     "MPC_ACC_HOR_MAX": (5.0, False),
     "MPC_ACC_UP_MAX": (4.0, False),
@@ -246,7 +234,11 @@ class AutopilotConfig:
     estimator_ready_delay_s: float = 2.0  # real SITL: ~45 s until EKF2 lets you arm
     offboard_loss_timeout_s: float = 1.0  # COM_OF_LOSS_T
     offboard_loss_action: OffboardLossAction = OffboardLossAction.POSITION  # COM_OBL_RC_ACT
-    failsafe_action_delay_s: float = 5.0  # COM_FAIL_ACT_T (v1.15.4 default, read from SITL)
+    # Offboard loss -> failsafe action (Position): measured on v1.15.4 SITL without RC, PX4
+    # switched 0.7-0.9 s after declaring the loss (POSCTL 1.88 s after the last setpoint
+    # with COM_OF_LOSS_T 1, 1.17 s with 0.5), whatever COM_FAIL_ACT_T (5 s or 0) said: the
+    # failsafe hold delay applies only when a user can take over.
+    failsafe_action_delay_s: float = 0.8
     # True: heartbeat shows AUTO_LOITER (Hold) during the failsafe delay, as PX4 >= 1.14's
     # failsafe framework does; False: still OFFBOARD until the action (what was observed).
     failsafe_hold_mode_during_delay: bool = False
@@ -454,6 +446,7 @@ class Px4AutopilotCore:
         heading = err_rng.uniform(0.0, 2.0 * math.pi)
         self._drift_dir = np.array([math.cos(heading), math.sin(heading), 0.0])
         self._param_store: dict[str, float] = {}  # extra/SIH parameters set at run time
+        self._home_ned_m: np.ndarray | None = None
         self._statustext_id = 0
         self._streams: dict[int, _Stream] = {}
         builders: dict[str, Callable[[float], Any]] = {
@@ -468,6 +461,9 @@ class Px4AutopilotCore:
         self._builders_by_id = {_STREAM_MSG_IDS[n]: b for n, b in builders.items()}
         self._builders_by_id[mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION] = (
             self._msg_autopilot_version
+        )
+        self._builders_by_id[mavlink2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN] = (
+            self._msg_gps_global_origin
         )
         for name, rate in self.config.stream_rates_hz.items():
             self._streams[_STREAM_MSG_IDS[name]] = _Stream(
@@ -1431,19 +1427,41 @@ class Px4AutopilotCore:
             round(hdg * 100.0) % 36000,
         )
 
+    def _home_local_ned_m(self) -> np.ndarray:
+        """PX4 keeps setting home to where the estimate is while disarmed on the ground
+        (measured: HOME_POSITION moved by decimetres every 2 s before arming) and freezes it
+        at arming: home is a local position, not the origin."""
+        if self._home_ned_m is None or (not self._armed and self._landed()):
+            self._home_ned_m = self._est_position().copy()
+        return self._home_ned_m
+
     def _msg_home_position(self, now_s: float) -> Any:
         cfg = self.config
+        x, y, z = (float(v) for v in self._home_local_ned_m())
+        lat, lon, alt = ned_to_geodetic(
+            cfg.home_lat_deg, cfg.home_lon_deg, cfg.home_alt_amsl_m, np.array([x, y, z])
+        )
         return mavlink2.MAVLink_home_position_message(
-            round(cfg.home_lat_deg * 1e7),
-            round(cfg.home_lon_deg * 1e7),
-            round(cfg.home_alt_amsl_m * 1000.0),
-            0.0,
-            0.0,
-            0.0,
+            round(lat * 1e7),
+            round(lon * 1e7),
+            round(alt * 1000.0),
+            x,
+            y,
+            z,
             [1.0, 0.0, 0.0, 0.0],
             0.0,
             0.0,
             0.0,
+            int(self.boot_clock_s(now_s) * 1e6),
+        )
+
+    def _msg_gps_global_origin(self, now_s: float) -> Any:
+        """The estimator's local-frame origin (sent on request): SIH's home here."""
+        cfg = self.config
+        return mavlink2.MAVLink_gps_global_origin_message(
+            round(cfg.home_lat_deg * 1e7),
+            round(cfg.home_lon_deg * 1e7),
+            round(cfg.home_alt_amsl_m * 1000.0),
             int(self.boot_clock_s(now_s) * 1e6),
         )
 

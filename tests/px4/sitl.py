@@ -75,6 +75,7 @@ class Px4Sitl:
     heartbeat_timeout_s: float = 60.0
     ns: str = field(default_factory=lambda: f"sfpx4-{uuid.uuid4().hex[:8]}")
     started_unix: float = 0.0
+    taken_unix: float = 0.0  # when a test took it (a spare is started ahead)
     heartbeat_after_s: float | None = None
     probe: dict[str, Any] = field(default_factory=dict)
     _proc: subprocess.Popen[bytes] | None = None

@@ -20,14 +20,15 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
+from mcap.reader import make_reader
 
 from schemas import ServiceStatus, StateSource, VehicleState
 from schemas.keys import Keys
-from services.run.recorder import read_recording
 from tests.px4.sitl import REPO, Px4Sitl, StackRun, run_stack
 
 pytestmark = [pytest.mark.px4, pytest.mark.timeout(420)]
@@ -35,24 +36,39 @@ pytestmark = [pytest.mark.px4, pytest.mark.timeout(420)]
 D_MIN_M = 3.0
 
 
-def recording_facts(out_dir: Path) -> tuple[float | None, dict[str, int], float | None]:
+def read_messages(path: Path, models: tuple[type, ...]) -> Iterator[tuple[str, Any]]:
+    """(key, message) of only these schemas, in log-time order: a schema that changed in
+    the shared tree since the recording (another message type) does not stop the check."""
+    by_id = {m.schema_id(): m for m in models}
+    with path.open("rb") as fh:
+        for schema, channel, msg in make_reader(fh).iter_messages(log_time_order=True):
+            model = by_id.get(schema.name) if schema is not None else None
+            if model is not None:
+                yield channel.topic.lstrip("/"), model.model_validate(json.loads(msg.data))
+
+
+def recording_facts(
+    out_dir: Path,
+) -> tuple[float | None, dict[str, int], float | None, dict[str, int]]:
     """When the target started flying, how many follower truth samples after it came from
-    each source, and when the bridge left its arming phase (PX4 accepted the arming)."""
+    each source, when the bridge left its arming phase (PX4 accepted the arming), and the
+    bridge's last counters (clock skew, arm wait, parameters)."""
     keys = Keys("safefollow")
     follower: list[VehicleState] = []
     t0: float | None = None
     armed_unix: float | None = None
     seen_arming = False
-    for rec in read_recording(out_dir / "recording.mcap"):
-        m = rec.message
+    bridge_counters: dict[str, int] = {}
+    for key, m in read_messages(out_dir / "recording.mcap", (VehicleState, ServiceStatus)):
         if isinstance(m, ServiceStatus) and m.service == "mavlink-bridge":
+            bridge_counters.update(m.counters)
             phase = m.detail.split()[0].removeprefix("phase=") if m.detail else ""
             if phase == "arming":
                 seen_arming = True
             elif seen_arming and armed_unix is None and phase:
                 armed_unix = m.stamp
             continue
-        if not isinstance(m, VehicleState) or rec.key != keys.truth(m.vehicle):
+        if not isinstance(m, VehicleState) or key != keys.truth(m.vehicle):
             continue
         if m.vehicle == "follower":
             follower.append(m)
@@ -62,7 +78,7 @@ def recording_facts(out_dir: Path) -> tuple[float | None, dict[str, int], float 
     for s in follower:
         if t0 is not None and s.stamp >= t0:
             counts[s.source.value] = counts.get(s.source.value, 0) + 1
-    return t0, counts, armed_unix
+    return t0, counts, armed_unix, bridge_counters
 
 
 def px4_says_landed(px4: Px4Sitl, timeout_s: float = 30.0) -> dict[str, Any]:
@@ -82,11 +98,14 @@ def check_flight(px4: Px4Sitl, run: StackRun, case: str, rows: list[dict[str, An
     assert m is not None, f"{case}: no metrics.json (rc {run.returncode}): {run.stderr_tail}"
     r = m["run"]
     landed = px4_says_landed(px4)
-    t0, sources, armed_unix = recording_facts(run.out_dir)
+    t0, sources, armed_unix, bridge = recording_facts(run.out_dir)
     m["first_flying_unix"] = t0
     rows.append({
         "case": case, "hb_s": px4.heartbeat_after_s,
+        # from PX4's start to its accepting the arming; age: how long it ran before the test
         "arm_s": armed_unix - px4.started_unix if armed_unix else None,
+        "age_s": px4.taken_unix - px4.started_unix,
+        "skew_ppm": bridge.get("clock.skew_ppm"),
         "flying_s": run.flying_after_s, "min_m": m["min_distance"], "mean_m": m["mean_distance"],
         "e2e_p50_ms": (m.get("e2e_latency_ms") or {}).get("p50"),
         "stale": m["commands"]["forwarded_with_stale_inputs"],
