@@ -323,6 +323,20 @@ def _write_outputs(out: Path, spec: EvalSpec, result: dict[str, Any], wall_s: fl
             duration_s=spec.duration_s + 2.0,
         )
         summary["worst_rerun_min_distance_m"] = float(r.metrics["min_distance"])
+        # What `--track worst_track.csv` flies: the replay reader resamples and smooths the
+        # recording (a spline), so it is close to, not identical with, the searched track.
+        replayed = run_scenario(
+            "replay",
+            source=spec.source,
+            mode=spec.mode,
+            seed=spec.seed,
+            d_min_m=spec.d_min_m,
+            trajectory_params={"path": str(out / "worst_track.csv")},
+            duration_s=spec.duration_s + 2.0,
+        )
+        summary["worst_replayed_from_csv_min_distance_m"] = float(
+            replayed.metrics["min_distance"]
+        )
         fig, ax = plt.subplots(1, 2, figsize=(11, 4.5))
         ax[0].plot(r.t_s, r.distance_m, label="λ (truth)")
         ax[0].axhline(spec.d_min_m, color="r", ls="--", label="d_min")

@@ -27,22 +27,22 @@ With the paper's row, a target flying at the follower at speed s is "not seen": 
 only retreats at α|h|, so the pair settles where α(d_min − λ) = s, i.e. λ = d_min − s/α.
 The aware row makes h decay no faster than e^{−αt}, so h stays ≥ 0.
 
-Mode ``robust`` (derivation, assumptions and proof sketch: docs/robust-cbf.md). The follower
-is not an integrator: PX4's loop gives n·a_f = K n·(u − v_f) + δ (|δ| ≤ δ_max), after a dead
-time T_d, with v_f known only to ±e_f; the target accelerates at most A; its estimate has
-covariance Σ and age τ_a. With the worst-case closing speed and the estimate's margin
+Mode ``robust`` (derivation, assumptions, what it covers and what it flags:
+docs/robust-cbf.md). A backup control barrier function in 3-D: a command u is kept when, after
+the commands still in flight through the dead time and u for one hold, a flight at full speed
+along some escape direction e (PX4's asymmetric limits: 12 m/s level, 3 up, 1.5 down) keeps
+the follower's error ball clear of the target's reachable set (speed ≤ S, acceleration ≤ A,
+from the track with its covariance and age) by d_min for ever:
 
-    c̄ = n·(v_f − v_t) + e_f + k_v σ_v,n + A τ_a,    m = k_p σ_p,n + ½ A τ_a²,
-    φ(c) = T_d c₊ + c₊²/(2 a_b),    h_r = λ − d_min − m − φ(c̄)
+    C(u) = max_e min_τ [ dist(x_f(τ; u, e) ± ρ(τ), target set(τ)) − d_min ]  ≥ 0
 
-(distance left after the dead time and a braking at a_b), ḣ_r ≥ −γ h_r gives one row linear
-in u per vehicle:
-
-    n·u ≤ min( n·v_f + ((γ h_r − c̄)/φ'(c̄) − δ_max − A)/K ,  n·v_t + α (λ − d_min) )
-
-(the second term keeps robust never looser than aware). The altitude floor and the geofence
-faces are rows of the same form for a static plane (A = 0, no covariance); in paper/aware
-mode they are ``a·u ≤ α·gap``. All of them are kind "barrier" (safety).
+x_f is a closed-form model of PX4's velocity loop (P, I, drag, acceleration saturation). If
+C(u_des) < 0 the QP is solved on C's rows linearised at u_des (one ``cbf:<name>`` per vehicle,
+kept only if C of the solution is ≥ 0), else the largest step from the best certified escape
+toward u_des is taken; with no certified escape the best one is flown and the result says
+``barrier_satisfied=False``. The altitude floor and the geofence faces are rows of the braking
+form for a static plane (A = 0, no covariance); in paper/aware mode they are ``a·u ≤ α·gap``.
+All of them are kind "barrier" (safety).
 
 Every constraint is a row ``a·u ≤ b`` with a name:
 
@@ -1280,7 +1280,20 @@ class SafetyFilter:
             if coincident and status in (FilterStatus.UNCHANGED, FilterStatus.FILTERED):
                 status = FilterStatus.RETREAT_COINCIDENT
             res = self._result(u, h_m, status, rows_t + fixed, us, iters, ok)
-            return dataclasses.replace(res, certificate_m=value)
+            flags: tuple[str, ...] = ()
+            if c.geofence_ned_m is not None and ok:
+                # The escape is a straight flight: its guarantee ends where it meets the fence.
+                _, det = backup_certificate(
+                    c, plan, others, u[None], ub[j][None], floor_z, detail=True
+                )
+                assert det is not None
+                lo, hi = (np.asarray(x, dtype=float) for x in c.geofence_ned_m)
+                x_end = det[0][0, -1]
+                if np.any(x_end < lo) or np.any(x_end > hi):
+                    flags = ("backup:leaves_fence",)
+            return dataclasses.replace(
+                res, certificate_m=value, active_constraints=res.active_constraints + flags
+            )
 
         def try_qp(j: int) -> FilterResult | None:
             """QP on the rows of escape j linearised at u_des; kept if its certificate holds."""
