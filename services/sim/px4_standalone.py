@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import os
 import signal
 import socket
 import sys
@@ -24,9 +23,7 @@ import threading
 import time
 from types import FrameType
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink2
-
+from services.mavlink_common import mavlink2
 from services.sim.autopilot import (
     AutopilotConfig,
     OffboardLossAction,
@@ -181,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     on_tick = None
     if args.hil_state_port:
-        on_tick = HilStateSender(core, ("127.0.0.1", args.hil_state_port), args.sysid)
+        on_tick = HilStateSender(core, ("127.0.0.1", args.hil_state_port), config.system_id)
     endpoint = MavlinkUdpEndpoint(
         core,
         local_host=args.local_host,
