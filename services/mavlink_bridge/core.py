@@ -25,14 +25,13 @@ from enum import StrEnum
 
 from pydantic import BaseModel, ConfigDict, Field
 
-# PX4 custom main modes and AUTO sub-modes (px4_custom_mode.h).
-PX4_MAIN_MANUAL = 1
-PX4_MAIN_POSCTL = 3
-PX4_MAIN_AUTO = 4
-PX4_MAIN_OFFBOARD = 6
-PX4_SUB_AUTO_TAKEOFF = 2
-PX4_SUB_AUTO_LOITER = 3
-PX4_SUB_AUTO_LAND = 6
+from services.px4_modes import (
+    PX4_MAIN_AUTO,
+    PX4_MAIN_OFFBOARD,
+    PX4_SUB_AUTO_LAND,
+    PX4_SUB_AUTO_LOITER,
+    px4_mode_name,
+)
 
 MAV_CMD_NAV_LAND = 21
 MAV_CMD_DO_SET_MODE = 176
@@ -46,30 +45,6 @@ LANDED_ON_GROUND = 1
 LANDED_IN_AIR = 2
 LANDED_TAKEOFF = 3
 LANDED_LANDING = 4
-
-
-def px4_mode_name(main_mode: int, sub_mode: int) -> str:
-    """Human name of a PX4 custom mode, e.g. ``OFFBOARD`` or ``AUTO.LOITER``."""
-    mains = {
-        1: "MANUAL",
-        2: "ALTCTL",
-        3: "POSCTL",
-        4: "AUTO",
-        5: "ACRO",
-        6: "OFFBOARD",
-        7: "STABILIZED",
-        8: "RATTITUDE",
-    }
-    subs = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND"}
-    name = mains.get(main_mode, f"MODE{main_mode}")
-    if main_mode == PX4_MAIN_AUTO:
-        name += "." + subs.get(sub_mode, str(sub_mode))
-    return name
-
-
-def decode_px4_custom_mode(custom_mode: int) -> tuple[int, int]:
-    """(main_mode, sub_mode) of a HEARTBEAT custom_mode: ``(sub << 24) | (main << 16)``."""
-    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
 
 
 # Stock PX4 v1.15.4 SITL refuses to arm for 12-50 s after boot on a 2-core machine ("Arming

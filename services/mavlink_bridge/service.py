@@ -9,10 +9,6 @@ setpoint. Nothing in here knows about the simulator: it speaks PX4's onboard API
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported: MAVLink 2 framing
-
 import math
 import threading
 import time
@@ -20,7 +16,6 @@ from collections.abc import Sequence
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
-from pymavlink import mavutil
 
 from schemas import OperatorRequest, ServiceState, StateSource, VehicleState
 from schemas.keys import check_chunk
@@ -37,7 +32,6 @@ from services.mavlink_bridge.core import (
     OffboardStateMachine,
     Phase,
     SafeVelocity,
-    decode_px4_custom_mode,
 )
 from services.mavlink_bridge.frame import (
     Origin,
@@ -50,6 +44,8 @@ from services.mavlink_bridge.params import (
     ParamCheckState,
     ParamRequest,
 )
+from services.mavlink_common import mavutil
+from services.px4_modes import decode_px4_custom_mode
 from services.runtime import RuntimeSettings, ServiceRuntime, load_config
 from services.runtime.args import runtime_overrides, service_parser
 from services.runtime.stats import LatencyStats

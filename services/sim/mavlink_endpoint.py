@@ -12,7 +12,6 @@ Other threads read :meth:`status` under a lock.
 from __future__ import annotations
 
 import logging
-import os
 import select
 import socket
 import threading
@@ -21,9 +20,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink2
-
+from services.mavlink_common import mavlink2
 from services.sim.autopilot import AutopilotStatus, Px4AutopilotCore
 
 __all__ = ["EndpointStats", "MavlinkUdpEndpoint"]

@@ -28,7 +28,6 @@ from __future__ import annotations
 import gc
 import logging
 import math
-import os
 import threading
 import time
 from collections.abc import Sequence
@@ -293,8 +292,7 @@ class ExternalFollower:
         telemetry: Mailbox[VehicleState],
         origin: Mailbox[GeoOrigin],
     ) -> None:
-        os.environ.setdefault("MAVLINK20", "1")
-        from pymavlink import mavutil
+        from services.mavlink_common import mavutil
 
         self._cfg = cfg
         self._telemetry = telemetry

@@ -6,10 +6,6 @@ flood (how much of a flood zenoh delivers depends on load, so it is not asserted
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("MAVLINK20", "1")
-
 import random
 import socket
 import time
@@ -18,7 +14,6 @@ from pathlib import Path
 import msgpack
 import pytest
 import zenoh
-from pymavlink.dialects.v20 import common as mavlink2
 
 from schemas import (
     FilterStatus,
@@ -36,6 +31,7 @@ from schemas import (
     encode,
     encoding_for,
 )
+from services.mavlink_common import mavlink2
 from tests.support import Collector, ServiceProcess, free_port, wait_for
 
 KEYS = Keys()

@@ -26,9 +26,6 @@ import msgpack
 import pytest
 import zenoh
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink2
-
 from schemas import (
     FilterStatus,
     Keys,
@@ -41,6 +38,7 @@ from schemas import (
     encode,
     encoding_for,
 )
+from services.mavlink_common import mavlink2
 from services.sim.autopilot import AutopilotConfig
 from tests.support import ServiceProcess, free_port, wait_for
 

@@ -11,15 +11,12 @@ import socket
 import time
 from pathlib import Path
 
-os.environ["MAVLINK20"] = "1"
-
 import pymap3d
 import pytest
 import zenoh
-from pymavlink import mavutil
-from pymavlink.dialects.v20 import common as mavlink2
 
 from schemas import Keys, PoseEstimate, ServiceState, ServiceStatus, decode
+from services.mavlink_common import mavlink2, mavutil
 from tests.support import Collector, ServiceProcess, free_port, wait_for
 
 KEYS = Keys()

@@ -14,9 +14,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil
-from pymavlink.dialects.v20 import common as mavlink2
+from services.mavlink_common import mavlink2, mavutil
 
 REPO = Path(__file__).resolve().parents[2]
 VEL_ONLY_MASK = 0x0DC7

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import os
 import socket
 import threading
 import time
@@ -22,11 +21,8 @@ from typing import Any
 import pytest
 import zenoh
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil
-from pymavlink.dialects.v20 import common as mavlink2
-
 from schemas import Keys, VehicleState, decode
+from services.mavlink_common import mavlink2, mavutil
 from services.sim.autopilot import AutopilotConfig
 from tests.support import ServiceProcess, free_port, wait_for
 

@@ -11,16 +11,18 @@ from services.mavlink_bridge.core import (
     MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_DO_SET_MODE,
     MAV_CMD_NAV_LAND,
-    PX4_MAIN_AUTO,
-    PX4_MAIN_OFFBOARD,
-    PX4_SUB_AUTO_LAND,
-    PX4_SUB_AUTO_LOITER,
     AutopilotView,
     BridgeConfig,
     OffboardStateMachine,
     Phase,
     SafeVelocity,
     SetpointSource,
+)
+from services.px4_modes import (
+    PX4_MAIN_AUTO,
+    PX4_MAIN_OFFBOARD,
+    PX4_SUB_AUTO_LAND,
+    PX4_SUB_AUTO_LOITER,
     decode_px4_custom_mode,
 )
 

@@ -8,7 +8,6 @@ import pytest
 from schemas.models import ParamPolicy
 from services.mavlink_bridge.core import (
     LANDED_ON_GROUND,
-    PX4_MAIN_AUTO,
     AutopilotView,
     BridgeConfig,
     OffboardStateMachine,
@@ -23,6 +22,7 @@ from services.mavlink_bridge.params import (
     decode_value,
     encode_value,
 )
+from services.px4_modes import PX4_MAIN_AUTO
 
 pytestmark = pytest.mark.fast
 

@@ -9,12 +9,9 @@ from __future__ import annotations
 import math
 import os
 
-os.environ["MAVLINK20"] = "1"
-
 import numpy as np
 import pymap3d
 import pytest
-from pymavlink.dialects.v20 import common as mavlink2
 
 from services.localisation.mavlink.cli import build_parser, main_mavlink, overrides_from_args
 from services.localisation.mavlink.clock import SenderClock
@@ -34,6 +31,7 @@ from services.localisation.mavlink.geometry import (
     position_cov_from_upper_triangle,
 )
 from services.localisation.mavlink.settings import ConverterSettings, LocalFrame, parse_icao
+from services.mavlink_common import mavlink2
 
 LAT0, LON0, ALT0 = 47.397742, 8.545594, 488.0  # PX4 SITL home
 NAN = float("nan")

@@ -42,7 +42,6 @@ from typing import Any
 import numpy as np
 import pymap3d
 from pydantic import ValidationError
-from pymavlink.dialects.v20 import common as mavlink2
 
 from schemas.models import PoseEstimate
 from services.localisation.mavlink.clock import SenderClock
@@ -58,6 +57,7 @@ from services.localisation.mavlink.geometry import (
     rot_yaw,
 )
 from services.localisation.mavlink.settings import ConverterSettings, LocalFrame, vehicle_name
+from services.mavlink_common import mavlink2
 from services.runtime.logs import RateLimitedLog
 
 log = logging.getLogger("safefollow.localisation.mavlink")

@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from pymavlink.dialects.v20 import common as mavlink2
+from services.mavlink_common import mavlink2
 
 log = logging.getLogger("safefollow.localisation.mavlink")
 

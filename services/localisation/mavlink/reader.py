@@ -3,17 +3,12 @@
 from __future__ import annotations
 
 import logging
-import os
-
-os.environ["MAVLINK20"] = "1"  # before pymavlink is imported: parse MAVLink 2 (and 1) framing
-
 import select
 import time
 from typing import Any
 
-from pymavlink import mavutil
-
 from services.localisation.mavlink.datagram import DatagramParser
+from services.mavlink_common import mavutil
 
 log = logging.getLogger("safefollow.localisation.mavlink")
 
