@@ -45,6 +45,7 @@ from schemas import (
 from schemas.codec import PayloadError, decode
 from schemas.keys import Keys
 from services.evaluation.bounds import TargetBounds, check_target_bounds
+from services.px4_modes import decode_px4_custom_mode
 from services.run.faults import FaultContext, FaultScheduler, FaultSpec, FaultSpecError
 from services.run.launcher import DEFAULT_COMPOSE, Launcher, load_stack, stack_environment
 from services.run.metrics import (
@@ -228,8 +229,7 @@ class DirectLander:
     bridge's own MAVLink address, free once the bridge is gone)."""
 
     def __init__(self, url: str) -> None:
-        os.environ.setdefault("MAVLINK20", "1")
-        from pymavlink import mavutil
+        from services.mavlink_common import mavutil
 
         self.mavlink = mavutil.mavlink
         self.conn = mavutil.mavlink_connection(
@@ -251,7 +251,7 @@ class DirectLander:
             if kind == "HEARTBEAT" and msg.autopilot == self.mavlink.MAV_AUTOPILOT_PX4:
                 self.sysid = msg.get_srcSystem()
                 self.armed = bool(msg.base_mode & self.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-                self.mode = ((msg.custom_mode >> 16) & 0xFF, (msg.custom_mode >> 24) & 0xFF)
+                self.mode = decode_px4_custom_mode(msg.custom_mode)
                 self.heard_mono = time.monotonic()
             elif kind == "EXTENDED_SYS_STATE":
                 self.landed_state = int(msg.landed_state)
