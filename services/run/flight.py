@@ -82,6 +82,13 @@ from services.view.core import ViewConfig
 
 SCENARIOS = ("forward", "backward", "turns", "erratic", "replay")
 SOURCES = ("gps", "mocap", "uips")
+# A filter process starts its SafeCommand seq at 1: a lower seq than the last is a restart when
+# small, else an old command replayed onto the key (a fault, an attack).
+RESTART_SEQ = 25
+# The robust replay (CommandReplay) cannot know the escape direction the live core tried first
+# (it is not recorded), so a command certified at the boundary can come back moved a little;
+# it counts as a violation beyond this, and every move counts in ``robust_replay_moved``.
+ROBUST_REPLAY_TOL_MPS = 0.5
 # How long after the trajectory ends the follower keeps being scored (it settles behind it).
 SETTLE_S = 2.0
 # After the last fault ends, keep flying this long so recovery can be measured.
@@ -696,9 +703,13 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
     worst = -float("inf")
     replay = CommandReplay(row_config) if row_config is not None else None
     last_seq = -1
+    moved = 0
     for c in commands:
-        if row_config is not None and c.seq < last_seq:  # a restarted filter: a fresh core
-            replay = CommandReplay(row_config)
+        if c.seq <= last_seq:
+            if c.seq > RESTART_SEQ:
+                continue  # an old command again (a replay attack, a duplicate): not computed now
+            if row_config is not None:  # a restarted filter: a fresh core
+                replay = CommandReplay(row_config)
         last_seq = c.seq
         tr, st = tracks.get(c.track_seq or -1), telemetry.get(c.state_seq or -1)
         if tr is None or st is None or row_config is None or replay is None:
@@ -722,7 +733,9 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
             continue
         checked += 1
         worst = max(worst, v)
-        violated += v > 1e-4
+        robust = row_config.mode is FilterMode.ROBUST
+        violated += v > (ROBUST_REPLAY_TOL_MPS if robust else 1e-4)
+        moved += robust and v > 1e-4
     gaps = np.diff([c.stamp for c in commands]) if len(commands) > 1 else np.zeros(0)
     bridge = facts.get("statuses", {}).get("mavlink-bridge", {}).get("counters", {})
 
@@ -750,6 +763,7 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
             "barrier_rows_checked": checked,
             "barrier_row_violations": int(violated),
             "worst_row_violation_mps": worst if checked else None,
+            "robust_replay_moved": moved,
             "safe_command_max_gap_ms": float(gaps.max() * 1000) if gaps.size else None,
             "setpoint_max_gap_ms": bridge.get("setpoint_max_gap_ms"),
             "stale_blocked_at_bridge": bridge.get("bridge.cmd.stale_blocked"),

@@ -46,8 +46,8 @@ def test_that_run_d_min_is_what_the_filter_keeps(tmp_path: Path, d_min: float) -
     # carry, so a command certified at the boundary (certificate ~1 mm) can come back moved
     # by the replay: a few, small; an uncertified stream would move most commands by m/s.
     assert cmds["barrier_rows_checked"] > 100, cmds
-    assert cmds["barrier_row_violations"] <= 0.03 * cmds["barrier_rows_checked"], cmds
-    assert cmds["worst_row_violation_mps"] < 0.5, cmds
+    assert cmds["barrier_row_violations"] == 0, cmds  # none moved beyond 0.5 m/s
+    assert cmds["robust_replay_moved"] <= 0.03 * cmds["barrier_rows_checked"], cmds
     # the truth checked against the filter's bounds, with the measured peaks
     assert set(m["target_observed"]) == {"speed_mps", "accel_mps2", "jerk_mps3"}
     assert m["target_bounds"]["speed_mps"] == reported["v_target_max_mps"]
