@@ -16,6 +16,7 @@ The JSON Schema files in ``schemas/json/`` are exported from these models
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from enum import StrEnum
 from operator import itemgetter
 from typing import Annotated, ClassVar, Literal
@@ -48,6 +49,13 @@ Stamp = Annotated[
     ),
 ]
 Seq = Annotated[int, Field(ge=0, lt=2**63, description="per-publisher message counter")]
+
+
+def as_vec3(v: Sequence[float]) -> tuple[float, float, float]:
+    """A numpy 3-vector (or any three numbers) as a message's plain float triple; anything but
+    exactly three values raises ValueError. The one copy for every core and shell."""
+    x, y, z = v
+    return (float(x), float(y), float(z))
 
 
 # For an n x n row-major matrix: (element getter of its transpose, getter of its diagonal).

@@ -22,6 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from schemas import PoseEstimate, ServiceState, VehicleState
 from schemas.keys import check_chunk
+from schemas.models import as_vec3
 from services.localisation.sensing import (
     SOURCES,
     DelayLine,
@@ -76,17 +77,13 @@ class LocalisationConfig(BaseModel):
         return SensingConfig.model_validate({**base.model_dump(), **self.sensing})
 
 
-def _t3(v: np.ndarray) -> tuple[float, float, float]:
-    return (float(v[0]), float(v[1]), float(v[2]))
-
-
 def to_pose(m: Measurement, sent_at: float) -> PoseEstimate:
     return PoseEstimate(
         stamp=m.t_true_s,
         seq=m.seq,
         vehicle=m.vehicle,
         source=m.source,
-        position_ned_m=_t3(m.position_ned_m),
+        position_ned_m=as_vec3(m.position_ned_m),
         covariance_ned_m2=tuple(float(x) for x in np.asarray(m.covariance_ned_m2).reshape(9)),
         sent_at=sent_at,
     )

@@ -28,6 +28,7 @@ from schemas.models import (
     TrackState,
     VehicleState,
     VelocityCommand,
+    as_vec3,
 )
 from services.safety_filter.cbf import FilterInputs, FilterResult, SafetyFilter
 from services.safety_filter.config import FilterConfig
@@ -122,10 +123,6 @@ class NodeOutput:
 
 
 ZERO = (0.0, 0.0, 0.0)
-
-
-def _t3(v: np.ndarray | tuple[float, ...]) -> tuple[float, float, float]:
-    return (float(v[0]), float(v[1]), float(v[2]))
 
 
 class FilterNode:
@@ -237,8 +234,8 @@ class FilterNode:
         result = self.filter.filter(inputs)
         self.last_result = result
         return NodeOutput(
-            velocity_ned_mps=_t3(result.u_safe_ned_mps),
-            desired_velocity_ned_mps=_t3(u_des),
+            velocity_ned_mps=as_vec3(result.u_safe_ned_mps),
+            desired_velocity_ned_mps=as_vec3(u_des),
             status=FilterStatus(result.status.value),
             h_m=result.h_m if math.isfinite(result.h_m) else -c.d_min_m,
             active_constraints=result.active_constraints,
@@ -295,8 +292,8 @@ class FilterNode:
         )
         self.last_result = result
         return NodeOutput(
-            velocity_ned_mps=_t3(result.u_safe_ned_mps),
-            desired_velocity_ned_mps=_t3(u_retreat),
+            velocity_ned_mps=as_vec3(result.u_safe_ned_mps),
+            desired_velocity_ned_mps=as_vec3(u_retreat),
             status=FilterStatus.BRAKE_STALE_INPUT,
             h_m=result.h_m if math.isfinite(result.h_m) else -c.d_min_m,
             active_constraints=result.active_constraints,
@@ -343,7 +340,7 @@ class FilterNode:
             if h_m < 0.0 and lam > 1e-3:
                 v = -r / lam * min(c.retreat_speed_mps, c.v_xy_max_mps)
                 v[2] = min(max(v[2], -c.v_z_up_max_mps), c.v_z_dn_max_mps)
-                velocity = _t3(v)
+                velocity = as_vec3(v)
         return NodeOutput(
             velocity_ned_mps=velocity,
             desired_velocity_ned_mps=u_des,

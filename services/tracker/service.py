@@ -30,6 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from schemas import PayloadError, ServiceState, SourceSelection, TrackState, VelocityCommand
 from schemas.keys import check_chunk
+from schemas.models import as_vec3
 from services.runtime import RuntimeSettings, ServiceRuntime, load_config
 from services.runtime.args import runtime_overrides, service_parser
 from services.tracker.kalman import TrackerConfig, TrackEstimate, UpdateOutcome, VehicleTracker
@@ -83,10 +84,6 @@ class TrackerServiceConfig(BaseModel):
         return check_chunk(value, "name")
 
 
-def _t3(v: np.ndarray) -> tuple[float, float, float]:
-    return (float(v[0]), float(v[1]), float(v[2]))
-
-
 def covariance_is_psd(cov: np.ndarray) -> bool:
     """A usable measurement covariance: no negative eigenvalue (beyond rounding).
 
@@ -105,8 +102,8 @@ def track_message(cfg: TrackerServiceConfig, est: TrackEstimate, seq: int) -> Tr
         follower=cfg.follower,
         target=cfg.target,
         source=est.source,
-        position_ned_m=_t3(est.position_ned_m),
-        velocity_ned_mps=_t3(est.velocity_ned_mps),
+        position_ned_m=as_vec3(est.position_ned_m),
+        velocity_ned_mps=as_vec3(est.velocity_ned_mps),
         covariance=tuple(float(x) for x in cov.reshape(36)),
         newest_measurement_stamp=est.newest_measurement_stamp_s,
         measurement_age_s=max(0.0, est.age_s),
@@ -319,7 +316,7 @@ def main(argv: Sequence[str]) -> int:
                     stamp=now,
                     seq=seq,
                     follower=cfg.follower,
-                    velocity_ned_mps=_t3(nominal.velocity_ned_mps),
+                    velocity_ned_mps=as_vec3(nominal.velocity_ned_mps),
                     law=cfg.nominal.law,
                     input_stamp=min(track.oldest_input_stamp, follower.stamp),
                 )
