@@ -138,6 +138,15 @@ def random_track(
     return build_track(theta, bounds, duration_s=duration_s)
 
 
+def dive_prior() -> np.ndarray:
+    """Where the search starts: a charge from ~60° above at mid range (the geometry the old
+    radial barrier lost); σ0 = 1 still reaches every start and every knot."""
+    th = np.zeros(DIM)
+    th[2] = 1.0  # elevation ≈ 60°
+    th[3:].reshape(KNOTS, 4)[:, 3] = 2.0  # lead toward the follower's start: a charge
+    return th
+
+
 @dataclass(frozen=True)
 class EvalSpec:
     mode: str
@@ -205,7 +214,7 @@ def falsify(
     from tqdm import tqdm
 
     rng = np.random.default_rng(seed)
-    x0 = rng.normal(0.0, 0.5, DIM)
+    x0 = dive_prior() + rng.normal(0.0, 0.3, DIM)
     opts: dict[str, Any] = {
         "seed": int(seed) + 1,  # cma treats 0 as "random"
         "verbose": -9,

@@ -58,7 +58,6 @@ from schemas.models import (
     VehicleState,
     VelocityCommand,
 )
-from schemas.models import as_vec3 as _v3  # the one 3-vector helper
 from services.evaluation.bounds import TargetBounds, check_target_bounds
 from services.localisation.sensing import DelayLine, SensingConfig, SensingModel, default_config
 from services.mavlink_bridge.core import BridgeConfig, OffboardStateMachine, SafeVelocity
@@ -170,6 +169,10 @@ class RunResult:
     def deterministic_metrics(self) -> dict[str, Any]:
         """The metrics without wall-clock quantities (equal for equal seeds)."""
         return {k: v for k, v in self.metrics.items() if k not in WALL_CLOCK_KEYS}
+
+
+def _v3(x: np.ndarray) -> tuple[float, float, float]:
+    return (float(x[0]), float(x[1]), float(x[2]))
 
 
 def run_scenario(
@@ -888,21 +891,32 @@ def summarise_montecarlo(results: Sequence[JobResult], d_min_m: float) -> dict[s
     return summary
 
 
+def _montecarlo_job(args: argparse.Namespace, seed: int, source: str, mode: str) -> Job:
+    """``--targets 3d`` (default): a seeded 3-D erratic target from the falsifier's track
+    family (any start from 70° below to 80° above, dives, charges, orbits, zigzags; inside
+    the bounds by construction); ``level``: the ``--scenario`` (``erratic``: 5-15 m band)."""
+    kw: dict[str, Any] = {
+        **_common_kwargs(args),
+        "source": source,
+        "mode": mode,
+        "alpha": args.alpha,
+        "seed": seed,
+    }
+    scenario = args.scenario
+    if args.targets == "3d" and args.track is None:
+        from services.lockstep.falsify import random_track
+
+        scenario = "replay"
+        kw["trajectory"] = random_track(seed, duration_s=args.target_duration)
+        kw.setdefault("duration_s", args.target_duration + 2.0)
+    return Job(f"seed{seed}-{source}-{mode}", scenario, kw)
+
+
 def sweep_montecarlo(args: argparse.Namespace) -> int:
     from services.lockstep import tables
 
     jobs = [
-        Job(
-            f"seed{seed}-{source}-{mode}",
-            args.scenario,
-            {
-                **_common_kwargs(args),
-                "source": source,
-                "mode": mode,
-                "alpha": args.alpha,
-                "seed": seed,
-            },
-        )
+        _montecarlo_job(args, seed, source, mode)
         for seed in range(args.seed, args.seed + args.runs)
         for source in args.sources
         for mode in args.modes
@@ -1013,6 +1027,13 @@ def _parser() -> argparse.ArgumentParser:
     mc.add_argument("--runs", type=int, required=True, help="seeds")
     mc.add_argument("--sources", type=sources, default=["gps", "mocap", "uips"])
     mc.add_argument("--alpha", type=float, default=1.0)
+    mc.add_argument(
+        "--targets",
+        choices=("3d", "level"),
+        default="3d",
+        help="3d: seeded 3-D erratic targets from above and below (default); level: --scenario",
+    )
+    mc.add_argument("--target-duration", type=float, default=12.0, help="3d target track (s)")
     return p
 
 

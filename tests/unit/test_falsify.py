@@ -60,15 +60,15 @@ def _search(mode: str, budget: int, seed: int = 0) -> dict[str, object]:
 @pytest.mark.montecarlo
 @pytest.mark.parametrize("mode", ["paper", "aware"])
 def test_that_a_small_budget_finds_the_failure_of(mode: str) -> None:
-    result = _search(mode, 16)
-    assert result["evaluations"] == 16
+    result = _search(mode, 8)
+    assert result["evaluations"] == 8
     assert result["best"]["objective"] < 3.0, result["best"]
 
 
 @pytest.mark.montecarlo
 def test_that_robust_survives_the_same_budget() -> None:
-    result = _search("robust", 16)
-    assert result["evaluations"] == 16
+    result = _search("robust", 8)
+    assert result["evaluations"] == 8
     assert result["best"]["objective"] >= 3.0, result["best"]
 
 

@@ -179,3 +179,17 @@ def test_that_bad_arguments_exit_with_usage_error() -> None:
     with pytest.raises(SystemExit) as exc:
         main(["montecarlo", "--runs", "2", "--modes", "paper,bogus"])
     assert exc.value.code == 2
+
+
+@pytest.mark.fast
+def test_that_the_montecarlo_draws_3d_targets_by_default_and_level_on_request() -> None:
+    from services.lockstep.sweep import _montecarlo_job, _parser
+
+    args = _parser().parse_args(["montecarlo", "--runs", "2"])
+    job = _montecarlo_job(args, 3, "gps", "robust")
+    assert job.scenario == "replay" and job.kwargs["seed"] == 3
+    start_z = job.kwargs["trajectory"].sample(0.0).position_ned_m[2]
+    again = _montecarlo_job(args, 3, "gps", "robust").kwargs["trajectory"]
+    assert again.sample(0.0).position_ned_m[2] == start_z  # seeded
+    level = _parser().parse_args(["montecarlo", "--runs", "2", "--targets", "level"])
+    assert _montecarlo_job(level, 3, "gps", "robust").scenario == "erratic"
