@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-PACKAGES = ("numpy", "piqp", "msgpack", "pydantic", "eclipse-zenoh", "matplotlib")
+PACKAGES = ("numpy", "numba", "piqp", "msgpack", "pydantic", "eclipse-zenoh", "matplotlib")
 
 
 def stats(samples: Sequence[float] | np.ndarray) -> dict[str, float]:

@@ -44,11 +44,31 @@ def _profile(run_scenario: Any, scenario: str, mode: str) -> dict[str, Any]:
     for (file, _line, _func), (_cc, _nc, tt, _ct, _callers) in st.stats.items():  # type: ignore[attr-defined]
         comp = _component(file)
         shares[comp] = shares.get(comp, 0.0) + tt / total
+    stages = {}
+    for name, file_end, func in _STAGES:
+        stages[name] = sum(ct for (f, _l, fn), (_cc, _nc, _tt, ct, _c) in st.stats.items()  # type: ignore[attr-defined]
+                           if f.endswith(file_end) and fn == func) / total
+    stages["the rest (loop, records, metrics)"] = max(0.0, 1.0 - sum(stages.values()))
     return {"scenario": scenario, "mode": mode, "profiled_wall_s": total,
             "sim_s": res.metrics.get("sim_s"), "top_cumulative": top_cum,
             "top_tottime": top_tot, "component_share": dict(sorted(shares.items(),
                                                                    key=lambda kv: -kv[1])),
-            "text": buf.getvalue()[-12000:]}
+            "stage_share": stages, "text": buf.getvalue()[-12000:]}
+
+
+# Cumulative time of each pipeline stage's entry point (they do not nest in each other).
+_STAGES = (
+    ("safety filter (FilterNode.step)", "safety_filter/node.py", "step"),
+    ("tracker add (Kalman update + replay)", "tracker/kalman.py", "add"),
+    ("tracker predict_to", "tracker/kalman.py", "predict_to"),
+    ("sensing model measure", "localisation/sensing.py", "measure"),
+    ("nominal law", "tracker/nominal.py", "nominal_command"),
+    ("vehicle step", "sim/vehicle.py", "step"),
+    ("vehicle estimate", "sim/vehicle.py", "estimate"),
+    ("vehicle state", "sim/vehicle.py", "state"),
+    ("target trajectory", "sim/trajectories.py", "sample"),
+    ("bridge gate", "mavlink_bridge/core.py", "gate"),
+)
 
 
 # Self time (cProfile tottime) grouped by where the code lives: numpy/pydantic time is charged
@@ -142,6 +162,9 @@ def summary(doc: dict[str, Any]) -> str:
              f"wall for {p['sim_s']:.0f} sim-s), top cumulative:"]
     for r in p["top_cumulative"][:15]:
         lines.append(f"  {r['cum_share'] * 100:5.1f}%  {r['calls']:>8}  {r['function']}")
+    lines.append("cumulative time by pipeline stage:")
+    for name, share in p.get("stage_share", {}).items():
+        lines.append(f"  {share * 100:5.1f}%  {name}")
     lines.append("self time by component:")
     for name, share in p.get("component_share", {}).items():
         lines.append(f"  {share * 100:5.1f}%  {name}")
