@@ -58,6 +58,7 @@ from schemas.models import (
     VehicleState,
     VelocityCommand,
 )
+from schemas.models import as_vec3 as _v3  # the one 3-vector helper
 from services.evaluation.bounds import TargetBounds, check_target_bounds
 from services.localisation.sensing import DelayLine, SensingConfig, SensingModel, default_config
 from services.mavlink_bridge.core import BridgeConfig, OffboardStateMachine, SafeVelocity
@@ -169,10 +170,6 @@ class RunResult:
     def deterministic_metrics(self) -> dict[str, Any]:
         """The metrics without wall-clock quantities (equal for equal seeds)."""
         return {k: v for k, v in self.metrics.items() if k not in WALL_CLOCK_KEYS}
-
-
-def _v3(x: np.ndarray) -> tuple[float, float, float]:
-    return (float(x[0]), float(x[1]), float(x[2]))
 
 
 def run_scenario(
