@@ -124,10 +124,5 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise
 
 
-def die_usage(parser: argparse.ArgumentParser, message: str) -> None:
-    """argparse-style one-line error and exit 2 (for validation after parsing)."""
-    parser.exit(EXIT_USAGE, f"{parser.prog}: error: {message}\n")
-
-
 if __name__ == "__main__":
     sys.exit(main())

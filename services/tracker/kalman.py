@@ -514,35 +514,3 @@ def _reanchor(st: _State, e: _Entry, velocity_var: float | None) -> None:
     st.P = P
     st.rejects = 0
     st.newest_meas_s = e.stamp_s
-
-
-class MultiTracker:
-    """One :class:`VehicleTracker` per vehicle, created on the first sample."""
-
-    def __init__(self, config: TrackerConfig | None = None) -> None:
-        self.config = config or TrackerConfig()
-        self.trackers: dict[str, VehicleTracker] = {}
-        self._source = self.config.initial_source
-        self._switch_t_s: float | None = None
-
-    def tracker(self, vehicle: str) -> VehicleTracker:
-        t = self.trackers.get(vehicle)
-        if t is None:
-            t = VehicleTracker(self.config, vehicle=vehicle)
-            if self._source != self.config.initial_source:
-                t.switch_source(self._source, self._switch_t_s or -math.inf)
-            self.trackers[vehicle] = t
-        return t
-
-    def add(self, vehicle: str, m: PositionSample) -> UpdateOutcome:
-        return self.tracker(vehicle).add(m)
-
-    def switch_source(self, new_source: str, t_s: float) -> None:
-        self._source = new_source
-        self._switch_t_s = t_s
-        for t in self.trackers.values():
-            t.switch_source(new_source, t_s)
-
-    def predict_to(self, vehicle: str, t_s: float) -> TrackEstimate | None:
-        t = self.trackers.get(vehicle)
-        return None if t is None else t.predict_to(t_s)

@@ -28,7 +28,6 @@ from services.localisation.sensing import (
     default_config,
 )
 from services.tracker.kalman import (
-    MultiTracker,
     TrackerConfig,
     UpdateOutcome,
     VehicleTracker,
@@ -359,26 +358,6 @@ def test_gating_rejects_an_outlier_and_resets_after_a_real_jump() -> None:
     est = tr.predict_to(t)
     assert est is not None and abs(est.position_ned_m[0] - 5.0) < 0.05
     assert tr.stats[UpdateOutcome.RESET] == 1
-
-
-def test_multi_tracker_routes_by_vehicle_and_switches_all() -> None:
-    mt = MultiTracker(TrackerConfig(initial_source="mocap"))
-    cov = np.eye(3) * 1e-6
-    mt.add("target", _FakeSample("mocap", 0.0, np.array([1.0, 0, 0]), cov))
-    mt.add("follower", _FakeSample("mocap", 0.0, np.array([-3.0, 0, 0]), cov))
-    assert mt.predict_to("nobody", 0.0) is None
-    tgt, fol = mt.predict_to("target", 0.0), mt.predict_to("follower", 0.0)
-    assert tgt is not None and fol is not None
-    assert tgt.position_ned_m[0] == pytest.approx(1.0)
-    assert fol.position_ned_m[0] == pytest.approx(-3.0)
-    mt.switch_source("uips", 1.0)
-    assert all(t.pending_source == "uips" for t in mt.trackers.values())
-    assert mt.tracker("late-comer").active_source == "uips"
-
-
-class _FakeSample:
-    def __init__(self, source: str, t: float, p: np.ndarray, cov: np.ndarray) -> None:
-        self.source, self.t_true_s, self.position_ned_m, self.covariance_ned_m2 = source, t, p, cov
 
 
 def test_for_accel_bound() -> None:
