@@ -33,12 +33,10 @@ from schemas.keys import check_chunk
 from schemas.models import as_vec3
 from services.runtime import RuntimeSettings, ServiceRuntime, load_config
 from services.runtime.args import runtime_overrides, service_parser
+from services.runtime.service import MAX_FUTURE_STAMP_S  # the one bound for every mailbox
 from services.tracker.kalman import TrackerConfig, TrackEstimate, UpdateOutcome, VehicleTracker
 from services.tracker.nominal import NominalConfig, nominal_command
 
-# A sample stamped further in the future than this is refused (hosts are NTP-synchronised;
-# more skew than this means a broken clock or a forged stamp).
-MAX_FUTURE_STAMP_S = 1.0
 # Older than this is no measurement of *now* (the Kalman history is 2 s anyway).
 MAX_PAST_STAMP_S = 10.0
 
