@@ -7,9 +7,9 @@ from __future__ import annotations
 import time
 
 import pytest
-from pymavlink.dialects.v20 import common as mavlink2
 
 from schemas.keys import Keys
+from services.mavlink_common import mavlink2
 from services.run.flight import LandingOutcome, LandOnExit, LiveView
 from tests.integration.test_px4_emulation_mavlink import Client, _free_udp_port, px4_process
 
