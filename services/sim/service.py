@@ -521,8 +521,12 @@ def main(argv: Sequence[str]) -> int:
                         else (external.read() if external is not None else None)
                     )
                     if f is not None:
-                        ready = f.armed and not f.landed and f.offboard
                         p.update_anchor(f, tick.now_mono_s)
+                        # Ready only once the target is placed: its clock must not run while
+                        # it is not there.
+                        ready = (
+                            f.armed and not f.landed and f.offboard and p.anchor_ned_m is not None
+                        )
                         p.clock.update(tick.now_mono_s, ready, p.altitude_above_takeoff_m(f))
                         pub_f.put(
                             VehicleState(
