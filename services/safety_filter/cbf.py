@@ -469,14 +469,16 @@ def _flow(
     a_s = config.follower_accel_max_mps2
     u = _clamp_setpoint(config, u)
     t = np.asarray(t, dtype=float)[..., None]
-    demand = K * (u - v0) + i0 - cd * v0
+    # The controller's demand (thrust) saturates; drag acts on top of it, unsaturated.
+    demand = K * (u - v0) + i0
     dn = np.linalg.norm(demand, axis=-1, keepdims=True)
-    # |demand| shrinks at (K + c_d)·a_s while saturated; the slowest axis bounds the phase.
-    t_sat = np.maximum(dn - a_s, 0.0) / (float(np.min(a)) * a_s)
+    # |demand| shrinks at about K·a_s while saturated; the slowest axis bounds the phase.
+    t_sat = np.maximum(dn - a_s, 0.0) / (float(np.min(K)) * a_s)
     ts = np.minimum(t, t_sat)
-    acc = demand * (a_s / np.maximum(dn, 1e-12))
-    x1 = x0 + v0 * ts + 0.5 * acc * ts * ts
-    v1 = v0 + acc * ts
+    v_inf = demand * (a_s / np.maximum(dn, 1e-12)) / max(cd, 1e-9)  # v̇ = thrust − c_d v
+    dec = (1.0 - np.exp(-max(cd, 1e-9) * ts)) / max(cd, 1e-9)
+    x1 = x0 + v_inf * ts + (v0 - v_inf) * dec
+    v1 = v_inf + (v0 - v_inf) * np.exp(-max(cd, 1e-9) * ts)
     tl = np.maximum(t - t_sat, 0.0)
     zv, zi = v1 - u, i0 - cd * u
     c1 = ((a + s2) * zv - zi) / (s2 - s1)
@@ -679,10 +681,11 @@ def _cert_kernel(
         dem = np.empty(3)
         dn = 0.0
         for ax in range(3):
-            dem[ax] = K[ax] * (ub[ax] - vb[ax]) + ib[ax] - cd * vb[ax]
+            dem[ax] = K[ax] * (ub[ax] - vb[ax]) + ib[ax]
             dn += dem[ax] * dem[ax]
         dn = math.sqrt(dn)
         t_sat = max(dn - a_s, 0.0) / (a_min * a_s)
+        cdp = max(cd, 1e-9)
         best = math.inf
         bt = 0
         bv = 0
@@ -702,9 +705,10 @@ def _cert_kernel(
                 ts = min(t, t_sat)
                 tl = max(t - t_sat, 0.0)
                 for ax in range(3):
-                    acc = dem[ax] * (a_s / dn) if dn > 1e-12 else 0.0
-                    x1 = xb[ax] + vb[ax] * ts + 0.5 * acc * ts * ts
-                    v1 = vb[ax] + acc * ts
+                    v_inf = (dem[ax] * (a_s / dn) if dn > 1e-12 else 0.0) / cdp
+                    ed = math.exp(-cdp * ts)
+                    x1 = xb[ax] + v_inf * ts + (vb[ax] - v_inf) * (1.0 - ed) / cdp
+                    v1 = v_inf + (vb[ax] - v_inf) * ed
                     zv = v1 - ub[ax]
                     zi = ib[ax] - cd * ub[ax]
                     d = s2[ax] - s1[ax]
@@ -859,7 +863,7 @@ def backup_certificate(
         plan._phi_h, plan._gam_h,
         np.ascontiguousarray(u_cand, dtype=float), np.ascontiguousarray(u_backup, dtype=float),
         K, a, s1, s2, float(c.follower_drag_per_s), float(c.follower_accel_max_mps2),
-        float(np.min(a)), float(c.v_xy_max_mps), float(c.v_z_up_max_mps),
+        float(np.min(K)), float(c.v_xy_max_mps), float(c.v_z_up_max_mps),
         float(c.v_z_dn_max_mps), float(plan.t_c), float(plan.t_b),
         op, ov, om, oe, od,
         float(c.a_target_max_mps2), float(c.v_target_max_mps), plan.rho, float(plan.vel_err),

@@ -121,7 +121,7 @@ class FilterConfig(BaseModel):
         8.0, le=50.0, description="|acceleration| the backup plan may count on (tilt, thrust)"
     )
     backup_accel_err_mps2: NonNegative = Field(
-        1.5, le=50.0, description="unmodelled acceleration the backup plan's error ball covers"
+        3.0, le=50.0, description="unmodelled acceleration the backup plan's error ball covers"
     )
     tick_s: Positive = Field(
         0.02, le=1.0, description="filter period: the core replays its last commands per tick"
