@@ -12,7 +12,15 @@ from collections.abc import Mapping, Sequence
 
 from pydantic import BaseModel, ConfigDict, field_validator
 
-from schemas import FilterStatus, SafeCommand, ServiceState
+from schemas import (
+    FilterStatus,
+    SafeCommand,
+    ServiceState,
+    StateSource,
+    TrackState,
+    VehicleState,
+    VelocityCommand,
+)
 from schemas.keys import check_chunk
 from services.runtime import RuntimeSettings, ServiceRuntime, load_config
 from services.runtime.args import runtime_overrides, service_parser
@@ -63,8 +71,28 @@ def build_config(
     )
 
 
+def warm_up(config: FilterConfig, now_unix_s: float) -> None:
+    """Run a throwaway filter on a closing target once, before the service is up: the first
+    robust tick loads the compiled certificate and sets up piqp (0.8 s idle, seconds on a busy
+    machine), and a flight must not wait for it with no command."""
+    node = FilterNode(config)
+    eye = tuple(0.01 * float(i == j) for i in range(6) for j in range(6))
+    track = TrackState(stamp=now_unix_s, follower="follower", target="target", source="mocap",
+                       position_ned_m=(5.0, 0.0, -10.0), velocity_ned_mps=(-2.0, 0.0, 0.0),
+                       covariance=eye, newest_measurement_stamp=now_unix_s,
+                       measurement_age_s=0.0, oldest_input_stamp=now_unix_s)
+    state = VehicleState(stamp=now_unix_s, vehicle="follower", source=StateSource.AUTOPILOT,
+                         position_ned_m=(0.0, 0.0, -10.0), velocity_ned_mps=(0.0, 0.0, 0.0))
+    desired = VelocityCommand(stamp=now_unix_s, follower="follower",
+                              velocity_ned_mps=(2.0, 0.0, 0.0), law="follow",
+                              input_stamp=now_unix_s)
+    for k in range(2):
+        node.step(now_unix_s + 0.02 * k, track, state, desired)
+
+
 def main(argv: Sequence[str]) -> int:
     cfg = build_config(argv)
+    warm_up(cfg.filter, time.time())
     node = FilterNode(cfg.filter)
     with ServiceRuntime("safety-filter", cfg.runtime, scope=cfg.follower) as rt:
         rt.raise_priority()
