@@ -19,6 +19,9 @@ from services.mavlink_common import mavlink2, mavutil
 REPO = Path(__file__).resolve().parents[2]
 VEL_ONLY_MASK = 0x0DC7
 OFFBOARD = (6, 0)
+# The emulator imports numpy, numba kernels and pymavlink before its first HEARTBEAT: about
+# 5 s on a busy 2-core machine. Generous, so that only a missing HEARTBEAT fails.
+FIRST_HEARTBEAT_DEADLINE_S = 30.0
 
 
 def _free_udp_port() -> int:
@@ -131,7 +134,7 @@ def test_pymavlink_offboard_guide_flow() -> None:
     with px4_process(port, "--estimator-ready-delay", "1.5") as proc:
         c = Client(port)
         try:
-            c.wait(lambda: "HEARTBEAT" in c.latest, 10.0)
+            c.wait(lambda: "HEARTBEAT" in c.latest, FIRST_HEARTBEAT_DEADLINE_S)
             hb = c.latest["HEARTBEAT"]
             assert hb.autopilot == mavlink2.MAV_AUTOPILOT_PX4
             assert hb.type == mavlink2.MAV_TYPE_QUADROTOR
@@ -180,7 +183,7 @@ def test_garbage_does_not_kill_endpoint() -> None:
     with px4_process(port, local_port=px4_port) as proc:
         c = Client(port)
         try:
-            c.wait(lambda: "HEARTBEAT" in c.latest, 10.0)
+            c.wait(lambda: "HEARTBEAT" in c.latest, FIRST_HEARTBEAT_DEADLINE_S)
             # from the client's own socket: PX4 follows the source address of what it gets
             for payload in (b"\xfd\x09garbage", b"\x00" * 300, os.urandom(64), b"\xfe\x05abc"):
                 c.conn.port.sendto(payload, ("127.0.0.1", px4_port))
@@ -198,7 +201,7 @@ def test_sigterm_exits_zero_within_one_second() -> None:
     with px4_process(port) as proc:
         c = Client(port)
         try:
-            c.wait(lambda: "HEARTBEAT" in c.latest, 10.0)
+            c.wait(lambda: "HEARTBEAT" in c.latest, FIRST_HEARTBEAT_DEADLINE_S)
         finally:
             c.close()
         t0 = time.monotonic()
@@ -222,7 +225,7 @@ def test_mavsdk_offboard_and_loss() -> None:
         sdk = Mavsdk(config)
         try:
             await sdk.add_any_connection(f"udpin://127.0.0.1:{port}")
-            system = await sdk.first_autopilot(timeout_s=10.0)
+            system = await sdk.first_autopilot(timeout_s=FIRST_HEARTBEAT_DEADLINE_S)
             assert system is not None, "MAVSDK found no autopilot"
             action = ActionAsync(system)
             offboard = OffboardAsync(system)
