@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +14,7 @@ from services.lockstep.sweep import (
     run_scenario,
     summarise_montecarlo,
 )
+from services.sim import trajectories
 
 D_MIN_M = 3.0
 
@@ -55,10 +55,11 @@ def test_that_series_and_metrics_are_consistent() -> None:
     assert m["setpoints_forwarded"] == m["setpoints_total"]  # nothing went stale
     assert 0.0 <= m["filter_active_fraction"] <= 1.0
     assert m["qp_solve_us"]["p50"] > 0.0
-    # checked against the filter's bounds (3.5 m/s², 10 m/s³): the paper's forward target
-    # brakes from 4 m/s in 1 s, π·4/2 = 6.3 m/s² and 19.7 m/s³, outside them
-    assert m["target_out_of_bounds"] is True and m["target_bounds_broken"] == ["accel", "jerk"]
-    assert m["target_observed"]["accel_mps2"] == pytest.approx(2 * math.pi, rel=1e-3)
+    # checked against the filter's bounds (3.5 m/s², 10 m/s³): since 35c69ab the forward
+    # target brakes inside them (3.4 m/s², 5.8 m/s³; it used to brake at 6.3 m/s²)
+    assert m["target_out_of_bounds"] is False and m["target_bounds_broken"] == []
+    stated = trajectories.make_trajectory("forward").bounds.accel_mps2
+    assert m["target_observed"]["accel_mps2"] == pytest.approx(stated, rel=1e-2)
     # The filter's output satisfies its own barrier row on the inputs it saw.
     assert m["barrier_row_violation_max_mps"] <= 1e-6
 
