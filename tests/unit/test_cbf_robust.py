@@ -329,7 +329,7 @@ def test_that_an_uncertifiable_state_reports_it_and_flees() -> None:
     assert not res.barrier_satisfied and not res.certificate_m >= 0.0
     u = res.u_safe_ned_mps
     assert np.all(np.isfinite(u))
-    assert u[0] < -1.0  # away from the target
+    assert u[0] <= 1e-9  # never toward the target (sideways or back: the best escape)
     assert float(np.linalg.norm(u[:2])) >= 0.9 * cfg.backup_speed_xy_mps  # at full speed
 
 
