@@ -135,6 +135,7 @@ services:
       track: tracker/track
       telemetry: mavlink-bridge/telemetry
       cmd/desired: tracker/cmd/desired
+      autopilot/params: mavlink-bridge/autopilot/params
     x-outputs: [cmd/safe]
     command: ["safefollow", "service", "safety-filter", "--config", "${CONFIG:-}"]
     environment:

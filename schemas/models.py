@@ -237,6 +237,19 @@ class FilterParameters(BaseModel):
     a_target_seen_mps2: NonNegFloat = Field(
         description="largest target acceleration the track has shown with confidence"
     )
+    v_xy_max_mps: PositiveFloat | None = Field(
+        default=None, description="horizontal speed limit the filter plans with (MPC_XY_VEL_MAX)"
+    )
+    v_z_up_max_mps: PositiveFloat | None = Field(
+        default=None, description="climb speed limit the filter plans with (MPC_Z_VEL_MAX_UP)"
+    )
+    v_z_dn_max_mps: PositiveFloat | None = Field(
+        default=None, description="descent speed limit the filter plans with (MPC_Z_VEL_MAX_DN)"
+    )
+    limits_from_autopilot: tuple[Name, ...] = Field(
+        default=(), max_length=16,
+        description="the PX4 parameters the limits above were read from (empty: configured)",
+    )
 
 
 class SafeCommand(Message):

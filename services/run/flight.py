@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import signal
 import socket
@@ -45,6 +46,7 @@ from schemas import (
 from schemas.codec import PayloadError, decode
 from schemas.keys import Keys
 from services.evaluation.bounds import TargetBounds, check_target_bounds
+from services.evaluation.closeness import closeness_metrics, smoothness_metrics
 from services.px4_modes import decode_px4_custom_mode
 from services.run.faults import FaultContext, FaultScheduler, FaultSpec, FaultSpecError
 from services.run.launcher import DEFAULT_COMPOSE, Launcher, load_stack, stack_environment
@@ -52,6 +54,7 @@ from services.run.metrics import (
     barrier_row_violation,
     distance_metrics,
     distance_series,
+    interpolate_positions,
     percentiles,
     resume_time_s,
     summarise,
@@ -747,9 +750,26 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
     statuses: dict[str, int] = {}
     for c in scored:
         statuses[c.status.value] = statuses.get(c.status.value, 0) + 1
+    stand_off_m = NominalConfig(
+        d_min_m=d_min if math.isfinite(d_min) else args.filter.d_min_m, d_follow_m=args.stand_off
+    ).stand_off_m
+    close = (
+        closeness_metrics(series.t_s, series.distance_m, stand_off_m, d_min)
+        if series is not None
+        else closeness_metrics(np.zeros(0), np.zeros(0), stand_off_m, d_min)
+    )
+    smooth = smoothness_metrics(
+        tf, vf, pf,
+        interpolate_positions(tf, tt, pt) if tt.size else pf,
+        np.array([c.stamp for c in scored]),
+        np.array([c.velocity_ned_mps for c in scored]).reshape(-1, 3),
+        np.array(active, dtype=bool),
+    )
     metrics = {
         **dm,
         **bounds,
+        "closeness": close,
+        "smoothness": smooth,
         "filter_target_out_of_bounds_ticks": (
             reported.out_of_bounds_ticks if reported is not None else None
         ),

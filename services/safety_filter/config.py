@@ -15,7 +15,7 @@ from collections.abc import Mapping
 from enum import StrEnum
 from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from schemas.models import FilterMode
 
@@ -182,6 +182,45 @@ class FilterConfig(BaseModel):
         if self.mode is FilterMode.ROBUST:
             return min(self.track_deadline_s, self.max_age_s)
         return self.track_deadline_s
+
+
+# PX4 parameter -> the FilterConfig field that must equal it: the filter plans its escapes
+# with what the vehicle will really fly (a command beyond PX4's limit is clipped by PX4, and a
+# limit the filter overestimates is an escape it cannot make).
+AUTOPILOT_LIMITS: dict[str, str] = {
+    "MPC_XY_VEL_MAX": "v_xy_max_mps",
+    "MPC_Z_VEL_MAX_UP": "v_z_up_max_mps",
+    "MPC_Z_VEL_MAX_DN": "v_z_dn_max_mps",
+}
+
+
+def follow_autopilot_limits(
+    config: FilterConfig, values: Mapping[str, float]
+) -> tuple[FilterConfig, dict[str, str]]:
+    """The config with its velocity limits set to the autopilot's own values.
+
+    Returns the new config and, per PX4 parameter, why it was not used (absent, or a value
+    the config refuses); those limits stay as configured. The backup flight's horizontal
+    speed is kept within the new horizontal limit.
+    """
+    update: dict[str, float] = {}
+    refused: dict[str, str] = {}
+    for param, field in AUTOPILOT_LIMITS.items():
+        if param not in values:
+            refused[param] = "not reported"
+            continue
+        try:
+            FilterConfig.model_validate({**config.model_dump(), field: values[param]})
+        except ValidationError as exc:
+            refused[param] = f"{values[param]!r} refused: {exc.errors()[0]['msg']}"
+            continue
+        update[field] = float(values[param])
+    if "v_xy_max_mps" in update:
+        update["backup_speed_xy_mps"] = min(
+            config.backup_speed_xy_mps, update["v_xy_max_mps"] * 11.0 / 12.0
+        )
+    new = FilterConfig.model_validate({**config.model_dump(), **update}) if update else config
+    return new, refused
 
 
 # CLI flag -> FilterConfig field, for every entry that sets safety parameters (run, up, the

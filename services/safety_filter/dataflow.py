@@ -1,7 +1,7 @@
 """The safety filter's node in the dataflow (schemas/dataflow.py)."""
 
 from schemas.dataflow import Port, ServiceDataflow
-from schemas.topics import DESIRED_COMMAND, SAFE_COMMAND, TELEMETRY, TRACK
+from schemas.topics import AUTOPILOT_PARAMS, DESIRED_COMMAND, SAFE_COMMAND, TELEMETRY, TRACK
 
 DATAFLOW = ServiceDataflow(
     service="safety-filter",
@@ -10,6 +10,7 @@ DATAFLOW = ServiceDataflow(
         Port(TRACK, "newest kept"),
         Port(TELEMETRY, "newest kept", "follower state"),
         Port(DESIRED_COMMAND, "newest kept"),
+        Port(AUTOPILOT_PARAMS, "newest kept", "PX4's velocity limits: the filter plans with them"),
     ),
     outputs=(
         Port(

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,7 +32,11 @@ from schemas.models import (
     as_vec3,
 )
 from services.safety_filter.cbf import FilterInputs, FilterResult, SafetyFilter
-from services.safety_filter.config import FilterConfig
+from services.safety_filter.config import (
+    AUTOPILOT_LIMITS,
+    FilterConfig,
+    follow_autopilot_limits,
+)
 
 # The node and the core share one configuration (services/safety_filter/config.py); the old
 # name stays for callers not yet moved.
@@ -131,6 +136,7 @@ class FilterNode:
         self.filter = SafetyFilter(config)
         self.bounds = BoundsMonitor(config)
         self.last_result: FilterResult | None = None
+        self.limits_from_autopilot: tuple[str, ...] = ()
 
     def parameters(self) -> FilterParameters:
         """The safety parameters in use now, for the service's status."""
@@ -151,7 +157,33 @@ class FilterNode:
             out_of_bounds_ticks=b.out_of_bounds_ticks,
             v_target_seen_mps=b.v_seen_mps,
             a_target_seen_mps2=b.a_seen_mps2,
+            v_xy_max_mps=c.v_xy_max_mps,
+            v_z_up_max_mps=c.v_z_up_max_mps,
+            v_z_dn_max_mps=c.v_z_dn_max_mps,
+            limits_from_autopilot=self.limits_from_autopilot,
         )
+
+    def follow_autopilot(self, values: Mapping[str, float]) -> dict[str, str]:
+        """Plan with the autopilot's own velocity limits (its parameters as the bridge read
+        them back). Returns the limits it could not take, with why; those stay configured."""
+        new, refused = follow_autopilot_limits(self.config, values)
+        self.limits_from_autopilot = tuple(p for p in AUTOPILOT_LIMITS if p not in refused)
+        if new != self.config:
+            self.config = new
+            self._rebuild(new.model_copy(update={
+                "v_target_max_mps": self.filter.config.v_target_max_mps,
+                "a_target_max_mps2": self.filter.config.a_target_max_mps2,
+            }))
+        return refused
+
+    def _rebuild(self, config: FilterConfig) -> None:
+        old = self.filter
+        self.filter = SafetyFilter(config)
+        # The core's memory (commands still in flight through the dead time, last escape)
+        # is about the vehicle, not the bound or the limits: it carries over.
+        for attr in ("_history", "_last_escape"):
+            if hasattr(old, attr):
+                setattr(self.filter, attr, getattr(old, attr))
 
     def _plan_with(self, bounds: tuple[float, float]) -> None:
         """Rebuild the core when the target bounds it plans with change (rare: on a breach of
@@ -159,17 +191,11 @@ class FilterNode:
         v_target_mps, a_target_mps2 = bounds
         used = self.filter.config
         if (v_target_mps, a_target_mps2) != (used.v_target_max_mps, used.a_target_max_mps2):
-            old = self.filter
-            self.filter = SafetyFilter(
+            self._rebuild(
                 self.config.model_copy(
                     update={"v_target_max_mps": v_target_mps, "a_target_max_mps2": a_target_mps2}
                 )
             )
-            # The core's memory (commands still in flight through the dead time, last escape)
-            # is about the vehicle, not the bound: it carries over.
-            for attr in ("_history", "_last_escape"):
-                if hasattr(old, attr):
-                    setattr(self.filter, attr, getattr(old, attr))
 
     def step(
         self,

@@ -22,6 +22,7 @@ from schemas import (
     VelocityCommand,
 )
 from schemas.keys import check_chunk
+from schemas.models import AutopilotParams
 from services.runtime import RuntimeSettings, ServiceRuntime, load_config
 from services.runtime.args import runtime_overrides, service_parser
 from services.runtime.stats import LatencyStats
@@ -100,6 +101,9 @@ def main(argv: Sequence[str]) -> int:
         track_box = rt.mailbox(topics.track(cfg.follower, cfg.target))
         state_box = rt.mailbox(topics.telemetry(cfg.follower))
         desired_box = rt.mailbox(topics.desired_command(cfg.follower))
+        # The autopilot's own limits, as the bridge read them back: the filter plans with them.
+        params_box = rt.mailbox(topics.autopilot_params(cfg.follower))
+        params_seen: AutopilotParams | None = None
         out = rt.publisher(topics.safe_command(cfg.follower), signed=True)
         solve_us = LatencyStats()
         # Every status says which parameters the filter is using (runs record these).
@@ -107,6 +111,15 @@ def main(argv: Sequence[str]) -> int:
         rt.set_state(ServiceState.OK, f"mode={cfg.filter.mode} d_min={cfg.filter.d_min_m}")
         for seq, _tick in enumerate(rt.every(cfg.filter.rate_hz), start=1):
             now = time.time()
+            params = params_box.get()
+            if params is not None and params is not params_seen:
+                params_seen = params
+                refused = node.follow_autopilot(params.values)
+                rt.status_fields["filter_parameters"] = node.parameters()
+                rt.log.info("limits from the autopilot: xy %.2f up %.2f down %.2f m/s%s",
+                            node.config.v_xy_max_mps, node.config.v_z_up_max_mps,
+                            node.config.v_z_dn_max_mps,
+                            f"; kept configured: {refused}" if refused else "")
             try:
                 result = node.step(now, track_box.get(), state_box.get(), desired_box.get())
             except Exception as exc:  # never an unfiltered command: brake and report
