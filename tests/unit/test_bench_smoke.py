@@ -44,8 +44,12 @@ def test_qp_smoke(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
         _check_stats(case)
         assert case["n"] == 10
         if case["path"] in ("warm", "cold"):
-            # the geometry keeps the target row active: the solver runs every tick
-            assert case["statuses"] == {"filtered": 10}, case
+            # the geometry keeps the target row active: the filter acts every tick (robust's
+            # backup certificate may find the bench's closing geometry uncertifiable and flee)
+            assert sum(case["statuses"].values()) == 10, case
+            allowed = {"filtered", "retreat_infeasible"} if case["mode"] == "robust" else {
+                "filtered"}
+            assert set(case["statuses"]) <= allowed, case
             assert _positive(case["solver_us_p50"])
     base = next(c for c in doc["cases"] if c["name"] == "closed_form")
     assert base["ratio_p50"] == pytest.approx(1.0)

@@ -215,15 +215,14 @@ def test_that_a_bad_view_config_is_refused() -> None:
 
 
 def test_that_the_d_min_drawn_is_the_one_the_filter_reports_once_it_has() -> None:
-    from schemas.models import FilterParameters, ServiceState, ServiceStatus
+    from schemas.models import ServiceState, ServiceStatus
+    from services.safety_filter.config import FilterConfig
+    from services.safety_filter.node import FilterNode
 
     core, _ = flying_core(ViewConfig(d_min_m=3.0))
-    params = FilterParameters.model_validate({
-        "mode": "robust", "d_min_m": 4.5, "alpha_per_s": 1.0, "robust_alpha_per_s": 8.0,
-        "k_sigma_pos": 2.5, "k_sigma_vel": 1.5, "v_target_max_mps": 4.0,
-        "a_target_max_mps2": 3.5, "j_target_max_mps3": 10.0, "a_target_used_mps2": 3.5,
-        "target_out_of_bounds": False, "out_of_bounds_ticks": 0, "v_target_seen_mps": 0.0,
-        "a_target_seen_mps2": 0.0})
+    # What a filter configured for 4.5 m reports (built by the filter itself, so the message
+    # cannot drift from the schema).
+    params = FilterNode(FilterConfig(d_min_m=4.5)).parameters()
     before = core.on_message("safefollow/follower/cmd/safe", safe(T0 + 0.11, (1, 0, 0),
                                                                   (1, 0, 0)))[0].message
     assert before["d_min_m"] == 3.0 and before["d_min_reported"] == 0
