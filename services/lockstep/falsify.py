@@ -47,6 +47,7 @@ log = logging.getLogger(__name__)
 KNOTS = 6
 DIM = 3 + 4 * KNOTS  # start (range, azimuth, elevation) + per knot (velocity 3-D, lead)
 FAIL_PENALTY_M = 100.0  # objective of a candidate that broke its bounds or failed
+STOP_S = 3.0  # after its duration every track brakes to rest within this (s)
 
 
 @dataclass(frozen=True)
@@ -94,7 +95,9 @@ def build_track(
     da_max = 0.97 * bounds.jerk_mps3 * dt_s
     k_vel = 3.0  # 1/s, velocity loop toward the knot
     tau_acc_s = 0.1
-    n = round(duration_s / dt_s) + 1
+    # The track flies θ for duration_s, then brakes to rest within STOP_S (held after that:
+    # a track that ended mid-flight would "stop" its position instantly, out of any bound).
+    n = round((duration_s + STOP_S) / dt_s) + 1
     pos = np.zeros((n, 3))
     vel = np.zeros((n, 3))
     acc = np.zeros((n, 3))
@@ -109,6 +112,8 @@ def build_track(
         dist = float(np.linalg.norm(to_f))
         charge = to_f / dist * v_max if dist > 1e-6 else np.zeros(3)
         vt = (1.0 - lead) * v_knot + lead * charge
+        if t >= duration_s:
+            vt = np.zeros(3)  # the stop
         if p[2] > -1.5:  # keep off the ground
             vt[2] = min(vt[2], -1.0)
         a_cmd = trajectories._clip_norm(k_vel * (vt - v), a_max)
@@ -119,6 +124,8 @@ def build_track(
             a_cmd = trajectories._clip_norm(a_cmd, a_max)
         step = (a_cmd - a) * min(1.0, dt_s / tau_acc_s)
         a_next = a + trajectories._clip_norm(step, da_max)
+        if k == n - 2:
+            a_next = np.zeros(3)  # end at rest (the stop leaves it tiny)
         v_next = v + 0.5 * (a + a_next) * dt_s
         p = p + v * dt_s + (2.0 * a + a_next) * dt_s**2 / 6.0
         v, a = v_next, a_next
@@ -173,7 +180,7 @@ def evaluate(spec: EvalSpec, theta: Sequence[float]) -> dict[str, Any]:
             seed=spec.seed,
             d_min_m=spec.d_min_m,
             trajectory=traj,
-            duration_s=spec.duration_s + 2.0,  # the target holds its last state at the end
+            duration_s=spec.duration_s + STOP_S,  # the flight and its stop
         )
     except Exception as exc:  # one broken run is reported, not fatal
         log.exception("evaluation failed")
@@ -329,7 +336,7 @@ def _write_outputs(out: Path, spec: EvalSpec, result: dict[str, Any], wall_s: fl
             seed=spec.seed,
             d_min_m=spec.d_min_m,
             trajectory=traj,
-            duration_s=spec.duration_s + 2.0,
+            duration_s=spec.duration_s + STOP_S,
         )
         summary["worst_rerun_min_distance_m"] = float(r.metrics["min_distance"])
         # What `--track worst_track.csv` flies: the replay reader resamples and smooths the
@@ -341,7 +348,7 @@ def _write_outputs(out: Path, spec: EvalSpec, result: dict[str, Any], wall_s: fl
             seed=spec.seed,
             d_min_m=spec.d_min_m,
             trajectory_params={"path": str(out / "worst_track.csv")},
-            duration_s=spec.duration_s + 2.0,
+            duration_s=spec.duration_s + STOP_S,
         )
         summary["worst_replayed_from_csv_min_distance_m"] = float(
             replayed.metrics["min_distance"]

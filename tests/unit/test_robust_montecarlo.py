@@ -27,7 +27,7 @@ def _jobs(source: str, targets: str) -> list[Job]:
                     {"source": source, "mode": "robust", "seed": seed}) for seed in range(SEEDS)]
     # 3-D erratic targets: any start from 70° below to 80° above, dives, charges, orbits
     return [Job(f"robust3d/{source}/{seed}", "replay",
-                {"source": source, "mode": "robust", "seed": seed, "duration_s": 14.0,
+                {"source": source, "mode": "robust", "seed": seed, "duration_s": 15.0,
                  "trajectory": random_track(seed, duration_s=12.0)}) for seed in range(SEEDS)]
 
 
