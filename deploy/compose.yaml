@@ -3,6 +3,9 @@
 # services as local processes, in dependency order, replacing the zenoh and MAVLink addresses
 # by loopback ones (see services/run/launcher.py).
 #
+# An unset variable is written ${VAR}, never with an empty default (a colon, a dash, nothing):
+# podman-compose 1.0 (Debian 12) passes that on literally, and a service got it as its config.
+#
 # Variables: SCENARIO (forward|backward|turns|erratic|replay), TRACK (a t_s,north_m,east_m,down_m
 # CSV the target flies), SOURCE (gps|mocap|uips), ZENOH_PORT, MAVLINK_PORT, PREFIX, SEED, CONFIG
 # (a TOML file every service reads: [safety_filter.filter], [tracker.nominal], ...); AUTOPILOT
@@ -61,7 +64,7 @@ services:
     x-inputs: {telemetry: mavlink-bridge/telemetry, origin: mavlink-bridge/origin}
     x-outputs: [truth]
     command: ["safefollow", "service", "sim", "--scenario", "${SCENARIO:-forward}",
-              "--track", "${TRACK:-}", "--config", "${CONFIG:-}",
+              "--track", "${TRACK}", "--config", "${CONFIG}",
               "--seed", "${SEED:-0}",
               "--mavlink-local-port", "${MAVLINK_SIM_PORT:-14580}",
               "--mavlink-remote", "${MAVLINK_BRIDGE_HOST:-mavlink-bridge}:${MAVLINK_PORT:-14540}",
@@ -71,7 +74,7 @@ services:
     environment:
       <<: *zenoh-env
       # the follower starts this far behind the target (unset: the scenario's 5 m)
-      SAFEFOLLOW__START_DISTANCE_M: "${START_DISTANCE:-}"
+      SAFEFOLLOW__START_DISTANCE_M: "${START_DISTANCE}"
     depends_on:
       router: {condition: service_healthy}
     healthcheck:
@@ -115,12 +118,12 @@ services:
       config/localisation: cli/config/localisation
     x-outputs: [track, cmd/desired]
     command: ["safefollow", "service", "tracker", "--source", "${SOURCE:-gps}",
-              "--law", "${LAW:-follow}", "--config", "${CONFIG:-}"]
+              "--law", "${LAW:-follow}", "--config", "${CONFIG}"]
     environment:
       <<: *zenoh-env
       # the stand-off follows d_min unless STAND_OFF is set (services/tracker/nominal.py)
-      SAFEFOLLOW__NOMINAL__D_MIN_M: "${D_MIN:-}"
-      SAFEFOLLOW__NOMINAL__D_FOLLOW_M: "${STAND_OFF:-}"
+      SAFEFOLLOW__NOMINAL__D_MIN_M: "${D_MIN}"
+      SAFEFOLLOW__NOMINAL__D_FOLLOW_M: "${STAND_OFF}"
     depends_on:
       router: {condition: service_healthy}
     healthcheck:
@@ -137,20 +140,20 @@ services:
       cmd/desired: tracker/cmd/desired
       autopilot/params: mavlink-bridge/autopilot/params
     x-outputs: [cmd/safe]
-    command: ["safefollow", "service", "safety-filter", "--config", "${CONFIG:-}"]
+    command: ["safefollow", "service", "safety-filter", "--config", "${CONFIG}"]
     environment:
       <<: *zenoh-env
       # Empty (unset) values leave the config file and the filter's defaults in force.
-      SAFEFOLLOW__FILTER__MODE: "${MODE:-}"
-      SAFEFOLLOW__FILTER__D_MIN_M: "${D_MIN:-}"
-      SAFEFOLLOW__FILTER__ALPHA_PER_S: "${ALPHA:-}"
-      SAFEFOLLOW__FILTER__V_TARGET_MAX_MPS: "${V_TARGET_MAX:-}"
-      SAFEFOLLOW__FILTER__A_TARGET_MAX_MPS2: "${A_TARGET_MAX:-}"
-      SAFEFOLLOW__FILTER__J_TARGET_MAX_MPS3: "${J_TARGET_MAX:-}"
-      SAFEFOLLOW__FILTER__K_SIGMA_POS: "${K_SIGMA_POS:-}"
-      SAFEFOLLOW__FILTER__K_SIGMA_VEL: "${K_SIGMA_VEL:-}"
-      SAFEFOLLOW__FILTER__ROBUST_ALPHA_PER_S: "${ROBUST_ALPHA:-}"
-      SAFEFOLLOW__FILTER__RATE_HZ: "${FILTER_RATE:-}"
+      SAFEFOLLOW__FILTER__MODE: "${MODE}"
+      SAFEFOLLOW__FILTER__D_MIN_M: "${D_MIN}"
+      SAFEFOLLOW__FILTER__ALPHA_PER_S: "${ALPHA}"
+      SAFEFOLLOW__FILTER__V_TARGET_MAX_MPS: "${V_TARGET_MAX}"
+      SAFEFOLLOW__FILTER__A_TARGET_MAX_MPS2: "${A_TARGET_MAX}"
+      SAFEFOLLOW__FILTER__J_TARGET_MAX_MPS3: "${J_TARGET_MAX}"
+      SAFEFOLLOW__FILTER__K_SIGMA_POS: "${K_SIGMA_POS}"
+      SAFEFOLLOW__FILTER__K_SIGMA_VEL: "${K_SIGMA_VEL}"
+      SAFEFOLLOW__FILTER__ROBUST_ALPHA_PER_S: "${ROBUST_ALPHA}"
+      SAFEFOLLOW__FILTER__RATE_HZ: "${FILTER_RATE}"
     depends_on:
       tracker: {condition: service_healthy}
     healthcheck:

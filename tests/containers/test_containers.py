@@ -58,6 +58,13 @@ def test_compose_file_still_drives_local_runs() -> None:
         assert (DEFAULT_COMPOSE.parent / build["context"] / build["dockerfile"]).is_file()
 
 
+def test_that_no_variable_in_the_compose_file_has_an_empty_default() -> None:
+    # podman-compose 1.0 does not expand ${VAR:-} (an empty default): the literal text reaches
+    # the service. ${VAR} is empty when unset in every compose implementation.
+    text = (REPO / "deploy" / "compose.yaml").read_text()
+    assert ":-}" not in text
+
+
 def test_recorder_is_an_override_not_a_stack_service() -> None:
     raw = yaml.safe_load(RECORD.read_text())
     assert set(raw["services"]) == {"recorder"}
