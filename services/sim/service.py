@@ -99,6 +99,11 @@ class SimConfig(BaseModel):
     telemetry_fresh_s: float = Field(
         0.5, gt=0.0, le=10.0, description="autopilot telemetry older than this is not used"
     )
+    px4_realities: bool = Field(
+        True,
+        description="the emulated PX4's clock error, estimate error and pre-fix drift (as real "
+        "PX4 SITL shows them); off only to compare with the lock-step model, which has none",
+    )
     runtime: RuntimeSettings = RuntimeSettings()
 
     @field_validator("scenario")
@@ -414,9 +419,10 @@ def build_pairs(cfg: SimConfig) -> list[Pair]:
         vehicle = MulticopterModel(
             initial_position_ned_m=tuple(offset), wind=wind, seed=cfg.seed + i
         )
+        autopilot = AutopilotConfig if cfg.px4_realities else AutopilotConfig.ideal
         core = Px4AutopilotCore(
             vehicle,
-            AutopilotConfig(
+            autopilot(
                 system_id=1 + i,
                 estimator_ready_delay_s=cfg.estimator_ready_delay_s,
                 offboard_loss_timeout_s=cfg.com_of_loss_t_s,

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from services.lockstep.sweep import run_scenario
-from tests.e2e.test_pipeline import fly
+from tests.support.flights import fly
 
 pytestmark = pytest.mark.e2e
 
@@ -23,8 +23,12 @@ TOLERANCE_M = 0.3
 
 @pytest.mark.parametrize("mode", ["robust"])
 def test_that_lockstep_and_distributed_runs_agree(tmp_path: Path, mode: str) -> None:
+    # The lock-step model has no PX4 clock or estimate error: fly the emulation without them
+    # too, so that the two runs differ only where the pipeline does.
+    config = tmp_path / "ideal-px4.toml"
+    config.write_text("[sim]\npx4_realities = false\n")
     distributed = fly(tmp_path / "run", "--scenario", "forward", "--source", "mocap",
-                      "--mode", mode, "--no-land")
+                      "--mode", mode, "--no-land", "--config", str(config))
     lockstep = run_scenario("forward", source="mocap", mode=mode, law="follow").metrics
     for name in ("min_distance", "mean_distance"):
         assert abs(distributed[name] - lockstep[name]) <= TOLERANCE_M, (

@@ -6,16 +6,13 @@ command streams have no gap above their deadlines."""
 
 from __future__ import annotations
 
-import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
 
-from tests.support import REPO
+from tests.support.flights import fly
 
 pytestmark = pytest.mark.e2e
 
@@ -30,14 +27,6 @@ REPORT_FILES = ("metrics.json", "report.html", "trajectory_top.png", "trajectory
 SETPOINT_GAP_LIMIT_MS = 250
 # The filter publishes at 50 Hz and the bridge drops commands older than 300 ms.
 SAFE_COMMAND_GAP_LIMIT_MS = 300
-
-
-def fly(out: Path, *args: str, timeout_s: float = 240) -> dict:
-    cmd = [sys.executable, "-m", "services.cli", "run", "--out", str(out), "--quiet", *args]
-    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout_s)
-    assert proc.returncode == 0, f"{proc.stdout}\n{proc.stderr}\n{(out / 'services.log').read_text()[-4000:] if (out / 'services.log').exists() else ''}"
-    assert "min_distance=" in proc.stdout
-    return json.loads((out / "metrics.json").read_text())
 
 
 def check_run(out: Path, metrics: dict) -> None:
