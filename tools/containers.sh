@@ -33,7 +33,7 @@ project=safefollow
 base_image=localhost/safefollow-base
 image="safefollow:${SAFEFOLLOW_TAG:-latest}"
 suite=bookworm  # python3.11, as the host's .venv that makes the wheels (checked in `wheels`)
-export SCENARIO="${SCENARIO:-forward}" SOURCE="${SOURCE:-gps}" MODE="${MODE:-aware}"
+export SCENARIO="${SCENARIO:-forward}" SOURCE="${SOURCE:-gps}" MODE="${MODE:-robust}"
 export SEED="${SEED:-0}" RECORD_TIMEOUT="${RECORD_TIMEOUT:-180}"
 
 mkdir -p "$cache"

@@ -751,7 +751,8 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
     for c in scored:
         statuses[c.status.value] = statuses.get(c.status.value, 0) + 1
     stand_off_m = NominalConfig(
-        d_min_m=d_min if math.isfinite(d_min) else args.filter.d_min_m, d_follow_m=args.stand_off
+        d_min_m=d_min if math.isfinite(d_min) else args.filter.d_min_m,
+        d_follow_m=getattr(args, "stand_off", None),  # the container recorder sets none
     ).stand_off_m
     close = (
         closeness_metrics(series.t_s, series.distance_m, stand_off_m, d_min)
