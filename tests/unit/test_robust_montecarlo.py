@@ -18,7 +18,9 @@ SEEDS = int(os.environ.get("SAFEFOLLOW_MC_SEEDS", "40"))
 D_MIN_M = 3.0
 
 
-pytestmark = pytest.mark.montecarlo
+# 40 robust lock-step runs of 5-10 CPU-s each per test, two at a time beside another xdist
+# worker: minutes, not the default 300 s deadline.
+pytestmark = [pytest.mark.montecarlo, pytest.mark.timeout(1800)]
 
 
 def _jobs(source: str, targets: str) -> list[Job]:
