@@ -114,7 +114,11 @@ def build_track(
         vt = (1.0 - lead) * v_knot + lead * charge
         if t >= duration_s:
             vt = np.zeros(3)  # the stop
-        if p[2] > -1.5:  # keep off the ground
+        # Keep off the ground: climb once the altitude left is what a descent at this speed
+        # needs to stop (v²/2a, plus the jerk-limited build-up of the deceleration) + 1.5 m.
+        v_down = max(float(v[2]), 0.0)
+        stop_m = v_down * v_down / (2.0 * a_max) + v_down * a_max / bounds.jerk_mps3
+        if -p[2] < 1.5 + stop_m:
             vt[2] = min(vt[2], -1.0)
         a_cmd = trajectories._clip_norm(k_vel * (vt - v), a_max)
         speed = float(np.linalg.norm(v))

@@ -79,6 +79,9 @@ MIN_TOLERANCE_M = 0.5
 PRE_CUT_MEAN_TOLERANCE_M = 1.5
 # The settled stand-off behind the hovering target at the end.
 SETTLED_TOLERANCE_M = 0.5
+# Both runs fly the emulated PX4 without its clock and estimate errors: they are slow random
+# processes of their own (up to ~2 m), and this test compares transports, not estimators.
+IDEAL_PX4_ENV = {"SAFEFOLLOW__PX4_REALITIES": "false"}
 
 
 def _service(net: Network, logs: Path, name: str, host: str, args: list[str],
@@ -171,9 +174,11 @@ def _window(s: dict[str, np.ndarray], a: float, b: float) -> dict[str, np.ndarra
 
 def _single_host_series(tmp: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     out = tmp / "single-host"
+    ideal = tmp / "ideal-px4.toml"
+    ideal.write_text("[sim]\npx4_realities = false\n")
     proc = subprocess.run(
         [sys.executable, "-m", "services.cli", "run", "--scenario", SCENARIO, "--source", SOURCE,
-         "--mode", "aware", "--no-land", "--quiet", "--out", str(out)],
+         "--mode", "aware", "--no-land", "--quiet", "--out", str(out), "--config", str(ideal)],
         cwd=REPO, capture_output=True, text=True, timeout=120,
     )
     assert proc.returncode == 0, f"single-host run failed:\n{proc.stdout}\n{proc.stderr}"
@@ -229,7 +234,7 @@ def test_that_the_stack_flies_across_three_hosts_and_survives_a_cut_vehicle_link
         procs += [
             _service(net, logs, "sim", "vehicle", [
                 "sim", "--scenario", SCENARIO, "--seed", "0", "--mavlink-local-port", "14580",
-                "--mavlink-remote", "127.0.0.1:14540"]),
+                "--mavlink-remote", "127.0.0.1:14540"], env=IDEAL_PX4_ENV),
             _service(net, logs, "localisation", "sensing", [
                 "localisation", "--source", SOURCE, "--seed", "0"]),
             _service(net, logs, "tracker", "ground", [
