@@ -464,7 +464,7 @@ def _flow(
     t has the leading shape). First a saturated phase if the demanded acceleration exceeds
     ``follower_accel_max_mps2`` (constant |a| along the demand, integrator frozen, as PX4's
     anti-windup does), then the linear loop in closed form."""
-    K, a, s1, s2 = _loop_modes(config)
+    K = _loop_modes(config)[0]
     cd = config.follower_drag_per_s
     a_s = config.follower_accel_max_mps2
     u = _clamp_setpoint(config, u)
@@ -479,15 +479,8 @@ def _flow(
     dec = (1.0 - np.exp(-max(cd, 1e-9) * ts)) / max(cd, 1e-9)
     x1 = x0 + v_inf * ts + (v0 - v_inf) * dec
     v1 = v_inf + (v0 - v_inf) * np.exp(-max(cd, 1e-9) * ts)
-    tl = np.maximum(t - t_sat, 0.0)
-    zv, zi = v1 - u, i0 - cd * u
-    c1 = ((a + s2) * zv - zi) / (s2 - s1)
-    c2 = (zi - (a + s1) * zv) / (s2 - s1)
-    e1, e2 = np.exp(s1 * tl), np.exp(s2 * tl)
-    x = x1 + u * tl + c1 * (e1 - 1.0) / s1 + c2 * (e2 - 1.0) / s2
-    v = u + c1 * e1 + c2 * e2
-    i = cd * u + c1 * (a + s1) * e1 + c2 * (a + s2) * e2
-    return x, v, i
+    # Then the linear loop from where the saturated phase left it.
+    return _flow_linear(config, x1, v1, i0, u, np.maximum(t - t_sat, 0.0)[..., 0])
 
 
 @functools.lru_cache(maxsize=16)
