@@ -71,6 +71,12 @@ HELD_SPEED_MPS = 0.3
 # climb), the rest is scheduling on a loaded 2-core machine. A broken distributed path (stale
 # commands, missed setpoints) shows up as metres or as a violation.
 MIN_TOLERANCE_M = 0.5
+# The whole-flight minimum is reached while the follower closes in on the hovering target at
+# the end, and the aware barrier (alpha = 1/s) only approaches d_min exponentially. The cut
+# held the multi-host follower back 3 s, so it starts that approach later and its minimum can
+# only be larger: 3.81 m multi-host against 3.30 m single-host in one CI run. Closer than the
+# single-host run is what a broken path would show; farther is bounded by this.
+MIN_LATE_APPROACH_M = 1.5
 # The pre-cut mean is taken while the target accelerates away at ~2.7 m/s^2: the distance there
 # is the follower's lag, sensitive to end-to-end latency and to its start state. Two single-host
 # runs on this machine gave 5.75 and 6.18 m over [0, 3] s and the multi-host run (three router
@@ -356,7 +362,8 @@ def test_that_the_stack_flies_across_three_hosts_and_survives_a_cut_vehicle_link
     (tmp_path / "partition.json").write_text(json.dumps(dict(rows), indent=2))
 
     assert held["speed"].max() < HELD_SPEED_MPS, f"held speed {held['speed'].max():.2f} m/s"
-    assert abs(flight["d"].min() - whole_s["d"].min()) < MIN_TOLERANCE_M
+    assert flight["d"].min() > whole_s["d"].min() - MIN_TOLERANCE_M
+    assert flight["d"].min() < whole_s["d"].min() + MIN_LATE_APPROACH_M
     assert abs(pre_m["d"].min() - pre_s["d"].min()) < MIN_TOLERANCE_M
     assert abs(pre_m["d"].mean() - pre_s["d"].mean()) < PRE_CUT_MEAN_TOLERANCE_M
     assert abs(end_m["d"].mean() - end_s["d"].mean()) < SETTLED_TOLERANCE_M
