@@ -2,7 +2,8 @@
 
 Pure functions over arrays, so the distributed run (from its recording) and the lock-step sweep
 score closeness the same way. Safety (``min_distance``, ``violation_time_s``) is scored in
-``services.run.metrics``; this module scores what a user of a following drone wants besides it:
+``services.evaluation.metrics``; this module scores what a user of a following drone wants
+besides it:
 
 - ``standoff_error_m``: λ − stand-off over the scored window, time-weighted ``mean`` and ``rms``
   (the stand-off is the distance the nominal law asks for);
@@ -21,7 +22,7 @@ import math
 
 import numpy as np
 
-from services.run.metrics import percentiles
+from services.evaluation.metrics import percentiles
 
 
 def _time_weighted_mean(t_s: np.ndarray, x: np.ndarray) -> float:

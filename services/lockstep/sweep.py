@@ -60,15 +60,15 @@ from schemas.models import (
 )
 from schemas.models import as_vec3 as _v3  # the one 3-vector helper
 from services.evaluation.bounds import TargetBounds, check_target_bounds
-from services.localisation.sensing import DelayLine, SensingConfig, SensingModel, default_config
-from services.mavlink_bridge.core import BridgeConfig, OffboardStateMachine, SafeVelocity
-from services.run.metrics import (
+from services.evaluation.metrics import (
     barrier_row_violation,
     distance_metrics,
     distance_series,
     percentiles,
     summarise,
 )
+from services.localisation.sensing import DelayLine, SensingConfig, SensingModel, default_config
+from services.mavlink_bridge.core import BridgeConfig, OffboardStateMachine, SafeVelocity
 from services.safety_filter.config import FilterConfig
 from services.safety_filter.node import (
     CommandReplay,

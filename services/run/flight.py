@@ -47,18 +47,18 @@ from schemas.codec import PayloadError, decode
 from schemas.keys import Keys
 from services.evaluation.bounds import TargetBounds, check_target_bounds
 from services.evaluation.closeness import closeness_metrics, smoothness_metrics
-from services.px4_modes import decode_px4_custom_mode
-from services.run.faults import FaultContext, FaultScheduler, FaultSpec, FaultSpecError
-from services.run.launcher import DEFAULT_COMPOSE, Launcher, load_stack, stack_environment
-from services.run.metrics import (
+from services.evaluation.metrics import (
     barrier_row_violation,
     distance_metrics,
     distance_series,
     interpolate_positions,
     percentiles,
-    resume_time_s,
     summarise,
 )
+from services.px4_modes import decode_px4_custom_mode
+from services.run.faults import FaultContext, FaultScheduler, FaultSpec, FaultSpecError
+from services.run.launcher import DEFAULT_COMPOSE, Launcher, load_stack, stack_environment
+from services.run.metrics import resume_time_s
 from services.run.recorder import McapRecorder, read_recording
 from services.run.report import (
     RunSeries,
