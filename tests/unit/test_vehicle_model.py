@@ -8,12 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from services.sim.vehicle import (
-    G_MPS2,
-    MulticopterModel,
-    Px4MulticopterParams,
+from services.sim.vehicle import G_MPS2, MulticopterModel, Px4MulticopterParams, WindModel
+from services.sim.vehicle_calibration import (
     StepResponseFigures,
-    WindModel,
     simulate_step,
     step_response_figures,
 )
