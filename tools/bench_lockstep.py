@@ -1,4 +1,4 @@
-"""Bench ``lockstep``: simulated s per wall s of ``services.lockstep.sweep.run_scenario``.
+"""Bench ``lockstep``: simulated s per wall s of ``services.lockstep.scenario.run_scenario``.
 
 Each (scenario, mode) is run ``--repeat`` times, interleaved, after ``--warmup`` untimed runs;
 wall time is taken around the call. The baseline (measured in the same run, interleaved) is
@@ -19,9 +19,9 @@ from typing import Any
 
 def _import_run_scenario() -> Any:
     try:
-        from services.lockstep.sweep import run_scenario
+        from services.lockstep.scenario import run_scenario
     except ImportError as exc:
-        raise RuntimeError(f"services.lockstep.sweep.run_scenario is missing: {exc}") from None
+        raise RuntimeError(f"services.lockstep.scenario.run_scenario is missing: {exc}") from None
     return run_scenario
 
 

@@ -1,7 +1,7 @@
 """``safefollow falsify``: an adversary that searches target tracks for the smallest distance.
 
 CMA-ES (the ``cma`` package) over a target-trajectory parameterisation, each candidate flown
-through the lock-step core (:func:`services.lockstep.sweep.run_scenario`: sensing, tracker,
+through the lock-step core (:func:`services.lockstep.scenario.run_scenario`: sensing, tracker,
 nominal law, filter node, bridge gate, PX4-like follower), minimising the run's min λ.
 
 The parameterisation (``TrackParams``, all components of θ are unbounded reals, squashed):
@@ -170,7 +170,7 @@ class EvalSpec:
 
 def evaluate(spec: EvalSpec, theta: Sequence[float]) -> dict[str, Any]:
     """One candidate through the lock-step core: its min λ (or the penalty) and metrics."""
-    from services.lockstep.sweep import run_scenario
+    from services.lockstep.scenario import run_scenario
 
     try:
         traj = build_track(theta, spec.bounds, duration_s=spec.duration_s)
@@ -308,7 +308,7 @@ def _write_outputs(out: Path, spec: EvalSpec, result: dict[str, Any], wall_s: fl
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from services.lockstep.sweep import run_scenario
+    from services.lockstep.scenario import run_scenario
 
     out.mkdir(parents=True, exist_ok=True)
     best = result["best"]

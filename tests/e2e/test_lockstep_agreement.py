@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from services.localisation.sensing_config import default_config
-from services.lockstep.sweep import PipelineTiming, run_scenario
+from services.lockstep.scenario import PipelineTiming, run_scenario
 from services.run.flight import SETTLE_S
 from services.sim.trajectories import make_trajectory
 from tests.support.flights import fly

@@ -8,12 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.lockstep.sweep import (
-    JobResult,
-    main,
-    run_scenario,
-    summarise_montecarlo,
-)
+from services.lockstep.pool import JobResult
+from services.lockstep.scenario import run_scenario
+from services.lockstep.sweep import main
+from services.lockstep.sweeps import summarise_montecarlo
 from services.sim import trajectories
 
 D_MIN_M = 3.0
@@ -184,7 +182,8 @@ def test_that_bad_arguments_exit_with_usage_error() -> None:
 
 @pytest.mark.fast
 def test_that_the_montecarlo_draws_3d_targets_by_default_and_level_on_request() -> None:
-    from services.lockstep.sweep import _montecarlo_job, _parser
+    from services.lockstep.sweep import _parser
+    from services.lockstep.sweeps import _montecarlo_job
 
     args = _parser().parse_args(["montecarlo", "--runs", "2"])
     job = _montecarlo_job(args, 3, "gps", "robust")

@@ -10,7 +10,7 @@ import os
 import pytest
 
 from services.lockstep.falsify import random_track
-from services.lockstep.sweep import Job, run_jobs
+from services.lockstep.pool import Job, run_jobs
 
 # Seeds per source in CI; the benchmark is `safefollow sweep montecarlo --runs 1000 --modes
 # robust` (≥ 1000 per source). Override with SAFEFOLLOW_MC_SEEDS for a longer soak.
