@@ -71,11 +71,9 @@ from services.sim.vehicle_kernels import (
     _param_vector,
     _wrap_pi,
 )
-from services.sim.vehicle_params import G_MPS2, SUBSTEP_S, Px4MulticopterParams, WindModel
+from services.sim.vehicle_params import SUBSTEP_S, Px4MulticopterParams, WindModel
 
 __all__ = [
-    "G_MPS2",
-    "SUBSTEP_S",
     "MulticopterModel",
     "Px4MulticopterParams",
     "VehicleEstimate",

@@ -9,7 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.sim.vehicle import SUBSTEP_S, MulticopterModel, Px4MulticopterParams
+from services.sim.vehicle import MulticopterModel
+from services.sim.vehicle_params import SUBSTEP_S, Px4MulticopterParams
 
 logger = logging.getLogger(__name__)
 

@@ -8,12 +8,13 @@ import math
 import numpy as np
 import pytest
 
-from services.sim.vehicle import G_MPS2, MulticopterModel, Px4MulticopterParams, WindModel
+from services.sim.vehicle import MulticopterModel, Px4MulticopterParams, WindModel
 from services.sim.vehicle_calibration import (
     StepResponseFigures,
     simulate_step,
     step_response_figures,
 )
+from services.sim.vehicle_params import G_MPS2
 
 
 @pytest.fixture(scope="module")
