@@ -4,6 +4,7 @@ from schemas.codec import PayloadError, PayloadErrorKind, decode, decode_any, en
 from schemas.keys import Keys
 from schemas.models import (
     ALL_MESSAGES,
+    BridgePhase,
     FaultCommand,
     FilterMode,
     FilterParameters,
@@ -16,6 +17,7 @@ from schemas.models import (
     ServiceStatus,
     SourceSelection,
     StateSource,
+    TargetState,
     TrackState,
     VehicleState,
     VelocityCommand,
@@ -23,6 +25,7 @@ from schemas.models import (
 
 __all__ = [
     "ALL_MESSAGES",
+    "BridgePhase",
     "FaultCommand",
     "FilterMode",
     "FilterParameters",
@@ -38,6 +41,7 @@ __all__ = [
     "ServiceStatus",
     "SourceSelection",
     "StateSource",
+    "TargetState",
     "TrackState",
     "VehicleState",
     "VelocityCommand",

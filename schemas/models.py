@@ -124,6 +124,14 @@ class StateSource(StrEnum):
     AUTOPILOT = "autopilot"  # the autopilot's own estimate (LOCAL_POSITION_NED)
 
 
+class TargetState(StrEnum):
+    """Where the simulated target is in its trajectory (its ``VehicleState.mode``)."""
+
+    WAITING = "waiting"  # on the ground until the follower holds its take-off altitude
+    FLYING = "flying"
+    FINISHED = "finished"  # past the trajectory's end: it holds its last state
+
+
 class VehicleState(Message):
     """Full state of one vehicle: sim ground truth (`truth`) or autopilot telemetry."""
 
@@ -138,7 +146,12 @@ class VehicleState(Message):
         default=(0.0, 0.0, 0.0), description="roll, pitch, yaw (rad), body FRD w.r.t. NED"
     )
     armed: bool | None = Field(default=None, description="autopilot armed; None if unknown")
-    mode: str | None = Field(default=None, max_length=32, description="autopilot flight mode")
+    # A string on the wire: a PX4 mode name for an autopilot, a TargetState for the sim target.
+    mode: str | None = Field(
+        default=None,
+        max_length=32,
+        description="autopilot flight mode (follower) or TargetState value (simulated target)",
+    )
     landed_state: Literal["unknown", "on_ground", "in_air", "takeoff", "landing"] = "unknown"
 
 
@@ -295,6 +308,21 @@ class ServiceState(StrEnum):
     STOPPING = "stopping"
 
 
+class BridgePhase(StrEnum):
+    """The MAVLink bridge's state machine phase (the only definition; its core uses it)."""
+
+    CONNECTING = "connecting"
+    PRESTREAM = "prestream"
+    OFFBOARD_REQUEST = "offboard_request"
+    ARMING = "arming"
+    TAKEOFF = "takeoff"
+    FOLLOW = "follow"
+    HOLD = "hold"
+    LANDING = "landing"
+    LANDED = "landed"
+    FAILED = "failed"
+
+
 class ServiceStatus(Message):
     """Periodic health report of one service instance."""
 
@@ -308,6 +336,10 @@ class ServiceStatus(Message):
     counters: dict[str, int] = Field(default_factory=dict, max_length=256)
     filter_parameters: FilterParameters | None = Field(
         default=None, description="safety filter only: the parameters it is using"
+    )
+    # Optional: a status from a peer that predates the field still validates.
+    bridge_phase: BridgePhase | None = Field(
+        default=None, description="MAVLink bridge only: the phase of its state machine"
     )
 
 

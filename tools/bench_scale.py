@@ -22,7 +22,7 @@ from typing import Any
 
 import zenoh
 
-from schemas import Keys, ServiceStatus, decode
+from schemas import BridgePhase, Keys, ServiceStatus, decode
 from services.runtime.config import ZenohSettings
 from services.runtime.service import build_zenoh_config
 
@@ -105,7 +105,8 @@ def run_pairs(n: int, duration_s: float, log_dir: Path) -> dict[str, Any]:
         while time.monotonic() < deadline:
             with lock:
                 following = sum(1 for (svc, _), st in statuses.items()
-                                if svc == "mavlink-bridge" and st.detail.startswith("phase=follow"))
+                                if svc == "mavlink-bridge"
+                                and st.bridge_phase is BridgePhase.FOLLOW)
             if following == n:
                 break
             time.sleep(0.5)

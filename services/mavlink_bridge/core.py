@@ -25,6 +25,7 @@ from enum import StrEnum
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from schemas.models import BridgePhase
 from services.px4_modes import (
     PX4_MAIN_AUTO,
     PX4_MAIN_OFFBOARD,
@@ -94,19 +95,6 @@ class BridgeConfig(BaseModel):
     land_timeout_s: float = Field(60.0, gt=0.0)
 
 
-class Phase(StrEnum):
-    CONNECTING = "connecting"
-    PRESTREAM = "prestream"
-    OFFBOARD_REQUEST = "offboard_request"
-    ARMING = "arming"
-    TAKEOFF = "takeoff"
-    FOLLOW = "follow"
-    HOLD = "hold"
-    LANDING = "landing"
-    LANDED = "landed"
-    FAILED = "failed"
-
-
 class SetpointSource(StrEnum):
     FILTER = "filter"  # a fresh cmd/safe velocity
     BRAKE = "brake"  # zero velocity made by the bridge
@@ -155,7 +143,7 @@ class CommandRequest:
 
 @dataclass
 class TickOutput:
-    phase: Phase
+    phase: BridgePhase
     setpoint_ned_mps: tuple[float, float, float]
     setpoint_source: SetpointSource
     commands: list[CommandRequest]
@@ -192,7 +180,7 @@ class OffboardStateMachine:
 
     def __init__(self, config: BridgeConfig) -> None:
         self.config = config
-        self.phase = Phase.CONNECTING
+        self.phase = BridgePhase.CONNECTING
         self.detail = ""
         self._phase_mono_s = 0.0
         self._pending: _Pending | None = None
@@ -231,13 +219,13 @@ class OffboardStateMachine:
 
     def request_follow(self) -> None:
         """Operator asks to (re)start following after a HOLD or FAILED."""
-        if self.phase in {Phase.HOLD, Phase.FAILED}:
-            self._enter(Phase.HOLD, self._phase_mono_s, "operator asked to resume")
+        if self.phase in {BridgePhase.HOLD, BridgePhase.FAILED}:
+            self._enter(BridgePhase.HOLD, self._phase_mono_s, "operator asked to resume")
             self._stale_since_mono_s = None
 
     # ---- helpers ----------------------------------------------------------------------------
 
-    def _enter(self, phase: Phase, now_mono_s: float, detail: str = "") -> None:
+    def _enter(self, phase: BridgePhase, now_mono_s: float, detail: str = "") -> None:
         self.phase = phase
         self.detail = detail
         self._phase_mono_s = now_mono_s
@@ -302,41 +290,43 @@ class OffboardStateMachine:
         ap_alive = now_mono_s - ap.heartbeat_mono_s <= c.heartbeat_timeout_s
         forwarded: SafeVelocity | None = None
 
-        if self._land_requested and self.phase not in {Phase.LANDING, Phase.LANDED}:
+        if self._land_requested and self.phase not in {BridgePhase.LANDING, BridgePhase.LANDED}:
             self._land_requested = False
             if ap.armed:
-                self._enter(Phase.LANDING, now_mono_s, "land requested")
+                self._enter(BridgePhase.LANDING, now_mono_s, "land requested")
             else:
-                self._enter(Phase.LANDED, now_mono_s, "land requested while disarmed")
+                self._enter(BridgePhase.LANDED, now_mono_s, "land requested while disarmed")
 
         ph = self.phase
-        if ph is Phase.CONNECTING:
+        if ph is BridgePhase.CONNECTING:
             if ap_alive:
-                self._enter(Phase.PRESTREAM, now_mono_s, "autopilot heartbeat seen")
-        elif ph is Phase.PRESTREAM:
+                self._enter(BridgePhase.PRESTREAM, now_mono_s, "autopilot heartbeat seen")
+        elif ph is BridgePhase.PRESTREAM:
             if self.params_block and not ap.armed:
-                self._enter(Phase.FAILED, now_mono_s, f"not taking off: {self.params_block}")
+                self._enter(BridgePhase.FAILED, now_mono_s, f"not taking off: {self.params_block}")
             elif (
                 c.auto_takeoff
                 and self._in_phase_s(now_mono_s) >= c.prestream_s
                 and (self.params_block == "" or ap.armed)  # airborne: resume, check later
             ):
-                self._enter(Phase.OFFBOARD_REQUEST, now_mono_s)
+                self._enter(BridgePhase.OFFBOARD_REQUEST, now_mono_s)
             elif self.params_block is None:
                 self.detail = "reading the autopilot's parameters"
-        elif ph is Phase.OFFBOARD_REQUEST:
+        elif ph is BridgePhase.OFFBOARD_REQUEST:
             if ap.in_mode(PX4_MAIN_OFFBOARD):
-                self._enter(Phase.ARMING, now_mono_s, "in OFFBOARD")
+                self._enter(BridgePhase.ARMING, now_mono_s, "in OFFBOARD")
             elif self._in_phase_s(now_mono_s) > c.mode_switch_timeout_s:
-                self._enter(Phase.FAILED, now_mono_s, f"OFFBOARD not entered (mode {ap.mode_name})")
+                self._enter(
+                    BridgePhase.FAILED, now_mono_s, f"OFFBOARD not entered (mode {ap.mode_name})"
+                )
             else:
                 commands += self._command(OFFBOARD, now_mono_s)
-        elif ph is Phase.ARMING:
+        elif ph is BridgePhase.ARMING:
             if ap.armed and ap.landed_state == LANDED_IN_AIR:
                 # A restarted bridge finds the vehicle flying (PX4 held it): resume, never
                 # take off again from the current height.
                 self._enter(
-                    Phase.FOLLOW if c.auto_follow else Phase.HOLD,
+                    BridgePhase.FOLLOW if c.auto_follow else BridgePhase.HOLD,
                     now_mono_s,
                     "already airborne: resuming",
                 )
@@ -345,20 +335,20 @@ class OffboardStateMachine:
                 self._start_altitude_m = ap.altitude_m or 0.0
                 self.arm_wait_s = self._in_phase_s(now_mono_s)
                 self._enter(
-                    Phase.TAKEOFF,
+                    BridgePhase.TAKEOFF,
                     now_mono_s,
                     f"armed after {self.arm_wait_s:.0f} s, {self.arm_attempts} attempts",
                 )
             elif self._in_phase_s(now_mono_s) > c.arm_timeout_s:
                 reasons = "; ".join(dict.fromkeys(self.arm_refusals[-5:])) or "no reason given"
                 self._enter(
-                    Phase.FAILED,
+                    BridgePhase.FAILED,
                     now_mono_s,
                     f"PX4 refused to arm for {c.arm_timeout_s:.0f} s "
                     f"({self.arm_attempts} attempts): {reasons}",
                 )
             elif not ap.in_mode(PX4_MAIN_OFFBOARD):
-                self._enter(Phase.OFFBOARD_REQUEST, now_mono_s, "left OFFBOARD while arming")
+                self._enter(BridgePhase.OFFBOARD_REQUEST, now_mono_s, "left OFFBOARD while arming")
             else:
                 if now_mono_s - self._last_arm_attempt_mono_s >= c.arm_retry_s:
                     self._last_arm_attempt_mono_s = now_mono_s
@@ -376,24 +366,26 @@ class OffboardStateMachine:
                     f"waiting for PX4 to allow arming {self._in_phase_s(now_mono_s):.0f}/"
                     f"{c.arm_timeout_s:.0f} s: {why}"
                 )
-        elif ph is Phase.TAKEOFF:
+        elif ph is BridgePhase.TAKEOFF:
             target = (self._start_altitude_m or 0.0) + c.takeoff_altitude_m
             alt = ap.altitude_m if ap.altitude_m is not None else 0.0
             error = target - alt
             if error < 0.3:
                 self._enter(
-                    Phase.FOLLOW if c.auto_follow else Phase.HOLD, now_mono_s, f"at {alt:.1f} m"
+                    BridgePhase.FOLLOW if c.auto_follow else BridgePhase.HOLD,
+                    now_mono_s,
+                    f"at {alt:.1f} m",
                 )
                 self._stale_since_mono_s = None
             elif self._in_phase_s(now_mono_s) > c.takeoff_timeout_s:
-                self._enter(Phase.FAILED, now_mono_s, f"take-off stuck at {alt:.1f} m")
+                self._enter(BridgePhase.FAILED, now_mono_s, f"take-off stuck at {alt:.1f} m")
             elif not ap.armed:
-                self._enter(Phase.FAILED, now_mono_s, "disarmed during take-off")
+                self._enter(BridgePhase.FAILED, now_mono_s, "disarmed during take-off")
             else:
                 # NED: climbing is negative z velocity; slow down over the last metre.
                 setpoint = (0.0, 0.0, -min(c.takeoff_climb_mps, max(0.3, error)))
                 source = SetpointSource.CLIMB
-        elif ph is Phase.FOLLOW:
+        elif ph is BridgePhase.FOLLOW:
             if fresh is not None and ap.in_mode(PX4_MAIN_OFFBOARD):
                 setpoint, source, forwarded = fresh.velocity_ned_mps, SetpointSource.FILTER, fresh
                 self._stale_since_mono_s = None
@@ -402,29 +394,33 @@ class OffboardStateMachine:
                     self._stale_since_mono_s = now_mono_s
                 stale_s = now_mono_s - self._stale_since_mono_s
                 if not ap.in_mode(PX4_MAIN_OFFBOARD):
-                    self._enter(Phase.HOLD, now_mono_s, f"autopilot left OFFBOARD ({ap.mode_name})")
+                    self._enter(
+                        BridgePhase.HOLD, now_mono_s, f"autopilot left OFFBOARD ({ap.mode_name})"
+                    )
                 elif stale_s >= c.hold_after_s:
-                    self._enter(Phase.HOLD, now_mono_s, f"no fresh cmd/safe for {stale_s:.1f} s")
-        elif ph is Phase.HOLD:
+                    self._enter(
+                        BridgePhase.HOLD, now_mono_s, f"no fresh cmd/safe for {stale_s:.1f} s"
+                    )
+        elif ph is BridgePhase.HOLD:
             if not ap.in_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER) and not self._fresh_ok(
                 fresh, now_mono_s
             ):
                 commands += self._command(HOLD, now_mono_s)
             if c.auto_follow and self._fresh_ok(fresh, now_mono_s) and ap.armed:
                 if ap.in_mode(PX4_MAIN_OFFBOARD):
-                    self._enter(Phase.FOLLOW, now_mono_s, "fresh commands again")
+                    self._enter(BridgePhase.FOLLOW, now_mono_s, "fresh commands again")
                 else:
                     commands += self._command(OFFBOARD, now_mono_s)
-        elif ph is Phase.LANDING:
+        elif ph is BridgePhase.LANDING:
             if ap.landed_state == LANDED_ON_GROUND and not ap.armed:
-                self._enter(Phase.LANDED, now_mono_s, "landed and disarmed")
+                self._enter(BridgePhase.LANDED, now_mono_s, "landed and disarmed")
             elif ap.landed_state == LANDED_ON_GROUND and self._in_phase_s(now_mono_s) > 3.0:
                 commands += self._command(DISARM, now_mono_s)
             elif self._in_phase_s(now_mono_s) > c.land_timeout_s:
-                self._enter(Phase.FAILED, now_mono_s, "landing timed out")
+                self._enter(BridgePhase.FAILED, now_mono_s, "landing timed out")
             elif not ap.in_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND):
                 commands += self._command(LAND, now_mono_s)
-        elif ph is Phase.FAILED and ap.armed and not ap.in_mode(PX4_MAIN_AUTO):
+        elif ph is BridgePhase.FAILED and ap.armed and not ap.in_mode(PX4_MAIN_AUTO):
             commands += self._command(HOLD, now_mono_s)
 
         # Track how long fresh commands have been arriving (for resuming after HOLD).
@@ -448,7 +444,7 @@ class OffboardStateMachine:
 
     def on_statustext(self, text: str) -> None:
         lower = text.lower()
-        if self.phase in (Phase.ARMING, Phase.OFFBOARD_REQUEST) and any(
+        if self.phase in (BridgePhase.ARMING, BridgePhase.OFFBOARD_REQUEST) and any(
             w in lower for w in ARM_REFUSAL_WORDS
         ):
             self.arm_refusals.append(text[:120])
@@ -456,5 +452,5 @@ class OffboardStateMachine:
 
     def on_arm_refused(self, result: int) -> None:
         """A COMMAND_ACK refusing ARM: the reason when PX4 sends no STATUSTEXT."""
-        if self.phase is Phase.ARMING:
+        if self.phase is BridgePhase.ARMING:
             self.arm_last_result = result

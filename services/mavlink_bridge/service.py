@@ -17,7 +17,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from schemas import OperatorRequest, ServiceState, StateSource, VehicleState
+from schemas import BridgePhase, OperatorRequest, ServiceState, StateSource, VehicleState
 from schemas.keys import check_chunk
 from schemas.models import AutopilotParams, GeoOrigin, ParamPolicy
 from services.mavlink_bridge.clock import BootClock
@@ -30,7 +30,6 @@ from services.mavlink_bridge.core import (
     AutopilotView,
     BridgeConfig,
     OffboardStateMachine,
-    Phase,
     SafeVelocity,
 )
 from services.mavlink_bridge.frame import (
@@ -117,6 +116,7 @@ class MavlinkBridge:
         self.cfg = cfg
         self.rt = rt
         self.sm = OffboardStateMachine(cfg.bridge)
+        rt.status_fields["bridge_phase"] = self.sm.phase  # typed from the first status on
         self.view = AutopilotView()
         self._view_lock = threading.Lock()
         self.conn = open_connection(cfg)
@@ -467,7 +467,7 @@ class MavlinkBridge:
         for request in out.commands:
             self.rt.log.info("command: %s", request.reason)
             self.send_command(request.command, request.params)
-        if self.sm.phase is not Phase.CONNECTING:
+        if self.sm.phase is not BridgePhase.CONNECTING:
             self.send_setpoint(out.setpoint_ned_mps)
             sent_unix = time.time()
             if self._last_setpoint_mono is not None:
@@ -483,17 +483,19 @@ class MavlinkBridge:
                 if input_age_s > self.cfg.bridge.input_deadline_s:  # checks the gate: must be 0
                     self.rt.count("forwarded_stale_input")
         state = {
-            Phase.FAILED: ServiceState.FAILED,
-            Phase.HOLD: ServiceState.DEGRADED,
-            Phase.CONNECTING: ServiceState.STARTING,
+            BridgePhase.FAILED: ServiceState.FAILED,
+            BridgePhase.HOLD: ServiceState.DEGRADED,
+            BridgePhase.CONNECTING: ServiceState.STARTING,
         }.get(out.phase, ServiceState.OK)
-        detail = f"phase={out.phase.value} {out.detail}".strip()
+        # The phase travels typed (bridge_phase); the detail is for people and nothing parses it.
+        detail = out.detail
         clock = self._boot_clock
         if abs(clock.skew) >= clock.config.max_skew:
             # Said, not hidden: a clock this wrong ages (or rejuvenates) every telemetry stamp.
-            detail += f"; autopilot clock rate {clock.rate:.3f} out of bounds"
+            said = f"autopilot clock rate {clock.rate:.3f} out of bounds"
+            detail = f"{detail}; {said}" if detail else said
             state = ServiceState.DEGRADED if state is ServiceState.OK else state
-        self.rt.set_state(state, detail)
+        self.rt.set_state(state, detail, bridge_phase=out.phase)
 
     def publish_counters(self) -> None:
         gauges = {f"bridge.{name}": value for name, value in self.sm.counters.items()}
@@ -560,7 +562,8 @@ def main(argv: Sequence[str]) -> int:
         finally:
             # Leave the vehicle in a safe state: PX4 holds position on its own (offboard loss
             # failsafe), but asking for HOLD now avoids the 1 s of dead stream first.
-            if bridge.view.armed and bridge.sm.phase not in {Phase.LANDING, Phase.LANDED}:
+            landing = {BridgePhase.LANDING, BridgePhase.LANDED}
+            if bridge.view.armed and bridge.sm.phase not in landing:
                 bridge.send_command(HOLD.command, HOLD.params)
             bridge.publish_counters()
             rt.stop_event.set()

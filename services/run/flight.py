@@ -33,11 +33,13 @@ import numpy as np
 import zenoh
 
 from schemas import (
+    BridgePhase,
     FilterMode,
     FilterParameters,
     OperatorRequest,
     SafeCommand,
     ServiceStatus,
+    TargetState,
     TrackState,
     VehicleState,
     encode,
@@ -122,10 +124,11 @@ class LiveView:
     """What the run watches while flying (filled from zenoh callbacks)."""
 
     lock: threading.Lock = field(default_factory=threading.Lock)
-    target_mode: str = "waiting"
+    target_mode: str = TargetState.WAITING
     target_position: tuple[float, float, float] | None = None
     follower_position: tuple[float, float, float] | None = None
-    bridge_detail: str = ""
+    bridge_phase: BridgePhase | None = None  # None: no bridge status heard yet
+    bridge_detail: str = ""  # for people: nothing parses it
     min_distance: float = float("inf")
     first_flying_unix: float | None = None
     finished_unix: float | None = None
@@ -155,9 +158,9 @@ def _subscribe_view(
             if st.vehicle == target:
                 view.target_position = st.position_ned_m
                 view.target_mode = st.mode or ""
-                if st.mode == "flying" and view.first_flying_unix is None:
+                if st.mode == TargetState.FLYING and view.first_flying_unix is None:
                     view.first_flying_unix = st.stamp
-                if st.mode == "finished" and view.finished_unix is None:
+                if st.mode == TargetState.FINISHED and view.finished_unix is None:
                     view.finished_unix = st.stamp
             elif st.vehicle == follower:
                 view.follower_position = st.position_ned_m
@@ -185,7 +188,7 @@ def _subscribe_view(
         with view.lock:
             view.statuses[st.service] = st
             if st.service == "mavlink-bridge":
-                view.bridge_detail = st.detail
+                view.bridge_phase, view.bridge_detail = st.bridge_phase, st.detail
 
     return [
         session.declare_subscriber(keys.truth("*"), on_truth),
@@ -215,7 +218,7 @@ class LandingOutcome(StrEnum):
 def _landed(view: LiveView, fresh_s: float = 2.0) -> bool | None:
     """True: disarmed on the ground (bridge LANDED, or fresh telemetry says so); None:
     unknown. Call with the view locked."""
-    if _bridge_phase(view) == "landed":
+    if _bridge_phase(view) is BridgePhase.LANDED:
         return True
     if time.monotonic() - view.telemetry_mono > fresh_s or view.follower_armed is None:
         return None
@@ -369,7 +372,10 @@ class LandOnExit:
             elif dead_since is None:
                 dead_since = now
             bridge_dead = dead_since is not None and now - dead_since > BRIDGE_DEAD_S
-            stuck = phase not in ("landing", "landed") and now - t0 > BRIDGE_LAND_GRACE_S
+            stuck = (
+                phase not in (BridgePhase.LANDING, BridgePhase.LANDED)
+                and now - t0 > BRIDGE_LAND_GRACE_S
+            )
             if (bridge_dead or stuck) and self.take_over is not None:
                 self.detail += "bridge dead; " if bridge_dead else f"bridge stuck in {phase}; "
                 self.take_over()
@@ -430,9 +436,9 @@ def land_and_wait(
     return lander.outcome in (LandingOutcome.LANDED, LandingOutcome.NOT_FLYING)
 
 
-def _bridge_phase(view: LiveView) -> str:
-    detail = view.bridge_detail
-    return detail.split()[0].removeprefix("phase=") if detail.startswith("phase=") else "?"
+def _bridge_phase(view: LiveView) -> BridgePhase | None:
+    """The bridge's last reported phase (None: not heard). Call with the view locked."""
+    return view.bridge_phase
 
 
 def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
@@ -551,10 +557,11 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
                     dist = f"{d:5.2f} m" if d is not None else "  -   "
                     mins = f"{dmin:5.2f} m" if np.isfinite(dmin) else "  -  "
                     with view.lock:
-                        why = view.bridge_detail.partition(" ")[2][:70]
-                    extra = f" {why}" if phase in ("prestream", "arming") else ""
+                        why = view.bridge_detail[:70]
+                    waiting = phase in (BridgePhase.PRESTREAM, BridgePhase.ARMING)
+                    extra = f" {why}" if waiting else ""
                     print(
-                        f"\r[{now - t_start:5.1f} s] bridge={phase:<10} target={mode:<9} "
+                        f"\r[{now - t_start:5.1f} s] bridge={phase or '?':<10} target={mode:<9} "
                         f"distance={dist} min={mins}{extra}\x1b[K",
                         end="",
                         file=sys.stderr,
@@ -571,12 +578,12 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
                 )
                 if finished_at is not None and time.time() > finished_at + SETTLE_S and faults_done:
                     break
-                if phase == "failed":
+                if phase is BridgePhase.FAILED:
                     facts["error"] = f"bridge failed: {view.bridge_detail}"
                     break
                 if now > deadline:
                     facts["error"] = (
-                        f"timed out after {args.timeout} s (bridge {phase}, target {mode})"
+                        f"timed out after {args.timeout} s (bridge {phase or '?'}, target {mode})"
                     )
                     break
                 stop.wait(0.1)
@@ -616,7 +623,7 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
     tracks: dict[int, TrackState] = {}
     telemetry: dict[int, VehicleState] = {}
     commands: list[SafeCommand] = []
-    bridge_phases: list[tuple[float, str]] = []
+    bridge_phases: list[tuple[float, BridgePhase]] = []
     stale_by_instance: dict[str, int] = {}
     reported: FilterParameters | None = None
     for rec in read_recording(out_dir / "recording.mcap"):
@@ -624,8 +631,8 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
         if isinstance(m, ServiceStatus) and m.filter_parameters is not None:
             reported = m.filter_parameters  # the last report: what the filter used
         if isinstance(m, ServiceStatus) and m.service == "mavlink-bridge":
-            if m.detail.startswith("phase="):
-                bridge_phases.append((m.stamp, m.detail.split()[0].removeprefix("phase=")))
+            if m.bridge_phase is not None:
+                bridge_phases.append((m.stamp, m.bridge_phase))
             stale_by_instance[m.instance] = max(
                 stale_by_instance.get(m.instance, 0), m.counters.get("forwarded_stale_input", 0)
             )

@@ -344,11 +344,18 @@ class ServiceRuntime:
         with self._counter_lock:
             return dict(self._counters)
 
-    def set_state(self, state: ServiceState, detail: str = "") -> None:
-        changed = state is not self.state or detail != self.detail
+    def set_state(self, state: ServiceState, detail: str = "", **fields: Any) -> None:
+        """``fields``: typed ServiceStatus fields (e.g. ``bridge_phase``); a change publishes."""
+        changed = (
+            state is not self.state
+            or detail != self.detail
+            or any(self.status_fields.get(k) != v for k, v in fields.items())
+        )
         self.state, self.detail = state, detail
+        self.status_fields.update(fields)
         if changed:
-            self.log.info("state %s %s", state.value, detail)
+            said = [f"{k}={v}" for k, v in fields.items()]
+            self.log.info("state %s", " ".join([state.value, *said, detail]).rstrip())
             self._publish_status()
 
     def _publish_status(self) -> None:

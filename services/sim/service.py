@@ -37,7 +37,7 @@ import numpy as np
 import pymap3d
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from schemas import ServiceState, StateSource, VehicleState
+from schemas import ServiceState, StateSource, TargetState, VehicleState
 from schemas.keys import check_chunk
 from schemas.models import GeoOrigin
 from services.runtime import Mailbox, RuntimeSettings, ServiceRuntime, load_config
@@ -178,11 +178,12 @@ class TargetClock:
         else:
             self._ready_since = None
 
-    def phase(self, now_mono: float) -> tuple[str, float]:
+    def phase(self, now_mono: float) -> tuple[TargetState, float]:
         if self.t0_mono is None:
-            return "waiting", 0.0
+            return TargetState.WAITING, 0.0
         t = now_mono - self.t0_mono
-        return ("finished" if t > self.trajectory.duration_s else "flying"), t
+        done = t > self.trajectory.duration_s
+        return (TargetState.FINISHED if done else TargetState.FLYING), t
 
 
 @dataclass

@@ -26,7 +26,7 @@ from typing import Any
 import zenoh
 from pydantic import BaseModel, ConfigDict
 
-from schemas import ServiceStatus, VehicleState
+from schemas import BridgePhase, ServiceStatus, VehicleState
 from schemas.keys import Keys
 from services.run.flight import (
     SETTLE_S,
@@ -101,7 +101,7 @@ def fly(args: argparse.Namespace, out: Path, settings: RuntimeSettings) -> dict[
                 log(f"[{now - t_start:5.1f} s] bridge={phase} target={mode} distance={dist}")
             if finished_at is not None and time.time() > finished_at + SETTLE_S:
                 break
-            if phase == "failed":
+            if phase is BridgePhase.FAILED:
                 facts["error"] = f"bridge failed: {view.bridge_detail}"
                 break
             if now > deadline:
@@ -144,8 +144,8 @@ def check(out: Path, facts: dict[str, Any], keys: Keys) -> dict[str, Any]:
                 target_modes.add(m.mode)
         elif isinstance(m, ServiceStatus):
             status_instances.setdefault(m.service, set()).add(m.instance)
-            if m.service == "mavlink-bridge" and m.detail.startswith("phase="):
-                bridge_phases.add(m.detail.split()[0].removeprefix("phase="))
+            if m.service == "mavlink-bridge" and m.bridge_phase is not None:
+                bridge_phases.add(m.bridge_phase.value)
     return {
         "follower_truth_altitude_max_m": follower_alt_max if target_modes else None,
         "target_modes": sorted(target_modes),

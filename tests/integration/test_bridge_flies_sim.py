@@ -27,6 +27,7 @@ import pytest
 import zenoh
 
 from schemas import (
+    BridgePhase,
     FilterStatus,
     Keys,
     Message,
@@ -140,9 +141,8 @@ class CommandPublisher:
         self._pub.undeclare()
 
 
-def phase_of(status: ServiceStatus) -> str:
-    head = status.detail.split(" ", 1)[0]
-    return head.removeprefix("phase=")
+def phase_of(status: ServiceStatus) -> BridgePhase | None:
+    return status.bridge_phase
 
 
 def speed(state: VehicleState) -> float:
@@ -181,11 +181,11 @@ class Flight:
         return (f"\n--- bridge log ---\n{self.bridge.log_text()[-3000:]}"
                 f"\n--- sim log ---\n{self.sim.log_text()[-1500:]}")  # fmt: skip
 
-    def phase(self) -> str | None:
+    def phase(self) -> BridgePhase | None:
         s = self.status.latest()
         return phase_of(s) if s else None
 
-    def wait_phase(self, phase: str, timeout_s: float, since: float = 0.0) -> float:
+    def wait_phase(self, phase: BridgePhase, timeout_s: float, since: float = 0.0) -> float:
         """Arrival time of the first status in ``phase`` after ``since`` (waits for it)."""
         def seen() -> float | None:
             return next(
@@ -235,7 +235,7 @@ class Flight:
         except AssertionError as exc:
             raise AssertionError(f"{exc}; sim rc {self.sim.proc.poll()}{self.logs()}") from None
         self.commands.start((0.0, 0.0, 0.0))
-        t_follow = self.wait_phase("follow", 60)
+        t_follow = self.wait_phase(BridgePhase.FOLLOW, 60)
         return t_follow
 
     def close(self) -> None:
@@ -283,13 +283,13 @@ def test_bridge_takes_off_follows_brakes_holds_resumes_and_lands(flight: Flight)
     assert 1.2 < moving.velocity_ned_mps[0] < 2.3, moving
     assert abs(moving.velocity_ned_mps[1]) < 0.3 and abs(moving.velocity_ned_mps[2]) < 0.3
     assert moving.position_ned_m[0] - hover.position_ned_m[0] > 2.0
-    assert f.phase() == "follow"
+    assert f.phase() is BridgePhase.FOLLOW
     assert time.monotonic() - t_cmd < 4.0
 
     # the filter goes silent: brake at once (zero velocity), HOLD after 1 s, never forward
     t_stop = f.commands.pause()
     t_brake = f.wait_truth(lambda s: speed(s) < 0.5, 4.0, "braking", since=t_stop)
-    t_hold = f.wait_phase("hold", 4.0, since=t_stop)
+    t_hold = f.wait_phase(BridgePhase.HOLD, 4.0, since=t_stop)
     t_loiter = f.wait_mode("AUTO.LOITER", 4.0, since=t_stop)
     figures.update(
         stale_to_speed_below_0_5_s=round(t_brake - t_stop, 2),
@@ -315,12 +315,12 @@ def test_bridge_takes_off_follows_brakes_holds_resumes_and_lands(flight: Flight)
     assert old["bridge.cmd.stale_blocked"] > stale["bridge.cmd.stale_blocked"], (stale, old)
     assert max(speed(s) for s in after_old) < 0.3, "a stale command moved the follower"
     assert all(s.mode == "AUTO_LOITER" for s in after_old), {s.mode for s in after_old}
-    assert f.phase() == "hold"
+    assert f.phase() is BridgePhase.HOLD
 
     # fresh commands again: the bridge resumes (0.5 s of fresh commands, then OFFBOARD)
     t_fresh = time.monotonic()
     f.commands.start((0.0, 2.0, 0.0))
-    t_resume = f.wait_phase("follow", 5.0, since=t_fresh)
+    t_resume = f.wait_phase(BridgePhase.FOLLOW, 5.0, since=t_fresh)
     f.wait_mode("OFFBOARD", 3.0, since=t_fresh)
     figures["fresh_to_follow_s"] = round(t_resume - t_fresh, 2)
     assert 0.4 < t_resume - t_fresh < 3.0, figures
@@ -336,10 +336,10 @@ def test_bridge_takes_off_follows_brakes_holds_resumes_and_lands(flight: Flight)
                                requested_by="test")),
         encoding=encoding_for(OperatorRequest),
     )  # fmt: skip
-    f.wait_phase("landing", 3.0, since=t_land)
+    f.wait_phase(BridgePhase.LANDING, 3.0, since=t_land)
     f.commands.pause()  # the filter would go on; the bridge ignores it while landing
     f.wait_mode("AUTO.LAND", 4.0, since=t_land)
-    t_landed = f.wait_phase("landed", 60.0, since=t_land)
+    t_landed = f.wait_phase(BridgePhase.LANDED, 60.0, since=t_land)
     figures["land_s"] = round(t_landed - t_land, 1)
     ground = f.truth.latest()
     assert ground is not None
@@ -457,7 +457,7 @@ def test_bad_payloads_and_udp_garbage_are_rejected_and_counted(flight: Flight) -
     during = f.truth.since(t_bad)
     assert max(speed(s) for s in during) < 0.3, "a rejected command moved the follower"
     assert {s.mode for s in during} == {"OFFBOARD"}, "the autopilot left OFFBOARD"
-    assert {phase_of(s) for s in f.status.since(t_bad)} == {"follow"}
+    assert {phase_of(s) for s in f.status.since(t_bad)} == {BridgePhase.FOLLOW}
     assert after["bridge.setpoints.filter"] > before["bridge.setpoints.filter"]
     assert f.bridge.proc.poll() is None, f.logs()
     assert "rejected payload" in f.bridge.log_text()

@@ -14,7 +14,16 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from schemas import FilterStatus, Keys, SafeCommand, ServiceStatus, decode, encode, encoding_for
+from schemas import (
+    BridgePhase,
+    FilterStatus,
+    Keys,
+    SafeCommand,
+    ServiceStatus,
+    decode,
+    encode,
+    encoding_for,
+)
 from services.runtime.auth import CommandSigner, load_key
 from tests.support import REPO, Collector, ServiceProcess, free_port, wait_for
 
@@ -64,8 +73,8 @@ class BridgeRig:
         st = self.latest()
         return st.counters.get(name, 0) if st else 0
 
-    def wait_phase(self, phase: str, timeout_s: float) -> None:
-        wait_for(lambda: (st := self.latest()) is not None and st.detail.startswith(f"phase={phase}"),
+    def wait_phase(self, phase: BridgePhase, timeout_s: float) -> None:
+        wait_for(lambda: (st := self.latest()) is not None and st.bridge_phase is phase,
                  timeout_s, f"bridge phase {phase} (log: {self.bridge.log_path})")
 
     def close(self) -> None:
@@ -80,7 +89,7 @@ def rig(tmp_path: Path, zenoh_endpoint: str, zsession: zenoh.Session):
     r = BridgeRig(tmp_path, zenoh_endpoint, zsession, keys_dir / "command.key")
     r.signer = CommandSigner(load_key(keys_dir / "command.key"))  # type: ignore[attr-defined]
     try:
-        r.wait_phase("follow", 40)
+        r.wait_phase(BridgePhase.FOLLOW, 40)
         yield r
     finally:
         r.close()

@@ -21,7 +21,7 @@ from typing import Any
 import pytest
 import zenoh
 
-from schemas import Keys, VehicleState, decode
+from schemas import Keys, TargetState, VehicleState, decode
 from services.mavlink_common import mavlink2, mavutil
 from services.sim.autopilot import AutopilotConfig
 from tests.support import ServiceProcess, free_port, wait_for
@@ -174,7 +174,7 @@ def test_sim_publishes_truth_of_both_vehicles_at_100_hz(
         seqs = [s.seq for s in window]
         assert seqs == sorted(seqs), "truth seq must increase"
         # on the ground, disarmed: the target waits at its start point
-        assert {s.mode for s in window} == {"waiting"}
+        assert {s.mode for s in window} == {TargetState.WAITING}
         assert len({s.position_ned_m for s in window}) == 1
         follower = [s for t, s in truth.of("follower") if t >= t_first]
         assert all(s.armed is False and s.landed_state == "on_ground" for s in follower)

@@ -62,7 +62,8 @@ def main(argv: list[str]) -> int:
             return
         counters = {k: v for k, v in m.counters.items() if "setpoints" in k or "e2e" in k}
         lines.put({"k": "status", "rx": time.time(), "svc": m.service, "inst": m.instance,
-                   "t": m.stamp, "state": m.state.value, "detail": m.detail, "c": counters})
+                   "t": m.stamp, "state": m.state.value, "detail": m.detail, "c": counters,
+                   "phase": m.bridge_phase.value if m.bridge_phase is not None else None})
 
     def on_cmd(sample: zenoh.Sample) -> None:
         try:

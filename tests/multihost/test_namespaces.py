@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from schemas import VehicleState
+from schemas import TargetState, VehicleState
 from services.run.recorder import read_recording
 from tests.multihost.netns import (
     REPO,
@@ -142,8 +142,7 @@ class Observed:
             if kind == "truth":
                 self.truth.setdefault(item["v"], []).append(item)
             elif kind == "status" and item["svc"] == "mavlink-bridge":
-                word = (item["detail"].split() or [""])[0]
-                item["phase"] = word.removeprefix("phase=") if word.startswith("phase=") else "?"
+                item["phase"] = item["phase"] or "?"  # the observer's typed bridge_phase
                 self.bridge.append(item)
             elif kind == "cmd":
                 self.cmds.append(item)
@@ -154,10 +153,10 @@ class Observed:
         return self.bridge[-1]["phase"] if self.bridge else "?"
 
     def flying_since(self) -> float | None:
-        return next((s["t"] for s in self.truth["target"] if s["mode"] == "flying"), None)
+        return next((s["t"] for s in self.truth["target"] if s["mode"] == TargetState.FLYING), None)
 
     def finished_since(self) -> float | None:
-        return next((s["t"] for s in self.truth["target"] if s["mode"] == "finished"), None)
+        return next((s["t"] for s in self.truth["target"] if s["mode"] == TargetState.FINISHED), None)
 
 
 def _series(follower: list[tuple[float, Any, Any]], target: list[tuple[float, Any]],
@@ -193,7 +192,7 @@ def _single_host_series(tmp: Path) -> tuple[dict[str, np.ndarray], dict[str, Any
         m = rec.message
         if isinstance(m, VehicleState) and rec.key.endswith("/truth"):
             truth.setdefault(m.vehicle, []).append(m)
-    t0 = next(s.stamp for s in truth["target"] if s.mode == "flying")
+    t0 = next(s.stamp for s in truth["target"] if s.mode == TargetState.FLYING)
     series = _series(
         [(s.stamp, s.position_ned_m, s.velocity_ned_mps) for s in truth["follower"]],
         [(s.stamp, s.position_ned_m) for s in truth["target"]], t0)

@@ -27,7 +27,7 @@ from typing import Any
 import pytest
 from mcap.reader import make_reader
 
-from schemas import ServiceStatus, StateSource, VehicleState
+from schemas import BridgePhase, ServiceStatus, StateSource, TargetState, VehicleState
 from schemas.keys import Keys
 from tests.px4.sitl import REPO, Px4Sitl, StackRun, run_stack
 
@@ -62,17 +62,17 @@ def recording_facts(
     for key, m in read_messages(out_dir / "recording.mcap", (VehicleState, ServiceStatus)):
         if isinstance(m, ServiceStatus) and m.service == "mavlink-bridge":
             bridge_counters.update(m.counters)
-            phase = m.detail.split()[0].removeprefix("phase=") if m.detail else ""
-            if phase == "arming":
+            phase = m.bridge_phase
+            if phase is BridgePhase.ARMING:
                 seen_arming = True
-            elif seen_arming and armed_unix is None and phase:
+            elif seen_arming and armed_unix is None and phase is not None:
                 armed_unix = m.stamp
             continue
         if not isinstance(m, VehicleState) or key != keys.truth(m.vehicle):
             continue
         if m.vehicle == "follower":
             follower.append(m)
-        elif m.vehicle == "target" and m.mode == "flying" and t0 is None:
+        elif m.vehicle == "target" and m.mode == TargetState.FLYING and t0 is None:
             t0 = m.stamp
     counts: dict[str, int] = {}
     for s in follower:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pytest
 
+from schemas.models import BridgePhase
 from services.mavlink_bridge.core import (
     LANDED_IN_AIR,
     LANDED_ON_GROUND,
@@ -14,7 +15,6 @@ from services.mavlink_bridge.core import (
     AutopilotView,
     BridgeConfig,
     OffboardStateMachine,
-    Phase,
     SafeVelocity,
     SetpointSource,
 )
@@ -70,7 +70,7 @@ class Loop:
         self.cmd = SafeVelocity(seq, T0_UNIX + self.t - age_s, 0.5, v, T0_UNIX + self.t - 0.1)
         self.cmd_arrival = self.t
 
-    def run_until(self, phase: Phase, max_s: float = 60.0) -> None:
+    def run_until(self, phase: BridgePhase, max_s: float = 60.0) -> None:
         while self.sm.phase is not phase:
             assert self.t < max_s, f"stuck in {self.sm.phase} ({self.sm.detail})"
             self.step()
@@ -83,11 +83,11 @@ def test_that_the_custom_mode_is_decoded_as_px4_packs_it() -> None:
 
 def test_that_the_bridge_streams_before_offboard_then_arms_takes_off_and_follows() -> None:
     loop = Loop(takeoff_altitude_m=3.0)
-    loop.run_until(Phase.OFFBOARD_REQUEST)
-    prestream = [o for o in loop.outputs if o.phase is Phase.PRESTREAM]
+    loop.run_until(BridgePhase.OFFBOARD_REQUEST)
+    prestream = [o for o in loop.outputs if o.phase is BridgePhase.PRESTREAM]
     assert len(prestream) * DT >= 0.9  # about a second of setpoints before asking for OFFBOARD
     assert all(o.setpoint_ned_mps == (0.0, 0.0, 0.0) for o in prestream)
-    loop.run_until(Phase.FOLLOW)
+    loop.run_until(BridgePhase.FOLLOW)
     order = [c for _, c, _ in loop.sent]
     assert order.index(MAV_CMD_DO_SET_MODE) < order.index(MAV_CMD_COMPONENT_ARM_DISARM)
     assert loop.ap.altitude_m is not None and loop.ap.altitude_m >= 2.7
@@ -99,13 +99,13 @@ def test_that_the_bridge_streams_before_offboard_then_arms_takes_off_and_follows
 
 def test_that_a_stale_command_is_never_forwarded_and_the_bridge_brakes_then_holds() -> None:
     loop = Loop(takeoff_altitude_m=2.0, hold_after_s=1.0)
-    loop.run_until(Phase.FOLLOW)
+    loop.run_until(BridgePhase.FOLLOW)
     loop.fresh_cmd(5, age_s=0.5)  # inputs older than the 0.3 s deadline
     loop.step()
     out = loop.outputs[-1]
     assert out.setpoint_source is SetpointSource.BRAKE and out.setpoint_ned_mps == (0, 0, 0)
     assert loop.sm.counters["cmd.stale_blocked"] >= 1
-    loop.run_until(Phase.HOLD, max_s=loop.t + 2.0)
+    loop.run_until(BridgePhase.HOLD, max_s=loop.t + 2.0)
     loop.step(3)
     assert loop.ap.main_mode == PX4_MAIN_AUTO and loop.ap.sub_mode == PX4_SUB_AUTO_LOITER
     assert all(o.setpoint_source is not SetpointSource.FILTER for o in loop.outputs[-25:])
@@ -113,20 +113,20 @@ def test_that_a_stale_command_is_never_forwarded_and_the_bridge_brakes_then_hold
 
 def test_that_following_resumes_after_fresh_commands_return() -> None:
     loop = Loop(takeoff_altitude_m=2.0, hold_after_s=0.5, resume_after_s=0.5)
-    loop.run_until(Phase.FOLLOW)
+    loop.run_until(BridgePhase.FOLLOW)
     loop.step(20)  # no command at all: brake, then HOLD
-    assert loop.sm.phase is Phase.HOLD
+    assert loop.sm.phase is BridgePhase.HOLD
     for seq in range(1, 40):
         loop.fresh_cmd(seq)
         loop.step()
-        if loop.sm.phase is Phase.FOLLOW:
+        if loop.sm.phase is BridgePhase.FOLLOW:
             break
-    assert loop.sm.phase is Phase.FOLLOW and loop.ap.main_mode == PX4_MAIN_OFFBOARD
+    assert loop.sm.phase is BridgePhase.FOLLOW and loop.ap.main_mode == PX4_MAIN_OFFBOARD
 
 
 def test_that_a_replayed_older_command_is_refused() -> None:
     loop = Loop(takeoff_altitude_m=2.0)
-    loop.run_until(Phase.FOLLOW)
+    loop.run_until(BridgePhase.FOLLOW)
     loop.fresh_cmd(10, age_s=0.02)
     loop.step()
     loop.fresh_cmd(11, v=(5.0, 0.0, 0.0), age_s=0.2)  # older stamp than the one forwarded
@@ -137,7 +137,7 @@ def test_that_a_replayed_older_command_is_refused() -> None:
 
 def test_that_a_restarted_filter_counting_from_one_again_is_followed() -> None:
     loop = Loop(takeoff_altitude_m=2.0)
-    loop.run_until(Phase.FOLLOW)
+    loop.run_until(BridgePhase.FOLLOW)
     loop.fresh_cmd(500)
     loop.step()
     loop.fresh_cmd(1, v=(1.5, 0.0, 0.0))  # new process, seq from 1, newer stamp
@@ -147,53 +147,53 @@ def test_that_a_restarted_filter_counting_from_one_again_is_followed() -> None:
 
 def test_that_arming_is_retried_until_the_autopilot_accepts() -> None:
     loop = Loop(takeoff_altitude_m=2.0, arm_retry_s=0.5)
-    loop.run_until(Phase.ARMING)
+    loop.run_until(BridgePhase.ARMING)
     refusals = 0
-    while loop.sm.phase is Phase.ARMING and loop.t < 30:
+    while loop.sm.phase is BridgePhase.ARMING and loop.t < 30:
         loop.step()
         if loop.ap.armed and loop.t < 5.0:  # the "estimator" is not ready for 5 s
             loop.ap.armed = False
             refusals += 1
             loop.sm.on_statustext("Arming denied: estimator not ready")
-    assert refusals >= 3 and loop.sm.phase is Phase.TAKEOFF
+    assert refusals >= 3 and loop.sm.phase is BridgePhase.TAKEOFF
     assert "estimator" in loop.sm.arm_refusals[0]
 
 
 def test_that_arming_gives_up_with_the_autopilots_reasons_after_its_timeout() -> None:
     loop = Loop(arm_timeout_s=3.0)
-    loop.run_until(Phase.ARMING)
-    while loop.t < 10 and loop.sm.phase is Phase.ARMING:
+    loop.run_until(BridgePhase.ARMING)
+    while loop.t < 10 and loop.sm.phase is BridgePhase.ARMING:
         loop.step()
         loop.ap.armed = False
         loop.sm.on_statustext("Arming denied: Resolve system health failures first")
-    assert loop.sm.phase is Phase.FAILED
+    assert loop.sm.phase is BridgePhase.FAILED
     assert "Resolve system health" in loop.sm.detail
 
 
 def test_that_land_is_requested_and_the_bridge_waits_for_touchdown() -> None:
     loop = Loop(takeoff_altitude_m=2.0)
-    loop.run_until(Phase.FOLLOW)
+    loop.run_until(BridgePhase.FOLLOW)
     loop.sm.request_land()
     loop.step()
-    assert loop.sm.phase is Phase.LANDING
+    assert loop.sm.phase is BridgePhase.LANDING
     assert any(c == MAV_CMD_NAV_LAND for _, c, _ in loop.sent)
     loop.ap.landed_state, loop.ap.armed = LANDED_ON_GROUND, False
     loop.step()
-    assert loop.sm.phase is Phase.LANDED
+    assert loop.sm.phase is BridgePhase.LANDED
 
 
 def test_that_offboard_is_not_assumed_from_an_accepted_ack() -> None:
     loop = Loop(mode_switch_timeout_s=2.0)
-    loop.run_until(Phase.OFFBOARD_REQUEST)
+    loop.run_until(BridgePhase.OFFBOARD_REQUEST)
     loop._autopilot_reacts = lambda *a: None  # PX4 acks ACCEPTED but stays in AUTO
-    loop.run_until(Phase.FAILED, max_s=loop.t + 3.0)
+    loop.run_until(BridgePhase.FAILED, max_s=loop.t + 3.0)
     assert "OFFBOARD not entered" in loop.sm.detail
     assert sum(1 for _, c, _ in loop.sent if c == MAV_CMD_DO_SET_MODE) >= 2  # it retried
 
 
 def test_that_a_command_resting_on_an_old_sensor_sample_is_never_forwarded() -> None:
     loop = Loop(takeoff_altitude_m=2.0)
-    loop.run_until(Phase.FOLLOW)
+    loop.run_until(BridgePhase.FOLLOW)
     loop.cmd = SafeVelocity(1, T0_UNIX + loop.t, 0.5, (2.0, 0.0, 0.0), T0_UNIX + loop.t - 1.5)
     loop.cmd_arrival = loop.t
     loop.step()
@@ -218,19 +218,19 @@ class RefusingLoop(Loop):
 
 def test_that_arming_waits_for_px4_saying_why_and_how_long_it_has_left() -> None:
     loop = RefusingLoop(ready_at_s=30.0, takeoff_altitude_m=2.0)
-    loop.run_until(Phase.ARMING)
+    loop.run_until(BridgePhase.ARMING)
     loop.step(200)  # 10 s of refusals
-    assert loop.sm.phase is Phase.ARMING
+    assert loop.sm.phase is BridgePhase.ARMING
     assert "Resolve system health failures first" in loop.sm.detail
     assert "/120 s" in loop.sm.detail  # the deadline, stated
-    loop.run_until(Phase.TAKEOFF, max_s=40.0)
+    loop.run_until(BridgePhase.TAKEOFF, max_s=40.0)
     assert loop.sm.arm_wait_s is not None and 25.0 < loop.sm.arm_wait_s < 31.0
     assert loop.sm.arm_attempts >= 25
 
 
 def test_that_arming_gives_up_at_the_deadline_with_px4s_reason() -> None:
     loop = RefusingLoop(ready_at_s=1e9, takeoff_altitude_m=2.0, arm_timeout_s=5.0)
-    loop.run_until(Phase.FAILED, max_s=20.0)
+    loop.run_until(BridgePhase.FAILED, max_s=20.0)
     assert "refused to arm for 5 s" in loop.sm.detail
     assert "Resolve system health failures first" in loop.sm.detail
 

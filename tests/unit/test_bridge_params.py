@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import pytest
 
-from schemas.models import ParamPolicy
+from schemas.models import BridgePhase, ParamPolicy
 from services.mavlink_bridge.core import (
     LANDED_ON_GROUND,
     AutopilotView,
     BridgeConfig,
     OffboardStateMachine,
-    Phase,
 )
 from services.mavlink_bridge.params import (
     MAV_PARAM_TYPE_INT32,
@@ -141,10 +140,10 @@ def test_that_the_bridge_does_not_take_off_before_the_parameter_check_finished()
         t += 0.05
         ap.heartbeat_mono_s = t
         out = sm.tick(t, 1.7e9 + t, ap, None, 0.0)
-    assert out.phase is Phase.PRESTREAM and "parameters" in out.detail
+    assert out.phase is BridgePhase.PRESTREAM and "parameters" in out.detail
     sm.params_block = ""
     out = sm.tick(t + 0.05, 1.7e9 + t, ap, None, 0.0)
-    assert out.phase is Phase.OFFBOARD_REQUEST
+    assert out.phase is BridgePhase.OFFBOARD_REQUEST
 
 
 def test_that_a_refused_parameter_check_fails_the_take_off_with_its_reason() -> None:
@@ -154,4 +153,4 @@ def test_that_a_refused_parameter_check_fails_the_take_off_with_its_reason() -> 
         sm.tick(0.05 * (i + 1), 1.7e9, ap, None, 0.0)
     sm.params_block = "params refused: COM_OF_LOSS_T is 1, required 0.5"
     out = sm.tick(0.2, 1.7e9, ap, None, 0.0)
-    assert out.phase is Phase.FAILED and "COM_OF_LOSS_T is 1" in out.detail
+    assert out.phase is BridgePhase.FAILED and "COM_OF_LOSS_T is 1" in out.detail
