@@ -49,7 +49,9 @@ from services.evaluation.metrics import (
     percentiles,
 )
 from services.localisation.sensing import DelayLine, SensingConfig, SensingModel, default_config
+from services.localisation.service import to_pose
 from services.mavlink_bridge.core import BridgeConfig, OffboardStateMachine, SafeVelocity
+from services.safety_filter.command import safe_command
 from services.safety_filter.node import (
     CommandReplay,
     FilterNode,
@@ -58,8 +60,9 @@ from services.safety_filter.node import (
 )
 from services.sim import trajectories
 from services.sim.vehicle import MulticopterModel, Px4MulticopterParams
-from services.tracker.kalman import TrackerConfig, VehicleTracker
-from services.tracker.nominal import NominalConfig, nominal_command
+from services.tracker.core import TrackerCore, TrackerServiceConfig
+from services.tracker.kalman import TrackerConfig
+from services.tracker.nominal import NominalConfig
 
 FOLLOWER = "follower"
 TARGET = "target"
@@ -189,7 +192,13 @@ def run_scenario(
     vehicle = MulticopterModel(vehicle_params, initial_position_ned_m=start, seed=vehicle_seed)
     sensing = SensingModel(sens_cfg, seed=seed, vehicle=TARGET)
     delay = DelayLine()
-    tracker = VehicleTracker(trk_cfg, vehicle=TARGET)
+    tracker = TrackerCore(
+        TrackerServiceConfig(
+            follower=FOLLOWER, target=TARGET, source=sens_cfg.source, kalman=trk_cfg,
+            nominal=nom_cfg,
+        ),
+        0.0,
+    )
     node = FilterNode(node_cfg)
     replay = CommandReplay(node_cfg)
     gate = OffboardStateMachine(bridge_cfg)
@@ -283,67 +292,18 @@ def run_scenario(
                 if m is not None:
                     delay.push(m)
             for m in delay.pop_due(now):
-                tracker.add(m)
-            est_t = tracker.predict_to(now)
-            if est_t is None:
-                continue
-            seq["track"] += 1
-            cov = 0.5 * (est_t.covariance + est_t.covariance.T)
-            track = TrackState(
-                stamp=now,
-                seq=seq["track"],
-                follower=FOLLOWER,
-                target=TARGET,
-                source=est_t.source,
-                position_ned_m=_v3(est_t.position_ned_m),
-                velocity_ned_mps=_v3(est_t.velocity_ned_mps),
-                covariance=tuple(float(x) for x in cov.ravel()),
-                newest_measurement_stamp=est_t.newest_measurement_stamp_s,
-                measurement_age_s=max(0.0, est_t.age_s),
-                oldest_input_stamp=est_t.newest_measurement_stamp_s,
-            )
-            if telemetry is None:
-                continue
-            nom = nominal_command(
-                nom_cfg,
-                np.asarray(telemetry.position_ned_m),
-                np.asarray(telemetry.velocity_ned_mps),
-                np.asarray(track.position_ned_m),
-                np.asarray(track.velocity_ned_mps),
-            )
-            if not nom.valid:
-                nominal_invalid += 1
-                continue
-            seq["desired"] += 1
-            desired = VelocityCommand(
-                stamp=now,
-                seq=seq["desired"],
-                follower=FOLLOWER,
-                velocity_ned_mps=_v3(nom.velocity_ned_mps),
-                law=nom_cfg.law,
-                input_stamp=min(track.oldest_input_stamp, telemetry.stamp),
-            )
+                tracker.ingest(to_pose(m, sent_at=m.deliver_at_s), now)
+            tracked = tracker.output(now, telemetry)
+            nominal_invalid += "nominal.invalid" in tracked.events
+            if tracked.track is not None:
+                track = tracked.track
+            if tracked.desired is not None:
+                desired = tracked.desired
         elif kind == "filter":
             out = node.step(now, track, telemetry, desired)
             seq["safe"] += 1
-            safe = SafeCommand(
-                stamp=now,
-                seq=seq["safe"],
-                follower=FOLLOWER,
-                velocity_ned_mps=out.velocity_ned_mps,
-                desired_velocity_ned_mps=out.desired_velocity_ned_mps,
-                filter_mode=node_cfg.mode,
-                status=out.status,
-                h_m=out.h_m,
-                active_constraints=out.active_constraints[:256],
-                solver_status=out.solver_status[:64],
-                solve_time_us=out.solve_time_us,
-                input_ages_s=out.input_ages_s,
-                input_stamp=out.input_stamp,
-                valid_for_s=node_cfg.valid_for_s,
-                track_seq=out.track_seq,
-                state_seq=out.state_seq,
-            )
+            safe = safe_command(out, stamp=now, seq=seq["safe"], follower=FOLLOWER,
+                                mode=node_cfg.mode, valid_for_s=node_cfg.valid_for_s)
             safe_arrival_s = now
             if track is not None:
                 safe_track_stamp = {safe.seq: track.oldest_input_stamp}

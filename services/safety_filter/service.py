@@ -14,7 +14,6 @@ from pydantic import BaseModel, ConfigDict, field_validator
 
 from schemas import (
     FilterStatus,
-    SafeCommand,
     ServiceState,
     StateSource,
     TrackState,
@@ -26,6 +25,7 @@ from schemas.models import AutopilotParams
 from services.runtime import RuntimeSettings, ServiceRuntime, load_config
 from services.runtime.args import runtime_overrides, service_parser
 from services.runtime.stats import LatencyStats
+from services.safety_filter.command import safe_command
 from services.safety_filter.config import FilterConfig, add_safety_arguments, safety_overrides
 from services.safety_filter.node import FilterNode
 
@@ -126,28 +126,8 @@ def main(argv: Sequence[str]) -> int:
                 rt.count("step_error")
                 rt.log.error("filter step failed: %r; braking", exc)
                 result = node.brake_output(now, f"step error: {type(exc).__name__}")
-            out.put(
-                SafeCommand(
-                    stamp=now,
-                    seq=seq,
-                    follower=cfg.follower,
-                    velocity_ned_mps=result.velocity_ned_mps,
-                    desired_velocity_ned_mps=result.desired_velocity_ned_mps,
-                    filter_mode=cfg.filter.mode,
-                    status=result.status,
-                    h_m=result.h_m,
-                    active_constraints=result.active_constraints[:256],
-                    solver_status=result.solver_status[:64],
-                    solve_time_us=result.solve_time_us,
-                    input_ages_s=result.input_ages_s,
-                    input_stamp=result.input_stamp,
-                    valid_for_s=cfg.filter.valid_for_s,
-                    track_seq=result.track_seq,
-                    state_seq=result.state_seq,
-                    target_out_of_bounds=result.target_out_of_bounds,
-                    a_target_used_mps2=result.a_target_used_mps2,
-                )
-            )
+            out.put(safe_command(result, stamp=now, seq=seq, follower=cfg.follower,
+                                 mode=cfg.filter.mode, valid_for_s=cfg.filter.valid_for_s))
             if result.target_out_of_bounds:
                 rt.count("target_out_of_bounds")
             rt.count(f"status.{result.status.value}")
