@@ -65,10 +65,10 @@ from services.run.recorder import McapRecorder, read_recording
 from services.run.report import (
     RunSeries,
     fault_events,
-    make_plots,
     source_switch_events,
-    write_html,
 )
+from services.run.report_html import write_html
+from services.run.report_plots import make_plots
 from services.runtime.args import _Parser
 from services.runtime.auth import CommandSigner, load_key, write_key
 from services.runtime.config import ConfigError, ZenohSettings, load_config

@@ -18,13 +18,12 @@ from services.run.report import (
     EventKind,
     RunSeries,
     fault_events,
-    figure_groups,
-    make_plots,
-    render_html,
     source_switch_events,
     verdict,
-    write_html,
 )
+from services.run.report_html import render_html, write_html
+from services.run.report_plots import make_plots
+from services.run.report_tables import figure_groups
 
 
 def series(distance_m: np.ndarray, events: list[Event] | None = None) -> RunSeries:
