@@ -168,24 +168,30 @@ class EvalSpec:
     bounds: Bounds
 
 
+def fly(spec: EvalSpec, **track: Any) -> Any:
+    """The lock-step flight of one track (``trajectory=`` or ``trajectory_params=``) and its
+    stop, as ``spec`` configures it: every evaluation, rerun and replay goes through here."""
+    from services.lockstep.scenario import run_scenario  # lazy: worker start-up stays light
+
+    return run_scenario(
+        "replay",
+        source=spec.source,
+        mode=spec.mode,
+        seed=spec.seed,
+        d_min_m=spec.d_min_m,
+        duration_s=spec.duration_s + STOP_S,  # the flight and its stop
+        **track,
+    )
+
+
 def evaluate(spec: EvalSpec, theta: Sequence[float]) -> dict[str, Any]:
     """One candidate through the lock-step core: its min λ (or the penalty) and metrics."""
-    from services.lockstep.scenario import run_scenario
-
     try:
         traj = build_track(theta, spec.bounds, duration_s=spec.duration_s)
     except (RuntimeError, ValueError) as exc:
         return {"objective": FAIL_PENALTY_M, "error": f"track: {exc}"}
     try:
-        r = run_scenario(
-            "replay",
-            source=spec.source,
-            mode=spec.mode,
-            seed=spec.seed,
-            d_min_m=spec.d_min_m,
-            trajectory=traj,
-            duration_s=spec.duration_s + STOP_S,  # the flight and its stop
-        )
+        r = fly(spec, trajectory=traj)
     except Exception as exc:  # one broken run is reported, not fatal
         log.exception("evaluation failed")
         return {"objective": FAIL_PENALTY_M, "error": f"{type(exc).__name__}: {exc}"}
@@ -308,7 +314,6 @@ def _write_outputs(out: Path, spec: EvalSpec, result: dict[str, Any], wall_s: fl
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from services.lockstep.scenario import run_scenario
 
     out.mkdir(parents=True, exist_ok=True)
     best = result["best"]
@@ -333,27 +338,11 @@ def _write_outputs(out: Path, spec: EvalSpec, result: dict[str, Any], wall_s: fl
     if theta is not None:
         traj = build_track(theta, spec.bounds, duration_s=spec.duration_s)
         _write_track(out / "worst_track.csv", theta, spec)
-        r = run_scenario(
-            "replay",
-            source=spec.source,
-            mode=spec.mode,
-            seed=spec.seed,
-            d_min_m=spec.d_min_m,
-            trajectory=traj,
-            duration_s=spec.duration_s + STOP_S,
-        )
+        r = fly(spec, trajectory=traj)
         summary["worst_rerun_min_distance_m"] = float(r.metrics["min_distance"])
         # What `--track worst_track.csv` flies: the replay reader resamples and smooths the
         # recording (a spline), so it is close to, not identical with, the searched track.
-        replayed = run_scenario(
-            "replay",
-            source=spec.source,
-            mode=spec.mode,
-            seed=spec.seed,
-            d_min_m=spec.d_min_m,
-            trajectory_params={"path": str(out / "worst_track.csv")},
-            duration_s=spec.duration_s + STOP_S,
-        )
+        replayed = fly(spec, trajectory_params={"path": str(out / "worst_track.csv")})
         summary["worst_replayed_from_csv_min_distance_m"] = float(
             replayed.metrics["min_distance"]
         )
