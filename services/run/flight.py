@@ -832,7 +832,7 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
         # The autopilot's own failsafe (it left OFFBOARD) is a safe state too: it is what
         # holds the vehicle while the bridge is dead.
         autopilot_failsafe = [
-            (m.stamp, "hold")
+            (m.stamp, BridgePhase.HOLD)
             for m in truth["follower"]
             if m.mode not in (None, "OFFBOARD") and t0 <= m.stamp <= t1  # not the landing
         ]
@@ -887,7 +887,7 @@ def fault_metrics(
     series: Any,
     t0: float,
     commands: list[SafeCommand],
-    bridge_phases: list[tuple[float, str]],
+    bridge_phases: list[tuple[float, BridgePhase]],
     stale_forwarded: int,
 ) -> list[dict[str, Any]]:
     """Per fault: min distance during it, time to a safe state, time to normal following."""
@@ -914,7 +914,7 @@ def fault_metrics(
         safe_times = [
             c.stamp for c in commands if c.stamp >= start and c.status.value in SAFE_STATUSES
         ]
-        safe_times += [t for t, ph in bridge_phases if t >= start and ph == "hold"]
+        safe_times += [t for t, ph in bridge_phases if t >= start and ph is BridgePhase.HOLD]
         if safe_times:
             row["time_to_safe_s"] = min(safe_times) - start
         # Normal following: the bridge in FOLLOW after the fault's own hold (not the landing's)

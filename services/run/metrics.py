@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+from schemas import BridgePhase
+
 # A bridge "follow" counts as following again only if no hold shows up within this long after
 # it (a status sample of the bridge can lead the autopilot's own mode change by up to ~1 s).
 RESUME_STABLE_S = 1.0
@@ -19,19 +21,19 @@ HOLD_ATTRIBUTION_S = 4.0
 def resume_time_s(
     start_unix: float,
     end_unix: float,
-    phases: Sequence[tuple[float, str]],
+    phases: Sequence[tuple[float, BridgePhase]],
     normal_command_stamps: Sequence[float],
 ) -> float | None:
     """Seconds from a fault's end until normal following again, or None if it never resumed.
 
-    ``phases``: (Unix time, "follow" | "hold" | ...) from the bridge's status and the
-    autopilot's own mode (a failsafe is a "hold"). Only the hold episode that began with the
+    ``phases``: (Unix time, BridgePhase) from the bridge's status and the autopilot's own
+    mode (a failsafe is a HOLD). Only the hold episode that began with the
     fault counts: it ends at the first "follow" with no hold in the ``RESUME_STABLE_S`` after
     it. A hold after that (the landing at the end of the run) is not the fault's. Resumed =
     that follow, and a normal (unchanged/filtered) safety-filter command, both after the end.
     """
     timeline = sorted((t, ph) for t, ph in phases if t >= start_unix)
-    holds = [t for t, ph in timeline if ph == "hold"]
+    holds = [t for t, ph in timeline if ph is BridgePhase.HOLD]
     follow_from = end_unix
     if holds and holds[0] <= end_unix + HOLD_ATTRIBUTION_S:
         last_hold = holds[0]
@@ -39,9 +41,9 @@ def resume_time_s(
         for t, ph in timeline:
             if t < last_hold:
                 continue
-            if ph == "hold":
+            if ph is BridgePhase.HOLD:
                 last_hold = t
-            elif ph == "follow" and not any(t < h <= t + RESUME_STABLE_S for h in holds):
+            elif ph is BridgePhase.FOLLOW and not any(t < h <= t + RESUME_STABLE_S for h in holds):
                 follow_from = max(t, end_unix)
                 break
         if follow_from is None:

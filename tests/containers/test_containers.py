@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from schemas import BridgePhase, TargetState
 from services.run.launcher import DEFAULT_COMPOSE, load_stack
 
 REPO = Path(__file__).resolve().parents[2]
@@ -96,8 +97,8 @@ def test_compose_flies_a_scenario_in_containers(tmp_path: Path) -> None:
     check = json.loads((out / "check.json").read_text())
     assert check["error"] is None
     assert check["follower_truth_altitude_max_m"] >= 8.0, check
-    assert "flying" in check["target_modes"], check
-    assert "follow" in check["bridge_phases"], check
+    assert TargetState.FLYING in check["target_modes"], check
+    assert BridgePhase.FOLLOW in check["bridge_phases"], check
     # Every service reported status from its own container (instance = service-<pid 1-ish>).
     assert set(check["services"]) == {
         "router",
