@@ -17,12 +17,14 @@ of it at (5, 0, -10).
   speed ≤ 4 m/s, acceleration ≤ 3 m/s², jerk ≤ 10 m/s³, altitude kept within 5-15 m.
 * ``replay``: a CSV ``t_s,north_m,east_m,down_m``; without ``path`` a built-in recording (the
   ``erratic`` track sampled at 10 Hz with 2 cm noise, as a tracker would have logged it).
+
+The scenarios' names and start geometry are in ``scenario_geometry.py``, the track file format
+in ``track_file.py``.
 """
 
 from __future__ import annotations
 
 import bisect
-import csv
 import logging
 import math
 from collections.abc import Callable, Sequence
@@ -33,13 +35,18 @@ from typing import Any, Protocol
 import numpy as np
 from scipy.interpolate import CubicSpline
 
+# ``X as X``: re-exported, as the lock-step evaluator and the launcher reach the start geometry
+# and the track files through this module.
+from services.sim.scenario_geometry import ALTITUDE_M, SCENARIOS, TARGET_START_NED_M
+from services.sim.scenario_geometry import FOLLOWER_START_NED_M as FOLLOWER_START_NED_M
+from services.sim.scenario_geometry import (
+    initial_follower_position_ned_m as initial_follower_position_ned_m,
+)
+from services.sim.scenario_geometry import start_distance_m as start_distance_m
+from services.sim.track_file import read_track_csv
+from services.sim.track_file import write_track_csv as write_track_csv
+
 logger = logging.getLogger(__name__)
-
-SCENARIOS: tuple[str, ...] = ("forward", "backward", "turns", "erratic", "replay")
-
-ALTITUDE_M = 10.0
-FOLLOWER_START_NED_M = (0.0, 0.0, -ALTITUDE_M)
-TARGET_START_NED_M = (5.0, 0.0, -ALTITUDE_M)
 
 
 @dataclass(frozen=True)
@@ -414,42 +421,6 @@ class SplineTrajectory:
         return TargetSample(float(t_s), self._spline(t), self._spline(t, 1), self._spline(t, 2))
 
 
-REPLAY_HEADER = ("t_s", "north_m", "east_m", "down_m")
-
-
-def read_track_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read ``t_s,north_m,east_m,down_m`` (header required); ValueError names file and line."""
-    path = Path(path)
-    times: list[float] = []
-    rows: list[tuple[float, float, float]] = []
-    try:
-        f = path.open(newline="")
-    except OSError as exc:
-        raise ValueError(f"{path}: cannot be read: {exc.strerror or exc}") from None
-    with f:
-        reader = csv.reader(f)
-        header = next(reader, None)
-        if header is None or tuple(h.strip() for h in header) != REPLAY_HEADER:
-            raise ValueError(f"{path}:1: header must be {','.join(REPLAY_HEADER)}, got {header}")
-        for row in reader:
-            line = reader.line_num
-            if not row or all(not c.strip() for c in row):
-                continue  # blank lines are harmless
-            if len(row) != 4:
-                raise ValueError(f"{path}:{line}: expected 4 fields, got {len(row)}: {row}")
-            try:
-                vals = [float(c) for c in row]
-            except ValueError:
-                raise ValueError(f"{path}:{line}: not a number in {row}") from None
-            if not all(math.isfinite(x) for x in vals):
-                raise ValueError(f"{path}:{line}: non-finite value in {row}")
-            if times and vals[0] <= times[-1]:
-                raise ValueError(f"{path}:{line}: time {vals[0]} does not increase")
-            times.append(vals[0])
-            rows.append((vals[1], vals[2], vals[3]))
-    if len(times) < 3:
-        raise ValueError(f"{path}: need at least 3 samples, got {len(times)}")
-    return np.array(times), np.array(rows)
 
 
 def _smooth(x: np.ndarray, window: int) -> np.ndarray:
@@ -495,18 +466,6 @@ def _replay(
     return _replay_from_arrays(t, pos, smoothing_s=smoothing_s)
 
 
-def write_track_csv(path: str | Path, t_s: np.ndarray, position_ned_m: np.ndarray) -> None:
-    """Write a track in the format ``replay`` reads, at full precision (``repr`` of each
-    float, so it reads back bit for bit: 4 decimals at 100 Hz gave 30-37 m/s³ of jerk)."""
-    t_arr = np.asarray(t_s, dtype=float).reshape(-1)
-    p_arr = np.asarray(position_ned_m, dtype=float).reshape(len(t_arr), 3)
-    with Path(path).open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(REPLAY_HEADER)
-        for t, p in zip(t_arr, p_arr, strict=True):
-            w.writerow([repr(float(t)), repr(float(p[0])), repr(float(p[1])), repr(float(p[2]))])
-
-
 # --------------------------------------------------------------------- public factory
 
 _BUILDERS: dict[str, Callable[..., Trajectory]] = {
@@ -525,29 +484,3 @@ def make_trajectory(name: str, *, seed: int = 0, **params: Any) -> Trajectory:
     except KeyError:
         raise ValueError(f"unknown scenario {name!r}; choose from {SCENARIOS}") from None
     return builder(seed, **params)
-
-
-START_DISTANCE_M = TARGET_START_NED_M[0] - FOLLOWER_START_NED_M[0]
-
-
-def start_distance_m(stand_off_m: float | None = None) -> float:
-    """How far south of the target's start the follower starts: the scenarios' 5 m, or the
-    follow law's stand-off when that is larger (a d_min of 6 m cannot start 5 m apart)."""
-    return START_DISTANCE_M if stand_off_m is None else max(START_DISTANCE_M, stand_off_m)
-
-
-def initial_follower_position_ned_m(
-    name: str, start_distance: float | None = None
-) -> np.ndarray:
-    """Where the follower starts following from: ``start_distance`` (default 5 m) south of the
-    target's start, same altitude.
-
-    For ``replay`` from a file the recording is expected in the same frame (target starting
-    near (5, 0, -10)).
-    """
-    if name not in SCENARIOS:
-        raise ValueError(f"unknown scenario {name!r}; choose from {SCENARIOS}")
-    d = START_DISTANCE_M if start_distance is None else float(start_distance)
-    if not (math.isfinite(d) and d > 0.0):
-        raise ValueError(f"start distance must be > 0 m, got {start_distance!r}")
-    return np.array(TARGET_START_NED_M) - np.array([d, 0.0, 0.0])

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.sim.trajectories import write_track_csv
+from services.sim.track_file import write_track_csv
 from tests.support import REPO
 
 pytestmark = pytest.mark.integration

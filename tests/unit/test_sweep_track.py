@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from services.lockstep.sweep import main
-from services.sim.trajectories import make_trajectory, write_track_csv
+from services.sim.track_file import write_track_csv
+from services.sim.trajectories import make_trajectory
 
 pytestmark = pytest.mark.montecarlo
 

@@ -15,7 +15,8 @@ from services.evaluation.bounds import TargetBounds, check_target_bounds, measur
 from services.safety_filter.config import FilterConfig
 from services.safety_filter.node import BoundsMonitor
 from services.sim import trajectories
-from services.sim.trajectories import make_trajectory, read_track_csv, write_track_csv
+from services.sim.track_file import read_track_csv, write_track_csv
+from services.sim.trajectories import make_trajectory
 
 pytestmark = pytest.mark.fast
 

@@ -10,13 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.sim.trajectories import (
-    SCENARIOS,
-    Trajectory,
-    initial_follower_position_ned_m,
-    make_trajectory,
-    write_track_csv,
-)
+from services.sim.scenario_geometry import SCENARIOS, initial_follower_position_ned_m
+from services.sim.track_file import write_track_csv
+from services.sim.trajectories import Trajectory, make_trajectory
 
 DT_S = 0.005
 
