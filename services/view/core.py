@@ -16,16 +16,15 @@ Topics it produces (``ViewTopic``):
   every ``source_period_s``.
 
 Frames: the stack is NED (x north, y east, z down); Foxglove's 3-D panel is z-up, so the scene
-is drawn in ``world`` = ENU (x east, y north, z up): ``(n, e, d) → (e, n, −d)``.
+is drawn in ``world`` = ENU (x east, y north, z up): ``(n, e, d) → (e, n, −d)`` (``geometry.py``).
+The topics, the series' JSON schemas and the encoding of each output are in ``messages.py``.
 """
 
 from __future__ import annotations
 
-import json
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from enum import StrEnum
 from typing import Any
 
 import numpy as np
@@ -59,59 +58,19 @@ from schemas.models import (
     VehicleState,
     VelocityCommand,
 )
+from services.view.geometry import ellipsoid_enu, ned_to_enu, quaternion_x_to, yaw_quaternion_enu
+from services.view.messages import STATUS_CODE, ViewOutput, ViewTopic
 
-
-class ViewTopic(StrEnum):
-    SCENE = "/view/scene"
-    TF = "/view/tf"
-    FILTER = "/view/filter"
-    SOURCE = "/view/source"
-
-
-# Severity order: 0 passes u_des through, 1 changed it, >= 2 a safe fallback.
-STATUS_CODE: dict[FilterStatus, int] = {s: i for i, s in enumerate(FilterStatus)}
-
-FILTER_SCHEMA: dict[str, Any] = {
-    "title": "safefollow.view.FilterSeries",
-    "type": "object",
-    "properties": {
-        "stamp": {"type": "number", "description": "Unix time (s) of the safe command"},
-        "distance_m": {"type": "number", "description": "λ: true distance (m), if known"},
-        "h_m": {"type": "number", "description": "barrier value the filter used (m)"},
-        "d_min_m": {"type": "number", "description": "the filter's reported d_min (m)"},
-        "d_min_reported": {"type": "integer",
-                           "description": "1 once the filter reported it, 0: the view's guess"},
-        "status": {"type": "string", "enum": [s.value for s in FilterStatus]},
-        "status_code": {"type": "integer", "description": "index in FilterStatus (0 unchanged)"},
-        "filter_active": {"type": "integer", "description": "1 if the filter changed u_des"},
-        "filter_mode": {"type": "string"},
-        "source": {"type": "string", "description": "localisation source of the track"},
-        "solve_time_us": {"type": "number"},
-        "desired_speed_mps": {"type": "number"},
-        "safe_speed_mps": {"type": "number"},
-        "correction_mps": {"type": "number", "description": "|u_safe − u_des| (m/s)"},
-    },
-    "required": ["stamp", "h_m", "status", "status_code", "filter_active"],
-}
-
-SOURCE_SCHEMA: dict[str, Any] = {
-    "title": "safefollow.view.Source",
-    "type": "object",
-    "properties": {
-        "stamp": {"type": "number"},
-        "source": {"type": "string", "description": "source the tracker's estimate rests on"},
-        "requested": {"type": "string", "description": "last source selection put, if any"},
-        "requested_by": {"type": "string"},
-    },
-    "required": ["stamp", "source"],
-}
+# ``X as X``: re-exported, as the run's recorder writes the view's outputs through this module.
+from services.view.messages import encode_output as encode_output
+from services.view.messages import foxglove_schema_name as foxglove_schema_name
+from services.view.messages import json_schema as json_schema
 
 _FOLLOWER_RGBA = (0.12, 0.47, 0.71, 1.0)
 _TARGET_RGBA = (0.84, 0.15, 0.16, 1.0)
 _NOMINAL_RGBA = (0.55, 0.55, 0.55, 0.9)
 _SAFE_RGBA = (0.17, 0.63, 0.17, 1.0)
 _ELLIPSOID_RGBA = (1.0, 0.75, 0.0, 0.35)
-_NED_TO_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
 
 @dataclass(frozen=True)
@@ -145,17 +104,6 @@ class ViewConfig:
             raise ValueError("ViewConfig.trail_points must be >= 2")
 
 
-@dataclass(frozen=True)
-class ViewOutput:
-    topic: ViewTopic
-    message: Any  # a foxglove message (protobuf) or, for the JSON topics, a dict
-    stamp_s: float
-
-
-def ned_to_enu(v: tuple[float, float, float] | np.ndarray) -> np.ndarray:
-    return _NED_TO_ENU @ np.asarray(v, dtype=float)
-
-
 def _timestamp(stamp_s: float) -> Timestamp:
     sec = math.floor(stamp_s)
     return Timestamp(sec, min(round((stamp_s - sec) * 1e9), 999_999_999))
@@ -169,58 +117,8 @@ def _vec(v: np.ndarray) -> Vector3:
     return Vector3(x=float(v[0]), y=float(v[1]), z=float(v[2]))
 
 
-def quaternion_from_matrix(r: np.ndarray) -> tuple[float, float, float, float]:
-    """(x, y, z, w) of a proper rotation matrix (Shepperd's method, stable near 180°)."""
-    m = np.asarray(r, dtype=float)
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = ((m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4)
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = (s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s)
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = ((m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s)
-    else:
-        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = ((m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4, (m[1, 0] - m[0, 1]) / s)
-    n = math.sqrt(sum(c * c for c in q))
-    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
-
-
-def quaternion_x_to(direction: np.ndarray) -> tuple[float, float, float, float]:
-    """(x, y, z, w) turning +x onto ``direction`` (Foxglove arrows point along +x)."""
-    d = np.asarray(direction, dtype=float)
-    d = d / np.linalg.norm(d)
-    w = 1.0 + d[0]
-    if w < 1e-9:  # opposite to +x: half a turn about z
-        return (0.0, 0.0, 1.0, 0.0)
-    q = np.array([0.0, -d[2], d[1], w])
-    q /= np.linalg.norm(q)
-    return (float(q[0]), float(q[1]), float(q[2]), float(q[3]))
-
-
 def _quat(q: tuple[float, float, float, float]) -> Quaternion:
     return Quaternion(x=q[0], y=q[1], z=q[2], w=q[3])
-
-
-def yaw_quaternion_enu(yaw_ned_rad: float) -> tuple[float, float, float, float]:
-    """Heading only (a view, not an attitude display): NED yaw ψ is ENU yaw π/2 − ψ."""
-    theta = math.pi / 2 - yaw_ned_rad
-    return (0.0, 0.0, math.sin(theta / 2), math.cos(theta / 2))
-
-
-def ellipsoid_enu(cov_ned_m2: np.ndarray, sigma_k: float) -> tuple[np.ndarray, tuple[float, ...]]:
-    """Diameters along the principal axes (m) and the axes' orientation, in ENU."""
-    c = _NED_TO_ENU @ np.asarray(cov_ned_m2, dtype=float) @ _NED_TO_ENU.T
-    c = 0.5 * (c + c.T)
-    eigenvalues, vectors = np.linalg.eigh(c)
-    if np.linalg.det(vectors) < 0:  # a reflection is no rotation
-        vectors[:, 2] *= -1.0
-    # A visible minimum: a 1 mm ellipsoid is not there on screen.
-    diameters = np.maximum(2.0 * sigma_k * np.sqrt(np.clip(eigenvalues, 0.0, None)), 0.02)
-    return diameters, quaternion_from_matrix(vectors)
 
 
 class _Every:
@@ -517,23 +415,3 @@ class ViewCore:
                 rotation=_quat(yaw_quaternion_enu(v.yaw_ned_rad)),
             ))
         return FrameTransforms(transforms=out)
-
-
-def encode_output(output: ViewOutput) -> bytes:
-    """Bytes as written to MCAP / sent on the WebSocket: protobuf, or JSON for the series."""
-    if isinstance(output.message, dict):
-        return json.dumps(output.message, allow_nan=False).encode()
-    return output.message.encode()
-
-
-def json_schema(topic: ViewTopic) -> dict[str, Any] | None:
-    return {ViewTopic.FILTER: FILTER_SCHEMA, ViewTopic.SOURCE: SOURCE_SCHEMA}.get(topic)
-
-
-def foxglove_schema_name(topic: ViewTopic) -> str:
-    return {
-        ViewTopic.SCENE: "foxglove.SceneUpdate",
-        ViewTopic.TF: "foxglove.FrameTransforms",
-        ViewTopic.FILTER: FILTER_SCHEMA["title"],
-        ViewTopic.SOURCE: SOURCE_SCHEMA["title"],
-    }[topic]

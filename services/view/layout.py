@@ -13,7 +13,7 @@ import sys
 import foxglove.layouts as fl
 
 from schemas.models import FilterStatus
-from services.view.core import ViewTopic
+from services.view.messages import ViewTopic
 
 F = ViewTopic.FILTER.value
 S = ViewTopic.SOURCE.value

@@ -27,7 +27,8 @@ from services.runtime import RuntimeSettings, load_config
 from services.runtime.args import runtime_overrides, service_parser
 from services.runtime.logs import RateLimitedLog, setup_logging
 from services.runtime.service import build_zenoh_config
-from services.view.core import ViewConfig, ViewCore, ViewOutput, ViewTopic, json_schema
+from services.view.core import ViewConfig, ViewCore
+from services.view.messages import ViewOutput, ViewTopic, json_schema
 
 log = logging.getLogger("safefollow.view")
 

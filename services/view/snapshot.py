@@ -22,7 +22,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from mcap.reader import make_reader
 
-from services.view.core import ViewTopic
+from services.view.messages import ViewTopic
 
 
 def _decoder(schema: Any) -> Any:

@@ -15,7 +15,7 @@ import zenoh
 from schemas.models import FilterStatus
 from services.run.launcher import DEFAULT_COMPOSE, Launcher, load_stack
 from services.runtime.auth import write_key
-from services.view.core import ViewTopic
+from services.view.messages import ViewTopic
 from tests.support import ServiceProcess, free_port, wait_for, zenoh_config
 from tests.support.foxglove_ws import Received, collect
 

@@ -14,7 +14,8 @@ from mcap.reader import make_reader
 from schemas import encode, encoding_for
 from schemas.models import FilterStatus, SafeCommand, VehicleState
 from services.run.recorder import McapRecorder, read_recording
-from services.view.core import ViewConfig, ViewTopic
+from services.view.core import ViewConfig
+from services.view.messages import ViewTopic
 from tests.support import wait_for
 from tests.support.foxglove_ws import protobuf_decoder
 

@@ -17,15 +17,9 @@ from schemas.models import (
     VehicleState,
     VelocityCommand,
 )
-from services.view.core import (
-    STATUS_CODE,
-    ViewConfig,
-    ViewCore,
-    ViewTopic,
-    ellipsoid_enu,
-    encode_output,
-    quaternion_x_to,
-)
+from services.view.core import ViewConfig, ViewCore
+from services.view.geometry import ellipsoid_enu, quaternion_x_to
+from services.view.messages import STATUS_CODE, ViewTopic, encode_output
 from tests.support.foxglove_ws import protobuf_decoder
 
 pytestmark = pytest.mark.fast

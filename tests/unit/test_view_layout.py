@@ -8,8 +8,9 @@ import re
 
 import pytest
 
-from services.view.core import FILTER_SCHEMA, SOURCE_SCHEMA, ViewConfig, ViewTopic
+from services.view.core import ViewConfig
 from services.view.layout import layout_json
+from services.view.messages import FILTER_SCHEMA, SOURCE_SCHEMA, ViewTopic
 from tests.support import REPO
 
 pytestmark = pytest.mark.fast
