@@ -249,7 +249,9 @@ def run(
 def breakdown(mode: str = "aware", rows: int | None = None, n: int = 2000) -> dict[str, float]:
     """Mean µs of the pieces of one warm tick (private cbf functions; {} if they moved)."""
     try:
-        from services.safety_filter import cbf
+        from services.safety_filter import qp
+        from services.safety_filter.cbf import FilterStatus
+        from services.safety_filter.rows import _barrier_rows_detail
     except ImportError:  # pragma: no cover
         return {}
     try:
@@ -259,11 +261,11 @@ def breakdown(mode: str = "aware", rows: int | None = None, n: int = 2000) -> di
             flt.filter(inputs[i % 64])
         cfg = flt.config
         lim = limit_rows(cfg)
-        rr = cbf._barrier_rows_detail(cfg, inputs[0])[0] + lim
-        G, h = cbf._stack(rr)
+        rr = _barrier_rows_detail(cfg, inputs[0])[0] + lim
+        G, h = qp._stack(rr)
         u = inputs[0].u_des_ned_mps
         x = flt.filter(inputs[0]).u_safe_ned_mps
-        solver = flt._solver
+        solver = flt._qp.solver
         perf = time.perf_counter_ns
 
         def mean_us(fn: Callable[[], Any]) -> float:
@@ -274,15 +276,15 @@ def breakdown(mode: str = "aware", rows: int | None = None, n: int = 2000) -> di
 
         return {
             "tick": mean_us(lambda: flt.filter(inputs[0])),
-            "barrier_rows": mean_us(lambda: cbf._barrier_rows_detail(cfg, inputs[0])),
-            "stack": mean_us(lambda: cbf._stack(rr)),
+            "barrier_rows": mean_us(lambda: _barrier_rows_detail(cfg, inputs[0])),
+            "stack": mean_us(lambda: qp._stack(rr)),
             "piqp_update+solve": mean_us(
                 lambda: (solver.update(c=-u, G=G, h_u=h), solver.solve())
             ),
-            "polish": mean_us(lambda: cbf._polish(G, h, u, x)),
-            "max_violation": mean_us(lambda: cbf._max_violation(rr, x)),
+            "polish": mean_us(lambda: qp._polish(G, h, u, x)),
+            "max_violation": mean_us(lambda: qp._max_violation(rr, x)),
             "result": mean_us(
-                lambda: flt._result(x, 0.0, cbf.FilterStatus.FILTERED, rr, 0.0, 0, True)
+                lambda: flt._result(x, 0.0, FilterStatus.FILTERED, rr, 0.0, 0, True)
             ),
         }
     except Exception as exc:  # private API changed: report, do not fail the bench

@@ -181,9 +181,7 @@ class FilterNode:
         self.filter = SafetyFilter(config)
         # The core's memory (commands still in flight through the dead time, last escape)
         # is about the vehicle, not the bound or the limits: it carries over.
-        for attr in ("_history", "_last_escape"):
-            if hasattr(old, attr):
-                setattr(self.filter, attr, getattr(old, attr))
+        self.filter.carry_memory_from(old)
 
     def _plan_with(self, bounds: tuple[float, float]) -> None:
         """Rebuild the core when the target bounds it plans with change (rare: on a breach of
@@ -449,9 +447,7 @@ class CommandReplay:
         inputs = filter_inputs(self.config, command_stamp, track, follower, command_ned_mps, age_s)
         result = self.filter.filter(inputs)
         u = np.asarray(command_ned_mps, dtype=float)
-        history = getattr(self.filter, "_history", None)
-        if history:  # what flew is the recorded command, whatever the replay made of it
-            history[-1] = u.copy()
+        self.filter.record_flown(u)  # what flew is the recorded command, not the replay's
         return float(np.linalg.norm(result.u_safe_ned_mps - u))
 
 

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from services.safety_filter import cbf
+from services.safety_filter import cbf, qp
 from services.safety_filter.cbf import (
     FilterConfig as _FilterConfig,
 )
@@ -317,7 +317,7 @@ class _FailingSolver:
 
 @pytest.mark.parametrize("raise_exc", [True, False])
 def test_solver_failure_retreats(monkeypatch: pytest.MonkeyPatch, raise_exc: bool) -> None:
-    monkeypatch.setattr(cbf, "_new_solver", lambda: _FailingSolver(raise_exc))
+    monkeypatch.setattr(qp, "_new_solver", lambda: _FailingSolver(raise_exc))
     f = SafetyFilter(FilterConfig(mode="paper"))
     r = f.filter(make_inputs([0, 0, 0], [0, 4, 0], [0, 0, 0], [0, 8.0, 0]))
     assert r.status == FilterStatus.RETREAT_SOLVER_ERROR

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 from schemas.models import FilterStatus as WireStatus
 from schemas.models import StateSource, TrackState, VehicleState, VelocityCommand
-from services.safety_filter import cbf
+from services.safety_filter import backup, flight_plan
 from services.safety_filter.cbf import (
     FilterConfig,
     FilterInputs,
@@ -214,15 +214,15 @@ def _reference_certificate(cfg: FilterConfig, inputs: FilterInputs, u: np.ndarra
     the compiled kernel): the best escape direction's value."""
     pf = np.asarray(inputs.follower_position_ned_m, dtype=float)
     vf = np.asarray(inputs.follower_velocity_ned_mps, dtype=float)
-    others = cbf._others_for_backup(cfg, inputs)
+    others = backup._others_for_backup(cfg, inputs)
     r = others[0].position_ned_m - pf
     lam = float(np.linalg.norm(r))
     n = r / lam if lam > cfg.coincident_tol_m else np.array([0.0, 0.0, 1.0])
-    plan = cbf._Plan(cfg, pf, vf, [])
-    dirs = cbf._directions(n)
-    ub = dirs * cbf._max_speed_along(cfg, dirs)[:, None]
+    plan = flight_plan._Plan(cfg, pf, vf, [])
+    dirs = flight_plan._directions(n)
+    ub = dirs * flight_plan._max_speed_along(cfg, dirs)[:, None]
     floor = None if cfg.altitude_floor_m is None else -cfg.altitude_floor_m
-    vals = cbf.backup_certificate_reference(cfg, plan, others, np.tile(u, (len(dirs), 1)), ub, floor)
+    vals = backup.backup_certificate_reference(cfg, plan, others, np.tile(u, (len(dirs), 1)), ub, floor)
     return float(np.max(vals))
 
 
@@ -248,9 +248,9 @@ def test_that_robust_rows_are_finite_and_a_state_inside_the_margin_is_never_cert
     assert rows[0].name == "cbf:target"
     res = SafetyFilter(cfg).filter(inputs)
     assert np.all(np.isfinite(res.u_safe_ned_mps))
-    other = cbf._others_for_backup(cfg, inputs)[0]
+    other = backup._others_for_backup(cfg, inputs)[0]
     lam = float(np.linalg.norm(pt - pf))
-    if lam - other.margin_m - cbf._GRID_TOL_M < cfg.d_min_m:
+    if lam - other.margin_m - backup._GRID_TOL_M < cfg.d_min_m:
         assert not res.barrier_satisfied and not res.certificate_m >= 0.0
 
 
@@ -301,13 +301,13 @@ def test_that_the_compiled_certificate_equals_the_numpy_reference(
 ) -> None:
     cfg = FilterConfig(mode="robust")
     inputs = _robust_inputs(pf, pt, vt, vf, u, sigma, age)
-    others = cbf._others_for_backup(cfg, inputs)
-    plan = cbf._Plan(cfg, pf, vf, [hist] * 7)
-    dirs = cbf._directions(np.array([0.6, 0.0, -0.8]))
-    ub = dirs * cbf._max_speed_along(cfg, dirs)[:, None]
+    others = backup._others_for_backup(cfg, inputs)
+    plan = flight_plan._Plan(cfg, pf, vf, [hist] * 7)
+    dirs = flight_plan._directions(np.array([0.6, 0.0, -0.8]))
+    ub = dirs * flight_plan._max_speed_along(cfg, dirs)[:, None]
     cands = np.tile(u, (len(dirs), 1))
-    fast, _ = cbf.backup_certificate(cfg, plan, others, cands, ub, -2.0)
-    ref = cbf.backup_certificate_reference(cfg, plan, others, cands, ub, -2.0)
+    fast, _ = backup.backup_certificate(cfg, plan, others, cands, ub, -2.0)
+    ref = backup.backup_certificate_reference(cfg, plan, others, cands, ub, -2.0)
     assert np.array_equal(np.isinf(fast.value_m), np.isinf(ref))
     ok = np.isfinite(ref)
     np.testing.assert_allclose(fast.value_m[ok], ref[ok], atol=1e-9)

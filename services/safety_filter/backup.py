@@ -1,0 +1,349 @@
+"""The robust backup certificate and its numba kernel.
+
+The 3-D robust barrier (docs/robust-cbf.md, "Backup certificate"). A command u is safe when
+the plan "the commands already sent during the dead time, then u for one hold, then flee at
+full speed along some direction e" keeps the follower's reachable positions at least d_min
+from the target's reachable set for all future time. The flight model, the target's reachable
+set and the error bounds are closed forms, evaluated on a τ grid for every e at once.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from services.safety_filter.config import FilterConfig
+from services.safety_filter.filter_types import ConstraintRow, FilterInputs, _age, _cov6, _vec3
+from services.safety_filter.flight_plan import _clamp_setpoint, _loop_modes, _Plan
+
+_GRID_TOL_M = 0.1  # L may dip between grid points by at most this much (see the doc)
+
+
+@dataclass(frozen=True)
+class BackupCertificate:
+    """One evaluation of the backup certificate for a set of (candidate, direction) pairs."""
+
+    value_m: np.ndarray  # (P,) min over τ and vehicles of the distance left over d_min
+    tau_s: np.ndarray  # (P,) where that minimum is
+    vehicle: np.ndarray  # (P,) which vehicle (0 = target) it is for
+
+
+@dataclass(frozen=True)
+class _Other:
+    """Another vehicle's estimate as the certificate needs it (all at the tick)."""
+
+    name: str
+    position_ned_m: np.ndarray
+    velocity_ned_mps: np.ndarray
+    margin_m: float  # m = k_p σ_p + ½ A age² (the largest σ over all directions)
+    vel_err_mps: float  # e_v = k_v σ_v + A age
+    d_min_m: float
+
+
+# The certificate's arithmetic compiled (numba, as the vehicle model): the same closed forms
+# as ``_flow`` / ``_Plan.positions`` / ``_gap_to_sets`` (a unit test checks they agree), one
+# pass per (candidate, escape) pair without temporaries. ``cache=True``: compiled once.
+_JIT = njit(cache=True, nogil=True)
+
+
+@_JIT
+def _cert_kernel(
+    taus, n_h, x_hist, x_c0, v_c0, state_c0, phi_h, gam_h,
+    cands, backs,
+    K, a, s1, s2, cd, a_s, a_min, vxy, vup, vdn, t_c, t_b,
+    op, ov, om, oe, od,
+    acc_t, speed_t, rho, vel_err, grid_tol, floor_z, has_floor,
+    want, x_out, l_out, c_out, value, ti_out, veh_out,
+):  # pragma: no cover - compiled
+    P = cands.shape[0]
+    T = taus.shape[0]
+    V = op.shape[0]
+    for p in range(P):
+        uc = np.empty(3)
+        ub = np.empty(3)
+        for src, dst in ((cands, uc), (backs, ub)):
+            dst[0] = src[p, 0]
+            dst[1] = src[p, 1]
+            dst[2] = src[p, 2]
+            sxy = math.sqrt(dst[0] * dst[0] + dst[1] * dst[1])
+            if sxy > vxy:
+                dst[0] *= vxy / sxy
+                dst[1] *= vxy / sxy
+            dst[2] = min(max(dst[2], -vup), vdn)
+        xb = np.empty(3)
+        vb = np.empty(3)
+        ib = np.empty(3)
+        for ax in range(3):
+            for r in range(3):
+                s = gam_h[ax, r] * uc[ax]
+                for q in range(3):
+                    s += phi_h[ax, r, q] * state_c0[ax, q]
+                if r == 0:
+                    xb[ax] = s
+                elif r == 1:
+                    vb[ax] = s
+                else:
+                    ib[ax] = s
+        # saturated phase of the backup's first step
+        dem = np.empty(3)
+        dn = 0.0
+        for ax in range(3):
+            dem[ax] = K[ax] * (ub[ax] - vb[ax]) + ib[ax]
+            dn += dem[ax] * dem[ax]
+        dn = math.sqrt(dn)
+        t_sat = max(dn - a_s, 0.0) / (a_min * a_s)
+        cdp = max(cd, 1e-9)
+        best = math.inf
+        bt = 0
+        bv = 0
+        zmax = -math.inf
+        x = np.empty(3)
+        v_end = np.empty(3)
+        for k in range(T):
+            tau = taus[k]
+            if k < n_h:
+                for ax in range(3):
+                    x[ax] = x_hist[k, ax]
+            elif tau < t_b - 1e-12:
+                for ax in range(3):
+                    x[ax] = x_c0[ax] + v_c0[ax] * (tau - t_c)
+            else:
+                t = tau - t_b
+                ts = min(t, t_sat)
+                tl = max(t - t_sat, 0.0)
+                for ax in range(3):
+                    v_inf = (dem[ax] * (a_s / dn) if dn > 1e-12 else 0.0) / cdp
+                    ed = math.exp(-cdp * ts)
+                    x1 = xb[ax] + v_inf * ts + (vb[ax] - v_inf) * (1.0 - ed) / cdp
+                    v1 = v_inf + (vb[ax] - v_inf) * ed
+                    zv = v1 - ub[ax]
+                    zi = ib[ax] - cd * ub[ax]
+                    d = s2[ax] - s1[ax]
+                    c1 = ((a[ax] + s2[ax]) * zv - zi) / d
+                    c2 = (zi - (a[ax] + s1[ax]) * zv) / d
+                    e1 = math.exp(s1[ax] * tl)
+                    e2 = math.exp(s2[ax] * tl)
+                    x[ax] = x1 + ub[ax] * tl + c1 * (e1 - 1.0) / s1[ax] + c2 * (e2 - 1.0) / s2[ax]
+                    v_end[ax] = ub[ax] + c1 * e1 + c2 * e2
+            if want:
+                for ax in range(3):
+                    x_out[p, k, ax] = x[ax]
+            zmax = max(zmax, x[2])
+            for o in range(V):
+                d1 = 0.0
+                d2 = 0.0
+                for ax in range(3):
+                    c = op[o, ax] + ov[o, ax] * tau - x[ax]
+                    d1 += c * c
+                    e = op[o, ax] - x[ax]
+                    d2 += e * e
+                l1 = math.sqrt(d1) - (om[o] + oe[o] * tau + 0.5 * acc_t * tau * tau)
+                l2 = math.sqrt(d2) - (om[o] + speed_t * tau)
+                use2 = l2 > l1
+                gap = (l2 if use2 else l1) - rho[k] - od[o] - grid_tol
+                if want:
+                    l_out[p, o, k] = gap
+                    for ax in range(3):
+                        c_out[p, o, k, ax] = op[o, ax] + (0.0 if use2 else ov[o, ax] * tau)
+                if gap < best:
+                    best = gap
+                    bt = k
+                    bv = o
+        ok = True
+        for o in range(V):
+            dd = 0.0
+            for ax in range(3):
+                dd += (x[ax] - op[o, ax]) ** 2
+            dd = max(math.sqrt(dd), 1e-9)
+            along = 0.0
+            for ax in range(3):
+                along += (x[ax] - op[o, ax]) / dd * v_end[ax]
+            if along < vel_err + speed_t + 1e-3:
+                ok = False
+        if has_floor and (zmax > floor_z or ub[2] > 1e-9):
+            ok = False
+        value[p] = best if ok else -math.inf
+        ti_out[p] = bt
+        veh_out[p] = bv
+
+
+def _others_for_backup(config: FilterConfig, inputs: FilterInputs) -> list[_Other]:
+    """Target first, then obstacles, with their margins (the covariance's largest σ)."""
+    a_t = config.a_target_max_mps2
+
+    def one(name: str, p: object, v: object, cov: object, age: object, d: float) -> _Other:
+        pp, vv = _vec3(p), _vec3(v)
+        if pp is None or vv is None:
+            raise ValueError(f"{name} position/velocity must be finite 3-vectors")
+        c6 = _cov6(cov)
+        a = _age(age)
+        # The worst direction is not known in advance: the largest eigenvalue bounds every n.
+        sp = math.sqrt(max(0.0, float(np.linalg.eigvalsh(c6[:3, :3])[-1])))
+        sv = math.sqrt(max(0.0, float(np.linalg.eigvalsh(c6[3:, 3:])[-1])))
+        return _Other(
+            name,
+            pp,
+            vv,
+            config.k_sigma_pos * sp + 0.5 * a_t * a * a,
+            config.k_sigma_vel * sv + a_t * a,
+            d,
+        )
+
+    others = [
+        one(
+            "target",
+            inputs.target_position_ned_m,
+            inputs.target_velocity_ned_mps,
+            getattr(inputs, "target_covariance", None),
+            getattr(inputs, "target_age_s", 0.0),
+            config.d_min_m,
+        )
+    ]
+    for obs in inputs.obstacles:
+        d = config.d_min_m if obs.d_min_m is None else obs.d_min_m
+        others.append(
+            one(
+                obs.name,
+                obs.position_ned_m,
+                obs.velocity_ned_mps,
+                getattr(obs, "covariance", None),
+                getattr(obs, "age_s", 0.0),
+                d,
+            )
+        )
+    return others
+
+
+def _gap_to_sets(
+    config: FilterConfig, plan: _Plan, others: Sequence[_Other], x_f: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """L (P, V, T): distance from the follower's error ball to each vehicle's reachable set,
+    less d_min; plus which ball is the tighter bound (0: accel-bounded, 1: speed-bounded) and
+    its centre (P, V, T, 3) for the linearised rows."""
+    t = plan.taus
+    A, S = config.a_target_max_mps2, config.v_target_max_mps
+    Ls, which, centres = [], [], []
+    for o in others:
+        c1 = o.position_ned_m + o.velocity_ned_mps * t[:, None]  # (T, 3)
+        r1 = o.margin_m + o.vel_err_mps * t + 0.5 * A * t * t
+        r2 = o.margin_m + S * t
+        l1 = np.linalg.norm(c1 - x_f, axis=-1) - r1
+        l2 = np.linalg.norm(o.position_ned_m - x_f, axis=-1) - r2
+        use2 = l2 > l1
+        Ls.append(np.maximum(l1, l2) - plan.rho - o.d_min_m - _GRID_TOL_M)
+        which.append(use2)
+        centres.append(np.where(use2[..., None], o.position_ned_m, c1))
+    return np.stack(Ls, 1), np.stack(which, 1), np.stack(centres, 1)
+
+
+def backup_certificate(
+    config: FilterConfig,
+    plan: _Plan,
+    others: Sequence[_Other],
+    u_cand: np.ndarray,
+    u_backup: np.ndarray,
+    floor_z_ned_m: float | None,
+    *,
+    detail: bool = False,
+) -> tuple[BackupCertificate, tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
+    """Certificate value per (candidate, backup) pair; −inf where the backup is not safe for
+    ever (too slow to outrun the target, or descending into the altitude floor). ``detail``:
+    also the plan's positions (P, T, 3), the gaps L (P, V, T) and the sets' centres."""
+    c = config
+    P = u_cand.shape[0]
+    T = plan.taus.shape[0]
+    V = len(others)
+    K, a, s1, s2 = _loop_modes(c)
+    op = np.array([o.position_ned_m for o in others], dtype=float)
+    ov = np.array([o.velocity_ned_mps for o in others], dtype=float)
+    om = np.array([o.margin_m for o in others], dtype=float)
+    oe = np.array([o.vel_err_mps for o in others], dtype=float)
+    od = np.array([o.d_min_m for o in others], dtype=float)
+    x_out = np.empty((P, T, 3) if detail else (1, 1, 3))
+    l_out = np.empty((P, V, T) if detail else (1, 1, 1))
+    c_out = np.empty((P, V, T, 3) if detail else (1, 1, 1, 3))
+    value = np.empty(P)
+    ti = np.empty(P, dtype=np.int64)
+    veh = np.empty(P, dtype=np.int64)
+    _cert_kernel(
+        plan.taus, plan.x_hist.shape[0], plan.x_hist, plan.x_c0, plan.v_c0, plan.state_c0,
+        plan._phi_h, plan._gam_h,
+        np.ascontiguousarray(u_cand, dtype=float), np.ascontiguousarray(u_backup, dtype=float),
+        K, a, s1, s2, float(c.follower_drag_per_s), float(c.follower_accel_max_mps2),
+        float(np.min(K)), float(c.v_xy_max_mps), float(c.v_z_up_max_mps),
+        float(c.v_z_dn_max_mps), float(plan.t_c), float(plan.t_b),
+        op, ov, om, oe, od,
+        float(c.a_target_max_mps2), float(c.v_target_max_mps), plan.rho, float(plan.vel_err),
+        _GRID_TOL_M, 0.0 if floor_z_ned_m is None else float(floor_z_ned_m),
+        floor_z_ned_m is not None,
+        detail, x_out, l_out, c_out, value, ti, veh,
+    )
+    cert = BackupCertificate(value, plan.taus[ti], veh)
+    return cert, ((x_out, l_out, c_out) if detail else None)
+
+
+def backup_certificate_reference(
+    config: FilterConfig,
+    plan: _Plan,
+    others: Sequence[_Other],
+    u_cand: np.ndarray,
+    u_backup: np.ndarray,
+    floor_z_ned_m: float | None,
+) -> np.ndarray:
+    """The same certificate in plain numpy (slow; the kernel's cross-check in the tests)."""
+    x_f, v_end = plan.positions(u_cand, u_backup)
+    L, _, _ = _gap_to_sets(config, plan, others, x_f)
+    value = L.reshape(u_cand.shape[0], -1).min(axis=1)
+    ok = np.ones(u_cand.shape[0], dtype=bool)
+    for o in others:
+        away = x_f[:, -1, :] - o.position_ned_m
+        unit = away / np.maximum(np.linalg.norm(away, axis=-1), 1e-9)[:, None]
+        ok &= np.einsum("pi,pi->p", unit, v_end) >= plan.vel_err + config.v_target_max_mps + 1e-3
+    if floor_z_ned_m is not None:
+        ub_z = _clamp_setpoint(config, u_backup)[:, 2]
+        ok &= (np.max(x_f[:, :, 2], axis=1) <= floor_z_ned_m) & (ub_z <= 1e-9)
+    return np.where(ok, value, -np.inf)
+
+
+_FD_STEP_MPS = 0.1  # finite-difference step for the rows' sensitivity to u
+
+
+def certificate_and_rows(
+    config: FilterConfig,
+    plan: _Plan,
+    others: Sequence[_Other],
+    u0: np.ndarray,
+    u_backup: np.ndarray,
+    floor_z_ned_m: float | None,
+) -> tuple[float, list[ConstraintRow]]:
+    """The certificate of (u0, backup) and its rows ``cbf:<name>``, one per vehicle: the gap at
+    the vehicle's critical τ linearised in u at u0 (``a·u ≤ b``, |a| = 1, slack in m/s of
+    command). n̂·(c − x_f(u)) is a lower bound of |c − x_f(u)| for any unit n̂, so a command on
+    the rows' side keeps the bound up to the plan's curvature in u; the filter re-checks the
+    certificate itself on what it returns. Sensitivity: one finite difference per axis."""
+    cands = np.vstack([u0[None, :], u0[None, :] + _FD_STEP_MPS * np.eye(3)])
+    cert, detail = backup_certificate(
+        config, plan, others, cands, np.tile(u_backup, (4, 1)), floor_z_ned_m, detail=True
+    )
+    assert detail is not None
+    x_f, L, centres = detail
+    rows: list[ConstraintRow] = []
+    for k, o in enumerate(others):
+        ti = int(np.argmin(L[0, k]))
+        gap = centres[0, k, ti] - x_f[0, ti]
+        n_hat = gap / max(float(np.linalg.norm(gap)), 1e-9)
+        J = (x_f[1:, ti] - x_f[0, ti]) / _FD_STEP_MPS  # row i: ∂x_f/∂u_i
+        a = J @ n_hat  # ∂(n̂·x_f)/∂u
+        na = float(np.linalg.norm(a))
+        lk = float(L[0, k, ti])
+        if na < 1e-3:  # the critical τ is inside the dead time: no command changes it
+            d = o.position_ned_m - plan.x_c0
+            a, na = d / max(float(np.linalg.norm(d)), 1e-9), 1e-3
+        else:
+            a = a / na
+        rows.append(ConstraintRow(f"cbf:{o.name}", a, float(a @ u0) + lk / na, "barrier"))
+    return float(cert.value_m[0]), rows

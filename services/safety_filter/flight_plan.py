@@ -1,0 +1,286 @@
+"""The follower's planned motion for the robust backup certificate (docs/robust-cbf.md).
+
+A closed-form model of PX4's velocity loop (P, I, drag, acceleration saturation, setpoint
+clamp), the τ grid it is evaluated on, the escape directions tried, and ``_Plan``: the
+commands still in flight through the dead time, then the candidate for one hold, then the
+escape. The compiled certificate (``backup.py``) evaluates the same closed forms."""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from services.safety_filter.config import FilterConfig
+
+
+def _tau_grid(config: FilterConfig) -> np.ndarray:
+    """τ ≥ 0: fine steps over the first 2 s (where the minima are), coarser to the horizon."""
+    return _tau_grid_cached(config.backup_step_s, config.backup_horizon_s)
+
+
+@functools.lru_cache(maxsize=8)
+def _tau_grid_cached(step_s: float, horizon_s: float) -> np.ndarray:
+    fine_end = min(2.0, horizon_s)
+    fine = np.arange(0.0, fine_end + 1e-9, step_s)
+    coarse = np.arange(fine[-1] + 2.5 * step_s, horizon_s + 1e-9, 2.5 * step_s)
+    return np.concatenate([fine, coarse])
+
+
+@functools.lru_cache(maxsize=8)
+def _fixed_directions() -> np.ndarray:
+    """Escape directions tried every tick: level ring, rings 20° up and down, straight up."""
+    dirs = []
+    for elev_deg, count in ((0.0, 12), (-20.0, 6), (20.0, 6)):  # NED: negative z is up
+        el = math.radians(elev_deg)
+        for k in range(count):
+            az = 2.0 * math.pi * k / count
+            dirs.append((math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)))
+    dirs.append((0.0, 0.0, -1.0))
+    return np.array(dirs)
+
+
+def _directions(n_ned: np.ndarray) -> np.ndarray:
+    """Fixed directions plus the ones the geometry suggests: −n, level −n, level ⊥ n."""
+    extra = [-n_ned]
+    nxy = np.array([n_ned[0], n_ned[1], 0.0])
+    if float(np.linalg.norm(nxy)) > 1e-3:
+        nxy /= np.linalg.norm(nxy)
+        extra += [-nxy, np.array([-nxy[1], nxy[0], 0.0]), np.array([nxy[1], -nxy[0], 0.0])]
+    return np.vstack([_fixed_directions(), np.array(extra)])
+
+
+def _max_speed_along(config: FilterConfig, e: np.ndarray) -> np.ndarray:
+    """Largest w with w·e inside the input limits (the backup command is w·e), shape (E,)."""
+    exy = np.hypot(e[:, 0], e[:, 1])
+    if config.limit_shape == "norm":
+        vxy = config.v_xy_max_mps * math.cos(math.pi / config.polygon_sides)
+        w_xy = np.where(exy > 1e-9, vxy / np.maximum(exy, 1e-9), np.inf)
+    elif config.limit_shape == "box":
+        m = np.maximum(np.abs(e[:, 0]), np.abs(e[:, 1]))
+        w_xy = np.where(m > 1e-9, config.v_xy_max_mps / np.maximum(m, 1e-9), np.inf)
+    else:
+        w_xy = np.where(exy > 1e-9, config.v_xy_max_mps / np.maximum(exy, 1e-9), np.inf)
+    ez = e[:, 2]
+    w_z = np.where(
+        ez > 1e-9,
+        config.v_z_dn_max_mps / np.maximum(ez, 1e-9),
+        np.where(ez < -1e-9, config.v_z_up_max_mps / np.maximum(-ez, 1e-9), np.inf),
+    )
+    w_cap = np.where(exy > 1e-9, config.backup_speed_xy_mps / np.maximum(exy, 1e-9), np.inf)
+    return np.minimum(np.minimum(w_xy, w_cap), w_z)
+
+
+def _clamp_setpoint(config: FilterConfig, u: np.ndarray) -> np.ndarray:
+    """What PX4 does to a velocity setpoint: xy norm and z limits (shape (..., 3))."""
+    u = np.array(u, dtype=float)
+    sxy = np.hypot(u[..., 0], u[..., 1])
+    scale = np.where(sxy > config.v_xy_max_mps, config.v_xy_max_mps / np.maximum(sxy, 1e-12), 1.0)
+    u[..., 0] *= scale
+    u[..., 1] *= scale
+    u[..., 2] = np.clip(u[..., 2], -config.v_z_up_max_mps, config.v_z_dn_max_mps)
+    return u
+
+
+def _loop_modes(config: FilterConfig) -> tuple[np.ndarray, ...]:
+    """Per-axis PX4 velocity loop with drag: v̇ = K(u − v) + I − c_d v, İ = k_i(u − v).
+
+    Returns (K, a = K + c_d, s1, s2) with s1 < s2 < 0 the eigenvalues of the error dynamics
+    ż = [[−a, 1], [−k_i, 0]] z, z = (v − u, I − c_d u)."""
+    return _loop_modes_cached(
+        config.follower_gain_per_s,
+        config.follower_gain_z_per_s,
+        config.follower_integral_per_s2,
+        config.follower_integral_z_per_s2,
+        config.follower_drag_per_s,
+    )
+
+
+@functools.lru_cache(maxsize=8)
+def _loop_modes_cached(
+    k_xy: float, k_z: float, i_xy: float, i_z: float, cd: float
+) -> tuple[np.ndarray, ...]:
+    K = np.array([k_xy, k_xy, k_z])
+    ki = np.array([i_xy, i_xy, i_z])
+    a = K + cd
+    disc = np.sqrt(np.maximum(a * a - 4.0 * ki, 0.0))
+    s1 = (-a - disc) / 2.0
+    s2 = np.minimum((-a + disc) / 2.0, -1e-6)  # k_i = 0: the slow mode is a pure integrator
+    s1 = np.where(np.abs(s1 - s2) < 1e-9, s1 - 1e-6, s1)
+    return K, a, s1, s2
+
+
+def _flow(
+    config: FilterConfig,
+    x0: np.ndarray,
+    v0: np.ndarray,
+    i0: np.ndarray,
+    u: np.ndarray,
+    t: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Position, velocity and integrator after t ≥ 0 at a fixed setpoint u (broadcasting;
+    t has the leading shape). First a saturated phase if the demanded acceleration exceeds
+    ``follower_accel_max_mps2`` (constant |a| along the demand, integrator frozen, as PX4's
+    anti-windup does), then the linear loop in closed form."""
+    K = _loop_modes(config)[0]
+    cd = config.follower_drag_per_s
+    a_s = config.follower_accel_max_mps2
+    u = _clamp_setpoint(config, u)
+    t = np.asarray(t, dtype=float)[..., None]
+    # The controller's demand (thrust) saturates; drag acts on top of it, unsaturated.
+    demand = K * (u - v0) + i0
+    dn = np.linalg.norm(demand, axis=-1, keepdims=True)
+    # |demand| shrinks at about K·a_s while saturated; the slowest axis bounds the phase.
+    t_sat = np.maximum(dn - a_s, 0.0) / (float(np.min(K)) * a_s)
+    ts = np.minimum(t, t_sat)
+    v_inf = demand * (a_s / np.maximum(dn, 1e-12)) / max(cd, 1e-9)  # v̇ = thrust − c_d v
+    dec = (1.0 - np.exp(-max(cd, 1e-9) * ts)) / max(cd, 1e-9)
+    x1 = x0 + v_inf * ts + (v0 - v_inf) * dec
+    v1 = v_inf + (v0 - v_inf) * np.exp(-max(cd, 1e-9) * ts)
+    # Then the linear loop from where the saturated phase left it.
+    return _flow_linear(config, x1, v1, i0, u, np.maximum(t - t_sat, 0.0)[..., 0])
+
+
+@functools.lru_cache(maxsize=16)
+def _segment_map(config: FilterConfig, length_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The unsaturated loop over ``length_s`` at a fixed setpoint, per axis: the state
+    s = (x, v, I) maps as s' = Φ s + Γ u (Φ: (3 axes, 3, 3), Γ: (3 axes, 3)). Exact for the
+    linear loop of :func:`_flow` (used for the dead time and the one-hold candidate)."""
+    phi = np.empty((3, 3, 3))
+    gam = np.empty((3, 3))
+    for ax in range(3):
+        for col in range(4):  # x, v, I basis states, then the unit input
+            s0 = np.zeros(3)
+            uu = np.zeros(3)
+            if col < 3:
+                s0[col] = 1.0
+            else:
+                uu[ax] = 1.0
+            x0 = np.zeros(3)
+            v0 = np.zeros(3)
+            i0 = np.zeros(3)
+            x0[ax], v0[ax], i0[ax] = s0
+            x, v, i = _flow_linear(config, x0, v0, i0, uu, np.array(length_s))
+            out = np.array([x[ax], v[ax], i[ax]])
+            if col < 3:
+                phi[ax, :, col] = out
+            else:
+                gam[ax] = out
+    return phi, gam
+
+
+def _flow_linear(
+    config: FilterConfig,
+    x0: np.ndarray,
+    v0: np.ndarray,
+    i0: np.ndarray,
+    u: np.ndarray,
+    t: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The linear loop's closed form (no saturation, no setpoint clamp)."""
+    _, a, s1, s2 = _loop_modes(config)
+    cd = config.follower_drag_per_s
+    tl = np.asarray(t, dtype=float)[..., None]
+    zv, zi = v0 - u, i0 - cd * u
+    c1 = ((a + s2) * zv - zi) / (s2 - s1)
+    c2 = (zi - (a + s1) * zv) / (s2 - s1)
+    e1, e2 = np.exp(s1 * tl), np.exp(s2 * tl)
+    x = x0 + u * tl + c1 * (e1 - 1.0) / s1 + c2 * (e2 - 1.0) / s2
+    v = u + c1 * e1 + c2 * e2
+    i = cd * u + c1 * (a + s1) * e1 + c2 * (a + s2) * e2
+    return x, v, i
+
+
+@functools.lru_cache(maxsize=8)
+def _history_operator(
+    config: FilterConfig, n_hist: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The dead time as linear maps: the state at boundary k (k·seg) is A[k] s0 + Σ_j B[k, j]
+    u_j (A: (n+1, axis, 3, 3), B: (n+1, n, axis, 3)); W interpolates the grid points inside."""
+    seg = config.dead_time_s / n_hist
+    phi, gam = _segment_map(config, seg)
+    A = np.empty((n_hist + 1, 3, 3, 3))
+    B = np.zeros((n_hist + 1, n_hist, 3, 3))
+    A[0] = np.broadcast_to(np.eye(3), (3, 3, 3))
+    for k in range(1, n_hist + 1):
+        A[k] = np.einsum("aij,ajk->aik", phi, A[k - 1])
+        B[k, : k - 1] = np.einsum("aij,naj->nai", phi, B[k - 1, : k - 1])
+        B[k, k - 1] = gam
+    taus = _tau_grid(config)
+    inside = taus[taus < config.dead_time_s - 1e-12]
+    t_bound = np.arange(n_hist + 1) * seg
+    W = np.stack([np.interp(inside, t_bound, np.eye(n_hist + 1)[i]) for i in range(n_hist + 1)], 1)
+    return A, B, W
+
+
+class _Plan:
+    """The follower's planned motion: history (dead time), candidate (one hold), backup."""
+
+    def __init__(
+        self,
+        config: FilterConfig,
+        p_f: np.ndarray,
+        v_f: np.ndarray,
+        history_ned_mps: Sequence[np.ndarray],
+    ) -> None:
+        self.config = config
+        c = config
+        self.taus = _tau_grid(c)
+        self.t_c = c.dead_time_s  # the candidate starts acting here
+        self.t_b = c.dead_time_s + c.hold_s  # the backup starts acting here
+        n_hist = max(1, round(c.dead_time_s / c.tick_s))
+        hist = [np.asarray(h, dtype=float) for h in list(history_ned_mps)[-n_hist:]]
+        hist = [v_f.copy()] * (n_hist - len(hist)) + hist  # unknown past: "it kept v_f"
+        # PX4's integrator holds the drag of the current speed (its steady state). The dead
+        # time and the candidate's hold use the linear loop (precomputed maps), the backup
+        # the saturated one: its first command is the large step.
+        A, B, W = _history_operator(c, n_hist)
+        s0 = np.stack([p_f, v_f, c.follower_drag_per_s * v_f], axis=1).astype(float)  # (3, 3)
+        U = _clamp_setpoint(c, np.array(hist))  # (n_hist, axis)
+        st = np.einsum("aij,aj->ai", A[-1], s0) + np.einsum("jai,ja->ai", B[-1], U)
+        x_b = np.einsum("kai,ai->ka", A[:, :, 0, :], s0) + np.einsum(
+            "kja,ja->ka", B[:, :, :, 0], U
+        )
+        self.x_hist = W @ x_b  # grid points inside the dead time, from the boundaries
+        self.state_c0 = st  # (axis, [x, v, I]) when the candidate starts acting
+        self.x_c0, self.v_c0, self.i_c0 = st[:, 0], st[:, 1], st[:, 2]
+        self._phi_h, self._gam_h = _segment_map(c, c.hold_s)
+        self.mask_c = (self.taus >= self.t_c - 1e-12) & (self.taus < self.t_b - 1e-12)
+        self.mask_b = self.taus >= self.t_b - 1e-12
+        # Error ball: the velocity estimate's error e_f and the loop's unmodelled acceleration
+        # δ (a velocity error of δ/a through the loop), not assumed to decay.
+        k_fast = float(np.min(_loop_modes(c)[1]))
+        self.vel_err = c.v_follower_err_mps + c.backup_accel_err_mps2 / k_fast
+        self.rho = self.vel_err * self.taus
+
+    def positions(self, u_cand: np.ndarray, u_backup: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Follower positions (P, T, 3) on the grid and its velocity at the horizon (P, 3)."""
+        c = self.config
+        P = u_cand.shape[0]
+        T = self.taus.shape[0]
+        out = np.empty((P, T, 3))
+        n_h = self.x_hist.shape[0]
+        out[:, :n_h] = self.x_hist
+        # The candidate's hold: the linear map to t_b (P, axis, state), positions inside it
+        # along the velocity at t_c (the hold is short: the error is below ½·a·hold²).
+        st_b = (
+            np.einsum("aij,aj->ai", self._phi_h, self.state_c0)[None]
+            + self._gam_h[None] * _clamp_setpoint(c, u_cand)[:, :, None]
+        )
+        tc = self.taus[self.mask_c] - self.t_c
+        if tc.size:
+            out[:, self.mask_c] = self.x_c0 + self.v_c0 * tc[:, None]
+        x_b0, v_b0, i_b0 = st_b[:, :, 0], st_b[:, :, 1], st_b[:, :, 2]
+        tb = self.taus[self.mask_b] - self.t_b
+        xs, vs, _ = _flow(
+            c,
+            x_b0[:, None, :],
+            v_b0[:, None, :],
+            i_b0[:, None, :],
+            u_backup[:, None, :],
+            np.tile(tb, (P, 1)),
+        )
+        out[:, self.mask_b] = xs
+        return out, vs[:, -1, :]
