@@ -61,7 +61,7 @@ from services.safety_filter.node import (
 from services.sim import trajectories
 from services.sim.vehicle import MulticopterModel, Px4MulticopterParams
 from services.tracker.core import TrackerCore, TrackerServiceConfig
-from services.tracker.kalman import TrackerConfig
+from services.tracker.kalman_model import TrackerConfig
 from services.tracker.nominal import NominalConfig
 
 FOLLOWER = "follower"

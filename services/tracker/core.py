@@ -23,7 +23,8 @@ from schemas.keys import check_chunk
 from schemas.models import as_vec3
 from services.runtime import RuntimeSettings
 from services.runtime.service import MAX_FUTURE_STAMP_S  # the one bound for every mailbox
-from services.tracker.kalman import TrackerConfig, TrackEstimate, UpdateOutcome, VehicleTracker
+from services.tracker.kalman import VehicleTracker
+from services.tracker.kalman_model import TrackerConfig, TrackEstimate, UpdateOutcome
 from services.tracker.nominal import NominalConfig, nominal_command
 
 _log = logging.getLogger(__name__)

@@ -53,7 +53,7 @@ from schemas import (
 )
 from services.localisation.sensing import SensingConfig, default_config
 from services.localisation.service import MAX_SLEEP_S
-from services.tracker.kalman import TrackerConfig
+from services.tracker.kalman_model import TrackerConfig
 from tests.support import REPO, Collector, ServiceProcess, wait_for
 
 pytestmark = pytest.mark.timeout(90)

@@ -27,11 +27,8 @@ from services.localisation.sensing import (
     SensingModel,
     default_config,
 )
-from services.tracker.kalman import (
-    TrackerConfig,
-    UpdateOutcome,
-    VehicleTracker,
-)
+from services.tracker.kalman import VehicleTracker
+from services.tracker.kalman_model import TrackerConfig, UpdateOutcome
 
 V_MPS = 2.0
 R_TURN_M = 8.0
