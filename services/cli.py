@@ -44,7 +44,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "keys": ("services.tools_cli:keys_main", "make a command-signing key for a deployment"),
     "fault": ("services.run.faults:fault_main", "inject a fault into a running stack"),
-    "bench": ("tools.bench:main", "benchmarks: qp, codec, hop, e2e, scale, lockstep"),
+    "bench": ("services.bench.cli:main", "benchmarks: qp, codec, hop, e2e, scale, lockstep"),
     "source": ("services.tools_cli:source_main", "get or set a follower's localisation source"),
     "echo": ("services.tools_cli:echo_main", "print decoded messages under a key expression"),
     "alive": ("services.tools_cli:alive_main", "list live service instances (liveliness)"),

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from tools.bench import main
-from tools.bench_codec import examples_for_all
+from services.bench.cli import main
+from services.bench.codec import examples_for_all
 
 STAT_KEYS = ("n", "p50", "p99", "max", "mean")
 

@@ -20,7 +20,7 @@ from pydantic import ValidationError
 
 from schemas import ALL_MESSAGES, Message, PayloadError, PayloadErrorKind, decode, encode
 from schemas.models import _symmetric_psd_diag
-from tools.bench_codec import examples_for_all
+from services.bench.codec import examples_for_all
 
 MAX_PAYLOAD_BYTES = 64 * 1024
 _BY_SCHEMA_ID = {m.schema_id(): m for m in ALL_MESSAGES}

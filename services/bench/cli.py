@@ -23,7 +23,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from tools.bench_common import machine, table, write_json
+from services.bench.common import machine, table, write_json
 
 WHATS = ("qp", "codec", "hop", "e2e", "scale", "lockstep")
 
@@ -99,32 +99,32 @@ def run_one(what: str, args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     extra = ""
     if what == "qp":
-        from tools import bench_qp as mod
+        from services.bench import qp as mod
 
         doc = mod.run(n=args.n, repeat=args.repeat, warmup=args.warmup,
                       modes=tuple(args.modes), row_counts=tuple(args.rows))
     elif what == "codec":
-        from tools import bench_codec as mod  # type: ignore[no-redef]
+        from services.bench import codec as mod  # type: ignore[no-redef]
 
         doc = mod.run(n=args.n, repeat=args.repeat, warmup=args.warmup, batch=args.batch)
     elif what == "hop":
-        from tools import bench_hop as mod  # type: ignore[no-redef]
+        from services.bench import hop as mod  # type: ignore[no-redef]
 
         doc = mod.run(n=args.n, repeat=args.repeat, warmup=args.warmup,
                       interval_s=args.interval)
     elif what == "e2e":
-        from tools import bench_e2e as mod  # type: ignore[no-redef]
+        from services.bench import e2e as mod  # type: ignore[no-redef]
 
         doc = mod.run(rates=args.rates, out_dir=out_dir, hop_json=Path(args.hop_json),
                       timeout_s=args.timeout, triggers=args.triggers)
         extra = mod.summary(doc)
     elif what == "scale":
-        from tools import bench_scale as mod  # type: ignore[no-redef]
+        from services.bench import scale as mod  # type: ignore[no-redef]
 
         doc = mod.run(pairs=args.pairs, duration_s=args.duration, out_dir=out_dir)
         extra = mod.summary(doc)
     elif what == "lockstep":
-        from tools import bench_lockstep as mod  # type: ignore[no-redef]
+        from services.bench import lockstep as mod  # type: ignore[no-redef]
 
         doc = mod.run(scenarios=args.scenarios, modes=args.modes, repeat=args.repeat,
                       warmup=args.warmup, profile=args.profile, out_dir=out_dir)

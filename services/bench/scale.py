@@ -26,7 +26,7 @@ from schemas import BridgePhase, Keys, ServiceStatus, decode
 from services.runtime.config import ZenohSettings
 from services.runtime.service import build_zenoh_config
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 # Bringing N bridges to FOLLOW takes take-off time (10 m at 1.5 m/s) plus start-up.
 FOLLOW_DEADLINE_S = 90.0

@@ -1,7 +1,7 @@
 """Bench ``hop``: one zenoh hop between two processes, our codec vs a raw put of the same bytes.
 
 The parent listens on an explicit loopback endpoint (free port, multicast scouting off, the
-project's :func:`build_zenoh_config`); a child ``python -m tools.bench_echo`` connects to it as a
+project's :func:`build_zenoh_config`); a child ``python -m services.bench.echo`` connects to it as a
 peer. Ping-pong: the parent puts, the child answers, the parent's subscriber callback takes the
 time; one-way = round trip / 2 (no cross-process clocks involved).
 
@@ -29,11 +29,11 @@ from typing import Any
 import zenoh
 
 from schemas import TrackState, decode, encode, encoding_for
+from services.bench.codec import example_messages
 from services.runtime.config import ZenohSettings
 from services.runtime.service import build_zenoh_config
-from tools.bench_codec import example_messages
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _free_port() -> int:
@@ -61,7 +61,7 @@ class _Pong:
 
 def run(*, n: int, repeat: int, warmup: int, interval_s: float = 0.004,
         timeout_s: float = 1.0) -> dict[str, Any]:
-    from tools.bench_common import ratio_summary, stats
+    from services.bench.common import ratio_summary, stats
 
     msg = example_messages()[TrackState]
     assert isinstance(msg, TrackState)
@@ -81,7 +81,7 @@ def run(*, n: int, repeat: int, warmup: int, interval_s: float = 0.004,
             "codec": session.declare_publisher(f"{base}/ping/codec", encoding=enc),
         }
         child = subprocess.Popen(
-            [sys.executable, "-m", "tools.bench_echo", "--connect", endpoint, "--base", base],
+            [sys.executable, "-m", "services.bench.echo", "--connect", endpoint, "--base", base],
             cwd=REPO,
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,

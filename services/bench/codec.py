@@ -152,7 +152,7 @@ def _batch_mean_us(fn: Callable[[], Any], batch: int) -> float:
 
 
 def run(*, n: int, repeat: int, warmup: int, batch: int = 20) -> dict[str, Any]:
-    from tools.bench_common import ratio_summary, stats
+    from services.bench.common import ratio_summary, stats
 
     examples, missing = examples_for_all()
     cases: list[dict[str, Any]] = []

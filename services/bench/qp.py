@@ -196,7 +196,7 @@ def run(
     row_counts: tuple[int, ...] = ROW_COUNTS,
 ) -> dict[str, Any]:
     """Measure every case ``repeat`` times, ``n`` ticks each, interleaved in blocks."""
-    from tools.bench_common import ratio_summary, stats
+    from services.bench.common import ratio_summary, stats
 
     variants = 64
     cases = build_cases(modes, row_counts, variants)

@@ -1,4 +1,4 @@
-"""Echo process for ``safefollow bench hop`` (run as ``python -m tools.bench_echo``).
+"""Echo process for ``safefollow bench hop`` (run as ``python -m services.bench.echo``).
 
 Subscribes ``<base>/ping/raw`` and ``<base>/ping/codec``; a raw ping's bytes go straight back on
 ``<base>/pong/raw``, a codec ping is decoded and validated as a ``TrackState`` (as a service
@@ -22,7 +22,7 @@ from services.runtime.service import build_zenoh_config
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="bench_echo")
+    p = argparse.ArgumentParser(prog="python -m services.bench.echo")
     p.add_argument("--connect", required=True)
     p.add_argument("--base", required=True)
     args = p.parse_args(argv)

@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 TRACKER_RATE_HZ = 50.0  # deploy/compose.yaml runs the tracker at its default rate
 BRIDGE_RATE_HZ = 20.0  # BridgeConfig.setpoint_rate_hz
 MOCAP_RATE_HZ = 120.0
@@ -50,9 +50,9 @@ def _hop_us(hop_json: Path) -> tuple[float, float, str]:
         doc = json.loads(hop_json.read_text())
         codec = next(c for c in doc["cases"] if c["name"] == "codec")
         return float(codec["p50"]), float(codec["p99"]), str(hop_json)
-    from tools import bench_hop
+    from services.bench import hop
 
-    doc = bench_hop.run(n=300, repeat=1, warmup=50)
+    doc = hop.run(n=300, repeat=1, warmup=50)
     codec = next(c for c in doc["cases"] if c["name"] == "codec")
     return float(codec["p50"]), float(codec["p99"]), "measured now (bench hop --n 300)"
 

@@ -100,7 +100,7 @@ def _component(file: str) -> str:
 
 def run(*, scenarios: list[str], modes: list[str], repeat: int, warmup: int, profile: bool,
         out_dir: Path) -> dict[str, Any]:
-    from tools.bench_common import ratio_summary, stats
+    from services.bench.common import ratio_summary, stats
 
     run_scenario = _import_run_scenario()
     keys = [(s, m) for s in scenarios for m in modes]

@@ -66,7 +66,7 @@ def _git_rev() -> str | None:
             capture_output=True,
             text=True,
             timeout=5,
-            cwd=Path(__file__).resolve().parents[1],
+            cwd=Path(__file__).resolve().parents[2],
         )
     except (OSError, subprocess.SubprocessError):
         return None
