@@ -32,14 +32,13 @@ import os
 import sys
 import time
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from services.lockstep.pool import engine, map_ordered, scheduler_address, task_key
 from services.sim import trajectories
 
 log = logging.getLogger(__name__)
@@ -218,6 +217,7 @@ def falsify(
     budget: int,
     *,
     workers: int = 1,
+    scheduler: str | None = None,
     seed: int = 0,
     sigma0: float = 1.0,
     popsize: int | None = None,
@@ -225,6 +225,8 @@ def falsify(
     checkpoint: Path | None = None,
 ) -> dict[str, Any]:
     """CMA-ES over θ for ``budget`` evaluations; the worst (smallest min λ) candidate found.
+    Each generation's candidates are evaluated as one batch of Dask tasks (:mod:`.pool`: an
+    embedded cluster of ``workers`` processes, or the workers of ``scheduler``), in order.
     ``checkpoint``: after every generation the search so far is written there (JSON + CSV),
     so a long search stopped early still leaves its worst track."""
     import cma
@@ -247,36 +249,37 @@ def falsify(
     evals = 0
     bar = tqdm(total=budget, desc=f"falsify {spec.mode}/{spec.source}", unit="run",
                file=sys.stderr, disable=not progress)
-    pool = (
-        ProcessPoolExecutor(workers, mp_context=get_context("forkserver")) if workers > 1 else None
-    )
+
+    def failed(_k: int, exc: BaseException) -> dict[str, Any]:
+        log.error("evaluation failed on the cluster: %s", exc)
+        return {"objective": FAIL_PENALTY_M, "error": f"{type(exc).__name__}: {exc}"}
+
     try:
-        while evals < budget and not es.stop():
-            xs = es.ask()
-            xs = xs[: budget - evals]
-            jobs = [(spec, [float(v) for v in x]) for x in xs]
-            if pool is None:
-                outs = [_evaluate_star(j) for j in jobs]
-            else:
-                outs = list(pool.map(_evaluate_star, jobs))
-            fs = [o["objective"] for o in outs]
-            for x, o in zip(xs, outs, strict=True):
-                if o["objective"] < best["objective"]:
-                    best = {**o, "theta": [float(v) for v in x]}
-            evals += len(xs)
-            history.append(float(best["objective"]))
-            bar.update(len(xs))
-            bar.set_postfix(min_lambda=f"{best['objective']:.3f}")
-            if checkpoint is not None:
-                _write_checkpoint(checkpoint, spec, best, evals, history, time.perf_counter() - t0)
-            if len(xs) == es.popsize:
-                es.tell(xs, fs)
-            else:
-                break
+        with engine(workers, scheduler) as client:
+            while evals < budget and not es.stop():
+                xs = es.ask()
+                xs = xs[: budget - evals]
+                jobs = [(spec, [float(v) for v in x]) for x in xs]
+                keys = [task_key(f"falsify-g{len(history)}-c{k}", j) for k, j in enumerate(jobs)]
+                outs = map_ordered(
+                    client, _evaluate_star, jobs, keys, failed, lambda: bar.update(1)
+                )
+                fs = [o["objective"] for o in outs]
+                for x, o in zip(xs, outs, strict=True):
+                    if o["objective"] < best["objective"]:
+                        best = {**o, "theta": [float(v) for v in x]}
+                evals += len(xs)
+                history.append(float(best["objective"]))
+                bar.set_postfix(min_lambda=f"{best['objective']:.3f}")
+                if checkpoint is not None:
+                    wall_s = time.perf_counter() - t0
+                    _write_checkpoint(checkpoint, spec, best, evals, history, wall_s)
+                if len(xs) == es.popsize:
+                    es.tell(xs, fs)
+                else:
+                    break
     finally:
         bar.close()
-        if pool is not None:
-            pool.shutdown()
     return {"best": best, "evaluations": evals, "history_best_m": history}
 
 
@@ -377,6 +380,13 @@ def _write_outputs(out: Path, spec: EvalSpec, result: dict[str, Any], wall_s: fl
     (out / "falsify.json").write_text(json.dumps(summary, indent=2, default=str))
 
 
+def _scheduler(text: str) -> str:
+    try:
+        return scheduler_address(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="safefollow falsify",
@@ -386,7 +396,19 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=("paper", "aware", "robust"), default="robust")
     p.add_argument("--source", choices=("mocap", "gps", "uips"), default="mocap")
     p.add_argument("--budget", type=int, default=200, help="evaluations (lock-step runs)")
-    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=min(2, os.cpu_count() or 1),
+        help="processes of the embedded Dask cluster",
+    )
+    p.add_argument(
+        "--scheduler",
+        type=_scheduler,
+        default=None,
+        metavar="tcp://HOST:PORT",
+        help="evaluate on this Dask scheduler's workers instead of an embedded cluster",
+    )
     p.add_argument("--seed", type=int, default=0, help="search seed (CMA-ES and x0)")
     p.add_argument("--run-seed", type=int, default=0, help="sensing/vehicle seed of each run")
     p.add_argument("--d-min", type=float, default=3.0)
@@ -421,6 +443,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         spec,
         args.budget,
         workers=args.workers,
+        scheduler=args.scheduler,
         seed=args.seed,
         sigma0=args.sigma0,
         popsize=args.popsize,

@@ -1,21 +1,36 @@
-"""Running many lock-step runs: a :class:`Job` per run, in worker processes, results in job
-order. One broken run is reported in its :class:`JobResult`, never ends the sweep."""
+"""Running many lock-step runs on Dask distributed: a :class:`Job` per run, one task per job,
+results in job order. One broken run is reported in its :class:`JobResult`, never ends the
+sweep.
+
+The engine (:func:`engine`) is an embedded ``LocalCluster`` of ``workers`` single-threaded
+processes, or, with ``scheduler="tcp://HOST:PORT"``, a client of a running Dask scheduler (a
+cluster of many machines; every worker must import the same ``safefollow``). Each task's key
+is its label plus a digest of the job, so the same job is the same task, and results are
+gathered in submission order: deterministic whatever the worker count or completion order.
+A worker that dies mid-run loses nothing: the scheduler reruns its tasks on the others.
+"""
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import pickle
 import sys
-from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
-from multiprocessing import get_context
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from services.lockstep.scenario import run_scenario
+if TYPE_CHECKING:
+    from distributed import Client
 
 log = logging.getLogger(__name__)
+
+RETRIES = 2  # a task that raised is retried this often (a lost worker's task is rescheduled)
+CONNECT_TIMEOUT_S = 30.0  # an external scheduler must answer, and have a worker, within this
+
 
 @dataclass(frozen=True)
 class Job:
@@ -36,22 +51,26 @@ class JobResult:
     trace: tuple[np.ndarray, np.ndarray] | None = None
 
 
+def _config(job: Job) -> dict[str, Any]:
+    return {"scenario": job.scenario, **dict(job.kwargs)}
+
+
 def _run_job(job: Job) -> JobResult:
+    from services.lockstep.scenario import run_scenario  # lazy: worker start-up stays light
+
     try:
         r = run_scenario(job.scenario, **job.kwargs)
     except RuntimeError as exc:
         # The trajectory refused to build: it could not keep its own stated bounds.
-        cfg = {"scenario": job.scenario, **{k: v for k, v in job.kwargs.items()}}
         return JobResult(
             job.label,
-            cfg,
+            _config(job),
             {"target_out_of_bounds": True, "target_bounds_broken": ["trajectory_refused"]},
             error=f"trajectory: {exc}",
         )
     except Exception as exc:  # one broken run must not end the sweep; it is reported
         log.exception("run %s failed", job.label)
-        cfg = {"scenario": job.scenario, **{k: v for k, v in job.kwargs.items()}}
-        return JobResult(job.label, cfg, None, error=f"{type(exc).__name__}: {exc}")
+        return JobResult(job.label, _config(job), None, error=f"{type(exc).__name__}: {exc}")
     trace = None
     if job.keep_trace:
         step = max(1, len(r.t_s) // 1500)
@@ -59,24 +78,110 @@ def _run_job(job: Job) -> JobResult:
     return JobResult(job.label, r.config, r.metrics, None, trace)
 
 
-def run_jobs(jobs: Sequence[Job], workers: int = 1, progress: bool = True) -> list[JobResult]:
-    """Run jobs (in ``workers`` processes if > 1); results in job order, deterministic."""
+def task_key(prefix: str, payload: Any) -> str:
+    """A deterministic Dask key: ``prefix`` and a digest of what the task computes (two
+    sweeps on one scheduler that share a label but not a configuration never share a key)."""
+    digest = hashlib.sha256(pickle.dumps(payload, protocol=4)).hexdigest()[:16]
+    return f"safefollow-{prefix}-{digest}"
+
+
+def scheduler_address(text: str) -> str:
+    """``--scheduler``: a Dask scheduler's address, ``tcp://HOST:PORT`` (or ``tls://``)."""
+    scheme, sep, rest = text.partition("://")
+    host, colon, port = rest.rpartition(":")
+    if not sep or scheme not in ("tcp", "tls") or not colon or not host or not port.isdigit():
+        raise ValueError(f"expected tcp://HOST:PORT, got {text!r}")
+    if not 0 < int(port) < 65536:
+        raise ValueError(f"port out of range in {text!r}")
+    return text
+
+
+@contextmanager
+def engine(workers: int = 1, scheduler: str | None = None) -> Iterator[Client]:
+    """A Dask client: of an embedded cluster of ``workers`` processes (one thread each), or
+    of the running scheduler at ``scheduler`` (``tcp://HOST:PORT``; ``workers`` unused)."""
+    from distributed import Client, LocalCluster
+
+    if scheduler is not None:
+        client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
+        try:
+            client.wait_for_workers(1, timeout=CONNECT_TIMEOUT_S)
+            yield client
+        finally:
+            client.close()
+        return
+    if workers < 1:
+        raise ValueError("workers must be >= 1")
+    cluster = LocalCluster(
+        n_workers=workers,
+        threads_per_worker=1,
+        processes=True,
+        dashboard_address=None,
+        silence_logs=logging.ERROR,
+    )
+    try:
+        client = Client(cluster)
+        try:
+            yield client
+        finally:
+            client.close()
+    finally:
+        cluster.close()
+
+
+def map_ordered(
+    client: Client,
+    fn: Callable[[Any], Any],
+    items: Sequence[Any],
+    keys: Sequence[str],
+    on_error: Callable[[int, BaseException], Any],
+    on_done: Callable[[], None] | None = None,
+) -> list[Any]:
+    """``fn`` of every item as one task (key ``keys[k]``); results in item order. A task that
+    failed for good (raised ``RETRIES + 1`` times, or lost its worker too often) gives
+    ``on_error(k, exc)``; ``on_done`` after each task, in completion order."""
+    from distributed import as_completed
+
+    # One task per distinct key: a job listed twice is run once and reported twice.
+    firsts = {key: item for key, item in zip(keys, items, strict=True)}
+    futures = [client.submit(fn, item, key=key, retries=RETRIES) for key, item in firsts.items()]
+    where: dict[str, list[int]] = {}
+    for k, key in enumerate(keys):
+        where.setdefault(key, []).append(k)
+    results: list[Any] = [None] * len(items)
+    try:
+        for fut in as_completed(futures):
+            for k in where[fut.key]:
+                try:
+                    results[k] = fut.result()
+                except Exception as exc:  # reported for that task; the rest of the batch goes on
+                    results[k] = on_error(k, exc)
+                if on_done is not None:
+                    on_done()
+    finally:
+        client.cancel(futures)  # releases them (and stops any left after an interrupt)
+    return results
+
+
+def run_jobs(
+    jobs: Sequence[Job], workers: int = 1, progress: bool = True, scheduler: str | None = None
+) -> list[JobResult]:
+    """Run jobs on :func:`engine` (``workers`` embedded processes, or ``scheduler``); results
+    in job order, deterministic."""
     from tqdm import tqdm
 
-    results: list[JobResult | None] = [None] * len(jobs)
+    if not jobs:
+        return []
+    keys = [task_key(f"run-{job.label}", job) for job in jobs]
+
+    def failed(k: int, exc: BaseException) -> JobResult:
+        log.error("run %s failed on the cluster: %s", jobs[k].label, exc)
+        error = f"{type(exc).__name__}: {exc}"
+        return JobResult(jobs[k].label, _config(jobs[k]), None, error=error)
+
     bar = tqdm(total=len(jobs), desc="sweep", unit="run", file=sys.stderr, disable=not progress)
     try:
-        if workers <= 1 or len(jobs) <= 1:
-            for k, job in enumerate(jobs):
-                results[k] = _run_job(job)
-                bar.update(1)
-        else:
-            with ProcessPoolExecutor(workers, mp_context=get_context("forkserver")) as pool:
-                futures = {pool.submit(_run_job, job): k for k, job in enumerate(jobs)}
-                for fut in as_completed(futures):
-                    results[futures[fut]] = fut.result()
-                    bar.update(1)
+        with engine(workers, scheduler) as client:
+            return map_ordered(client, _run_job, jobs, keys, failed, lambda: bar.update(1))
     finally:
         bar.close()
-    return [r for r in results if r is not None]
-

@@ -4,6 +4,9 @@
     sweep latency    [--modes ...] [--sources mocap,gps,uips]
     sweep montecarlo --runs N [--sources gps,mocap,uips] [--modes ...] [--seed S]
 
+Runs go to Dask distributed: an embedded cluster of ``--workers`` processes, or the workers of
+the scheduler at ``--scheduler tcp://HOST:PORT`` (:mod:`.pool`).
+
 Each writes ``<kind>.json``, ``<kind>.md``, ``<kind>.html``, PNG plots and one
 ``runs/<label>/metrics.json`` per run under ``--out`` (default ``out/sweep-<kind>``).
 """
@@ -18,6 +21,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 # run_scenario and PipelineTiming are re-exported: the refactor identity check imports them here.
+from services.lockstep.pool import scheduler_address
 from services.lockstep.scenario import PipelineTiming, run_scenario
 from services.lockstep.sweeps import PAPER_TABLE_I_M, sweep_alpha, sweep_latency, sweep_montecarlo
 from services.safety_filter.config import FilterConfig
@@ -50,6 +54,13 @@ def _csv_choices(choices: Sequence[str]) -> Callable[[str], list[str]]:
     return parse
 
 
+def _scheduler(text: str) -> str:
+    try:
+        return scheduler_address(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="safefollow sweep", description="lock-step sweeps of the follower pipeline"
@@ -74,7 +85,19 @@ def _parser() -> argparse.ArgumentParser:
         )
         sp.add_argument("--seed", type=int, default=0)
         sp.add_argument("--duration", type=float, default=None, help="cut scenario (s)")
-        sp.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+        sp.add_argument(
+            "--workers",
+            type=int,
+            default=min(2, os.cpu_count() or 1),
+            help="processes of the embedded Dask cluster",
+        )
+        sp.add_argument(
+            "--scheduler",
+            type=_scheduler,
+            default=None,
+            metavar="tcp://HOST:PORT",
+            help="run on this Dask scheduler's workers instead of an embedded cluster",
+        )
         sp.add_argument("--no-progress", action="store_true", help="no progress bar")
         sp.add_argument("-v", "--verbose", action="store_true")
 

@@ -52,13 +52,16 @@ def _write_run_metrics(out_dir: Path, results: Sequence[JobResult]) -> None:
         (d / "metrics.json").write_text(json.dumps(summarise(payload), indent=2, default=str))
 
 
-def _speed_line(results: Sequence[JobResult], wall_s: float, workers: int) -> str:
+def _speed_line(
+    results: Sequence[JobResult], wall_s: float, workers: int, scheduler: str | None = None
+) -> str:
     ok = [r.metrics for r in results if r.metrics and "sim_s" in r.metrics]
     sim_s = sum(m["sim_s"] for m in ok)
     per_run = [m["sim_per_wall"] for m in ok]
     mean_ratio = float(np.mean(per_run)) if per_run else math.nan
+    on = f"the workers of {scheduler}" if scheduler else f"{workers} worker(s)"
     return (
-        f"simulated {sim_s:.0f} s in {wall_s:.1f} s wall with {workers} worker(s): "
+        f"simulated {sim_s:.0f} s in {wall_s:.1f} s wall with {on}: "
         f"{sim_s / max(wall_s, 1e-9):.1f} sim-s per wall-s overall, "
         f"{mean_ratio:.1f} per run (single core)"
     )
@@ -80,6 +83,10 @@ def _common_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     return kw
 
 
+def _run(args: argparse.Namespace, jobs: Sequence[Job]) -> list[JobResult]:
+    return run_jobs(jobs, args.workers, not args.no_progress, getattr(args, "scheduler", None))
+
+
 def _finish(
     args: argparse.Namespace,
     kind: str,
@@ -94,7 +101,8 @@ def _finish(
     from services.lockstep import tables
 
     out: Path = args.out
-    speed = _speed_line(results, wall_s, args.workers)
+    scheduler = getattr(args, "scheduler", None)
+    speed = _speed_line(results, wall_s, args.workers, scheduler)
     notes = [*notes, f"Speed: {speed}."]
     errors = [r for r in results if r.error is not None and r.metrics is None]
     payload = {
@@ -140,7 +148,7 @@ def sweep_alpha(args: argparse.Namespace) -> int:
         for alpha in args.alphas
     ]
     wall0 = time.perf_counter()
-    results = run_jobs(jobs, args.workers, progress=not args.no_progress)
+    results = _run(args, jobs)
     wall_s = time.perf_counter() - wall0
     by = {r.label: r for r in results}
     headers = ["α (1/s)", "Table I λ_mean (m)"]
@@ -218,7 +226,7 @@ def sweep_latency(args: argparse.Namespace) -> int:
         for source in args.sources
     ]
     wall0 = time.perf_counter()
-    results = run_jobs(jobs, args.workers, progress=not args.no_progress)
+    results = _run(args, jobs)
     wall_s = time.perf_counter() - wall0
     by = {r.label: r for r in results}
     headers = ["source", "latency (ms)", "Table II response (s)", "Table II λ_mean (m)"]
@@ -340,7 +348,7 @@ def sweep_montecarlo(args: argparse.Namespace) -> int:
         for mode in args.modes
     ]
     wall0 = time.perf_counter()
-    results = run_jobs(jobs, args.workers, progress=not args.no_progress)
+    results = _run(args, jobs)
     wall_s = time.perf_counter() - wall0
     summary = summarise_montecarlo(results, args.d_min)
     headers = [
