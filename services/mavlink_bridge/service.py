@@ -13,6 +13,7 @@ import math
 import threading
 import time
 from collections.abc import Sequence
+from enum import StrEnum
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -69,6 +70,13 @@ _LANDED_NAMES = {
 }
 
 
+class BridgeTrigger(StrEnum):
+    """What makes the bridge send a setpoint."""
+
+    COMMAND = "command"  # each new cmd/safe at once; setpoint_rate_hz is the keep-alive
+    CLOCK = "clock"  # a fixed-rate loop (the design before issue 15; the e2e bench's floor)
+
+
 class BridgeServiceConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -82,6 +90,7 @@ class BridgeServiceConfig(BaseModel):
     system_id: int = Field(1, ge=1, le=255, description="ours; PX4 companions share the sysid")
     component_id: int = Field(191, ge=1, le=255, description="MAV_COMP_ID_ONBOARD_COMPUTER")
     bridge: BridgeConfig = BridgeConfig()
+    trigger: BridgeTrigger = BridgeTrigger.COMMAND
     params: ParamCheckConfig = ParamCheckConfig()
     runtime: RuntimeSettings = RuntimeSettings()
 
@@ -144,6 +153,7 @@ class MavlinkBridge:
         # Only the safety filter may steer: with a command key configured, anything on
         # cmd/safe or operator without a valid tag is refused and counted.
         self._cmd = rt.mailbox(rt.topics.safe_command(cfg.follower), authenticated=True)
+        self.command_arrived = self._cmd.changed  # wakes the event-driven loop
         rt.subscribe(rt.topics.operator(cfg.follower), self._on_operator, authenticated=True)
         if rt.signer is None:
             rt.log.warning("no command_key_file: cmd/safe is NOT authenticated (development only)")
@@ -544,7 +554,15 @@ def main(argv: Sequence[str]) -> int:
         reader.start()
         last_heartbeat = -math.inf
         try:
-            for tick in rt.every(cfg.bridge.setpoint_rate_hz):
+            # A new cmd/safe goes to the autopilot at once; without one the last setpoint (or
+            # the brake the gate decides on) still goes out at setpoint_rate_hz: PX4's offboard
+            # keep-alive.
+            ticks = (
+                rt.every(cfg.bridge.setpoint_rate_hz)
+                if cfg.trigger is BridgeTrigger.CLOCK
+                else rt.triggered(bridge.command_arrived, cfg.bridge.setpoint_rate_hz)
+            )
+            for tick in ticks:
                 if tick.now_mono_s - last_heartbeat >= 1.0:
                     bridge.send_heartbeat()
                     bridge.publish_counters()

@@ -571,6 +571,30 @@ class ServiceRuntime:
             index += 1
             next_mono_s += period_s
 
+    def triggered(self, event: threading.Event, deadline_hz: float) -> Iterator[Tick]:
+        """Yield as soon as ``event`` is set (a new input: the event-driven path), and at the
+        latest ``1/deadline_hz`` after the previous yield without one (a keep-alive). The event
+        is cleared before each yield, so an input arriving while the caller works wakes the
+        next iteration at once; deadlines missed by whole periods count as ``ticks.missed``."""
+        period_s = 1.0 / deadline_hz
+        last_mono_s = time.monotonic() - period_s
+        index = 0
+        while not self.stop_event.is_set():
+            deadline_mono_s = last_mono_s + period_s
+            wait_s = deadline_mono_s - time.monotonic()
+            if wait_s > 0.0:
+                event.wait(wait_s)
+            if self.stop_event.is_set():
+                return
+            event.clear()
+            now = time.monotonic()
+            late_s = max(0.0, now - deadline_mono_s)
+            if late_s > period_s:
+                self.count("ticks.missed", int(late_s // period_s))
+            yield Tick(index=index, now_mono_s=now, late_s=late_s)
+            index += 1
+            last_mono_s = now
+
     def wait(self, timeout_s: float) -> bool:
         """Sleep up to ``timeout_s``; True if the service is stopping."""
         return self.stop_event.wait(timeout_s)
