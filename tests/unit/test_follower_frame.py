@@ -14,7 +14,7 @@ from services.mavlink_bridge.frame import (
     origin_from_gps_global_origin,
     origin_from_home_position,
 )
-from services.sim.service import FollowerReading, Pair, TargetClock
+from services.sim.core import FollowerReading, Pair, TargetClock
 from services.sim.trajectories import make_trajectory
 
 pytestmark = pytest.mark.fast
@@ -78,7 +78,7 @@ def test_that_the_target_is_placed_once_relative_to_where_the_follower_really_st
 
 
 def test_that_without_truth_the_estimate_places_the_target_after_a_while() -> None:
-    from services.sim.service import ANCHOR_TRUTH_WAIT_S
+    from services.sim.core import ANCHOR_TRUTH_WAIT_S
 
     pair = make_pair()
     est = FollowerReading(np.array([60.0, -20.0, 0.5]), np.zeros(3), np.zeros(3),
