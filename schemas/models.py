@@ -86,6 +86,19 @@ def _symmetric_psd_diag(values: tuple[float, ...]) -> tuple[float, ...]:
     return values
 
 
+def _unit(values: tuple[float, float, float]) -> tuple[float, float, float]:
+    norm = math.sqrt(sum(v * v for v in values))
+    if abs(norm - 1.0) > 1e-6:
+        raise ValueError(f"not a unit vector: |v| = {norm}")
+    return values
+
+
+UnitVec3 = Annotated[
+    tuple[Coordinate, Coordinate, Coordinate],
+    Field(description="unit 3-vector (|v| = 1 within 1e-6)"),
+    AfterValidator(_unit),
+]
+
 Cov3 = Annotated[
     tuple[CovEntry, ...],
     Field(min_length=9, max_length=9, description="3x3 covariance, row-major, m^2"),
@@ -298,6 +311,16 @@ class SafeCommand(Message):
     )
     track_seq: Seq | None = Field(default=None, description="seq of the TrackState used")
     state_seq: Seq | None = Field(default=None, description="seq of the follower state used")
+    certificate_m: FiniteFloat | None = Field(
+        default=None,
+        description="robust: the backup certificate, m past d_min the escape keeps (>= 0: "
+        "certified); None in paper/aware and for the node's own brakes",
+    )
+    backup_escape_ned: UnitVec3 | None = Field(
+        default=None,
+        description="robust: unit direction of the backup escape that certified the command "
+        "(the next tick tries it first; a replay of the command starts from it)",
+    )
 
 
 class ServiceState(StrEnum):

@@ -315,7 +315,8 @@ def run_scenario(
                 and telemetry is not None
                 and computed_by_core(out.solver_status)
             ):
-                replay_v = replay.check(now, track, telemetry, out.velocity_ned_mps)
+                replay_v = replay.check(now, track, telemetry, out.velocity_ned_mps,
+                                        out.escape_ned)
             if now >= t0:
                 f_t.append(now - t0)
                 f_status.append(out.status.value)

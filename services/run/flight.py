@@ -90,9 +90,11 @@ SOURCES = ("gps", "mocap", "uips")
 # A filter process starts its SafeCommand seq at 1: a lower seq than the last is a restart when
 # small, else an old command replayed onto the key (a fault, an attack).
 RESTART_SEQ = 25
-# The robust replay (CommandReplay) cannot know the escape direction the live core tried first
-# (it is not recorded), so a command certified at the boundary can come back moved a little;
-# it counts as a violation beyond this, and every move counts in ``robust_replay_moved``.
+# The robust replay (CommandReplay) starts each command from the escape the live core
+# certified it with (SafeCommand.backup_escape_ned), so a command the core computed comes back
+# unchanged; what can still move it a little is what the replay does not rebuild (target
+# bounds the live node widened, limits read from the autopilot mid-flight). Beyond this it
+# counts as a violation; every move counts in ``robust_replay_moved``.
 ROBUST_REPLAY_TOL_MPS = 0.5
 # How long after the trajectory ends the follower keeps being scored (it settles behind it).
 SETTLE_S = 2.0
@@ -713,22 +715,34 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
     worst = -float("inf")
     replay = CommandReplay(row_config) if row_config is not None else None
     last_seq = -1
-    moved = 0
+    moved = unverifiable = 0
+    # The robust replay needs every command the core computed, in order (its memory is the
+    # commands in flight through the dead time). After one the recording lacks (a seq gap,
+    # or a command whose track or telemetry was not recorded), the replay starts afresh and
+    # the next dead time's worth of commands cannot be judged: counted, not checked.
+    memory_n = (
+        max(1, round(row_config.dead_time_s / row_config.tick_s)) if row_config is not None else 0
+    )
+    unverified_until_seq = -1
     for c in commands:
         if c.seq <= last_seq:
             if c.seq > RESTART_SEQ:
                 continue  # an old command again (a replay attack, a duplicate): not computed now
             if row_config is not None:  # a restarted filter: a fresh core
                 replay = CommandReplay(row_config)
+        missed = 0 <= last_seq < c.seq - 1
         last_seq = c.seq
         tr, st = tracks.get(c.track_seq or -1), telemetry.get(c.state_seq or -1)
+        if row_config is not None and (missed or tr is None or st is None):
+            replay = CommandReplay(row_config)
+            unverified_until_seq = c.seq + memory_n
         if tr is None or st is None or row_config is None or replay is None:
             continue
         if row_config.mode is FilterMode.ROBUST:
             if not computed_by_core(c.solver_status):
                 continue  # the node's own brake: the core did not run
             # every command the core computed goes through the replay, in order (its history)
-            v = replay.check(c.stamp, tr, st, c.velocity_ned_mps)
+            v = replay.check(c.stamp, tr, st, c.velocity_ned_mps, c.backup_escape_ned)
         else:
             v = barrier_row_violation(
                 np.array(st.position_ned_m),
@@ -741,9 +755,12 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
             )
         if not (t0 <= c.stamp <= t1) or c.status.value not in ("unchanged", "filtered"):
             continue
+        robust = row_config.mode is FilterMode.ROBUST
+        if robust and c.seq <= unverified_until_seq:
+            unverifiable += 1
+            continue
         checked += 1
         worst = max(worst, v)
-        robust = row_config.mode is FilterMode.ROBUST
         violated += v > (ROBUST_REPLAY_TOL_MPS if robust else 1e-4)
         moved += robust and v > 1e-4
     gaps = np.diff([c.stamp for c in commands]) if len(commands) > 1 else np.zeros(0)
@@ -790,6 +807,7 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
             "by_status": statuses,
             "barrier_rows_checked": checked,
             "barrier_row_violations": int(violated),
+            "barrier_rows_unverifiable": unverifiable,
             "worst_row_violation_mps": worst if checked else None,
             "robust_replay_moved": moved,
             "safe_command_max_gap_ms": float(gaps.max() * 1000) if gaps.size else None,

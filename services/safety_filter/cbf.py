@@ -189,6 +189,19 @@ class SafetyFilter:
         if self._history:
             self._history[-1] = np.asarray(u_ned_mps, dtype=float).copy()
 
+    def prefer_escape(self, escape_ned: np.ndarray | Sequence[float] | None) -> None:
+        """Try this backup escape first on the next call, as the live core did after the tick
+        that certified with it (``FilterResult.escape_ned``): a replay that starts from the
+        recorded escape judges a command exactly as the live core did."""
+        if escape_ned is None:
+            self._last_escape = None
+            return
+        d = np.asarray(escape_ned, dtype=float).reshape(3)
+        norm = float(np.linalg.norm(d))
+        if not (np.all(np.isfinite(d)) and abs(norm - 1.0) < 1e-6):
+            raise ValueError(f"escape direction must be a unit vector, got {escape_ned!r}")
+        self._last_escape = d.copy()  # as recorded, bit for bit (float64 on the wire)
+
     # -- public entry point ---------------------------------------------------------------
     def filter(self, inputs: FilterInputs) -> FilterResult:
         """Return the safe command; never raises."""
@@ -329,7 +342,10 @@ class SafetyFilter:
                 if np.any(x_end < lo) or np.any(x_end > hi):
                     flags = ("backup:leaves_fence",)
             return dataclasses.replace(
-                res, certificate_m=value, active_constraints=res.active_constraints + flags
+                res,
+                certificate_m=value,
+                escape_ned=self._last_escape.copy() if ok else None,
+                active_constraints=res.active_constraints + flags,
             )
 
         def try_qp(j: int) -> FilterResult | None:

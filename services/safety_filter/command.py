@@ -36,4 +36,6 @@ def safe_command(
         state_seq=result.state_seq,
         target_out_of_bounds=result.target_out_of_bounds,
         a_target_used_mps2=result.a_target_used_mps2,
+        certificate_m=result.certificate_m,
+        backup_escape_ned=result.escape_ned,
     )

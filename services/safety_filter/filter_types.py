@@ -87,6 +87,9 @@ class FilterResult:
     barrier_satisfied: bool
     # robust: the backup certificate (m past d_min the best escape keeps; ≥ 0 certified)
     certificate_m: float = math.nan
+    # robust: the unit direction of the backup escape that certified the command (None when
+    # none did). The next tick tries it first; a replay must start from it to check alike.
+    escape_ned: np.ndarray | None = None
 
     @property
     def cbf_margin(self) -> float:

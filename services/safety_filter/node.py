@@ -19,6 +19,7 @@ import math
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -125,9 +126,19 @@ class NodeOutput:
     state_seq: int | None = None
     target_out_of_bounds: bool = False
     a_target_used_mps2: float | None = None  # the bound the barrier planned with
+    certificate_m: float | None = None  # robust: the backup certificate (m past d_min)
+    escape_ned: tuple[float, float, float] | None = None  # robust: the escape that certified
 
 
 ZERO = (0.0, 0.0, 0.0)
+
+
+def _certified_by(result: FilterResult) -> dict[str, Any]:
+    """The robust core's certificate and escape, for the message (None in paper/aware)."""
+    return {
+        "certificate_m": result.certificate_m if math.isfinite(result.certificate_m) else None,
+        "escape_ned": None if result.escape_ned is None else as_vec3(result.escape_ned),
+    }
 
 
 class FilterNode:
@@ -270,6 +281,7 @@ class FilterNode:
             stale_inputs=tuple(stale),
             track_seq=track.seq,
             state_seq=follower.seq,
+            **_certified_by(result),
         )
 
     def _stale_track_retreat(
@@ -328,6 +340,7 @@ class FilterNode:
             stale_inputs=stale,
             track_seq=track.seq,
             state_seq=follower.seq,
+            **_certified_by(result),
         )
 
     def brake_output(self, now_unix_s: float, reason: str) -> NodeOutput:
@@ -442,7 +455,10 @@ class CommandReplay:
         track: TrackState,
         follower: VehicleState,
         command_ned_mps: tuple[float, float, float],
+        escape_ned: tuple[float, float, float] | None = None,
     ) -> float:
+        if escape_ned is not None:  # recorded: start from the escape the live core tried
+            self.filter.prefer_escape(escape_ned)
         age_s = max(0.0, command_stamp - track.newest_measurement_stamp)
         inputs = filter_inputs(self.config, command_stamp, track, follower, command_ned_mps, age_s)
         result = self.filter.filter(inputs)
