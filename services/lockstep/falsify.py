@@ -38,7 +38,13 @@ from typing import Any
 
 import numpy as np
 
-from services.lockstep.pool import engine, map_ordered, scheduler_address, task_key
+from services.lockstep.pool import (
+    SchedulerUnreachableError,
+    engine,
+    map_ordered,
+    scheduler_address,
+    task_key,
+)
 from services.sim import trajectories
 
 log = logging.getLogger(__name__)
@@ -439,17 +445,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     out = args.out or Path("out") / f"falsify-{args.mode}-{args.source}"
     t0 = time.perf_counter()
-    result = falsify(
-        spec,
-        args.budget,
-        workers=args.workers,
-        scheduler=args.scheduler,
-        seed=args.seed,
-        sigma0=args.sigma0,
-        popsize=args.popsize,
-        progress=not args.no_progress,
-        checkpoint=out,
-    )
+    try:
+        result = falsify(
+            spec,
+            args.budget,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            seed=args.seed,
+            sigma0=args.sigma0,
+            popsize=args.popsize,
+            progress=not args.no_progress,
+            checkpoint=out,
+        )
+    except SchedulerUnreachableError as exc:
+        print(f"safefollow falsify: --scheduler {exc}", file=sys.stderr)
+        return 2
     wall_s = time.perf_counter() - t0
     _write_outputs(out, spec, result, wall_s)
     best = result["best"]

@@ -85,6 +85,10 @@ def task_key(prefix: str, payload: Any) -> str:
     return f"safefollow-{prefix}-{digest}"
 
 
+class SchedulerUnreachableError(ConnectionError):
+    """``--scheduler`` did not answer, or had no worker, within ``CONNECT_TIMEOUT_S``."""
+
+
 def scheduler_address(text: str) -> str:
     """``--scheduler``: a Dask scheduler's address, ``tcp://HOST:PORT`` (or ``tls://``)."""
     scheme, sep, rest = text.partition("://")
@@ -102,31 +106,57 @@ def engine(workers: int = 1, scheduler: str | None = None) -> Iterator[Client]:
     of the running scheduler at ``scheduler`` (``tcp://HOST:PORT``; ``workers`` unused)."""
     from distributed import Client, LocalCluster
 
-    if scheduler is not None:
+    # The scheduler and nannies of an embedded cluster log to this process at INFO, through
+    # whatever handler the command line installed: only their errors are ours to show.
+    quiet = logging.getLogger("distributed")
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)
+    try:
+        if scheduler is not None:
+            with _client_of(scheduler) as client:
+                yield client
+            return
+        if workers < 1:
+            raise ValueError("workers must be >= 1")
+        cluster = LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            # The scheduler serves its health routes over HTTP even without a dashboard: on a
+            # free loopback port, not on 8787 (which may be another cluster's).
+            scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+            silence_logs=logging.ERROR,
+        )
+        try:
+            client = Client(cluster)
+            try:
+                yield client
+            finally:
+                client.close()
+        finally:
+            cluster.close()
+    finally:
+        quiet.setLevel(level)
+
+
+@contextmanager
+def _client_of(scheduler: str) -> Iterator[Client]:
+    from distributed import Client
+
+    try:
         client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
+    except OSError as exc:
+        raise SchedulerUnreachableError(f"{scheduler}: {exc}") from exc
+    try:
         try:
             client.wait_for_workers(1, timeout=CONNECT_TIMEOUT_S)
-            yield client
-        finally:
-            client.close()
-        return
-    if workers < 1:
-        raise ValueError("workers must be >= 1")
-    cluster = LocalCluster(
-        n_workers=workers,
-        threads_per_worker=1,
-        processes=True,
-        dashboard_address=None,
-        silence_logs=logging.ERROR,
-    )
-    try:
-        client = Client(cluster)
-        try:
-            yield client
-        finally:
-            client.close()
+        except TimeoutError as exc:
+            msg = f"{scheduler}: no worker within {CONNECT_TIMEOUT_S:g} s"
+            raise SchedulerUnreachableError(msg) from exc
+        yield client
     finally:
-        cluster.close()
+        client.close()
 
 
 def map_ordered(

@@ -21,7 +21,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 # run_scenario and PipelineTiming are re-exported: the refactor identity check imports them here.
-from services.lockstep.pool import scheduler_address
+from services.lockstep.pool import SchedulerUnreachableError, scheduler_address
 from services.lockstep.scenario import PipelineTiming, run_scenario
 from services.lockstep.sweeps import PAPER_TABLE_I_M, sweep_alpha, sweep_latency, sweep_montecarlo
 from services.safety_filter.config import FilterConfig
@@ -150,7 +150,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         "latency": sweep_latency,
         "montecarlo": sweep_montecarlo,
     }
-    return kinds[args.kind](args)
+    try:
+        return kinds[args.kind](args)
+    except SchedulerUnreachableError as exc:
+        print(f"safefollow sweep: --scheduler {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -1,5 +1,6 @@
-"""Sweeps on Dask distributed with real processes: the same results whatever the worker count,
-and a worker killed (SIGKILL) mid-sweep on a real scheduler loses no run."""
+"""Sweeps and the falsifier on Dask distributed with real processes: the same results whatever
+the worker count or cluster, and a worker killed (SIGKILL) mid-sweep on a real scheduler loses
+no run."""
 
 from __future__ import annotations
 
@@ -7,11 +8,14 @@ import contextlib
 import json
 import os
 import signal
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from services.lockstep import falsify
 from services.lockstep.falsify import random_track
 from services.lockstep.pool import Job, JobResult, _run_job, run_jobs
 from services.lockstep.sweep import main as sweep_main
@@ -64,25 +68,11 @@ def _sweep_runs(out: Path) -> list[tuple[str, str | None, Any]]:
     return [(r["label"], r["error"], _deterministic(r["metrics"])) for r in data["runs"]]
 
 
-def test_that_a_worker_killed_mid_sweep_loses_no_run(tmp_path: Path) -> None:
+@contextmanager
+def _dask_cluster(tmp_path: Path, workers: int) -> Iterator[tuple[str, Any, list[ServiceProcess]]]:
+    """A real ``dask scheduler`` on a free loopback port and ``workers`` ``dask worker``
+    processes; yields (address, a client of it, the processes); every process killed after."""
     from distributed import Client
-
-    sweep = ["montecarlo", "--runs", "8", "--sources", "mocap", "--modes", "aware",
-             "--duration", "6", "--no-progress"]
-    assert sweep_main([*sweep, "--workers", "2", "--out", str(tmp_path / "reference")]) == 0
-    reference = _sweep_runs(tmp_path / "reference")
-    assert len(reference) == 8 and all(err is None for _, err, _ in reference)
-
-    def _cluster_state(dask_scheduler: Any) -> dict[str, Any]:
-        """Run on the scheduler (nested: pickled by value, so the scheduler needs no tests package):
-        results held, and the tasks each worker is processing."""
-        return {
-            "memory": sum(ts.state == "memory" for ts in dask_scheduler.tasks.values()),
-            "processing": {
-                addr: [str(ts.key) for ts in ws.processing]
-                for addr, ws in dask_scheduler.workers.items()
-            },
-        }
 
     port = free_port()
     address = f"tcp://127.0.0.1:{port}"
@@ -92,20 +82,46 @@ def test_that_a_worker_killed_mid_sweep_loses_no_run(tmp_path: Path) -> None:
         procs.append(ServiceProcess(
             ["--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
             tmp_path / "scheduler.log", module="distributed.cli.dask_scheduler"))
-        for name in ("w1", "w2"):
+        for k in range(workers):
             # --no-nanny: the worker is this process, so SIGKILL really loses it (a nanny
             # would restart it).
             procs.append(ServiceProcess(
-                [address, "--nthreads", "1", "--no-nanny", "--no-dashboard", "--name", name],
-                tmp_path / f"{name}.log", module="distributed.cli.dask_worker"))
+                [address, "--nthreads", "1", "--no-nanny", "--no-dashboard", "--name", f"w{k}"],
+                tmp_path / f"w{k}.log", module="distributed.cli.dask_worker"))
         client = Client(address, timeout=60)
-        client.wait_for_workers(2, timeout=60)
+        client.wait_for_workers(workers, timeout=60)
+        yield address, client, procs
+    finally:
+        if client is not None:
+            client.close()
+        for p in reversed(procs):
+            _kill_group(p)
+
+
+def test_that_a_worker_killed_mid_sweep_loses_no_run(tmp_path: Path) -> None:
+    sweep = ["montecarlo", "--runs", "8", "--sources", "mocap", "--modes", "aware",
+             "--duration", "6", "--no-progress"]
+    assert sweep_main([*sweep, "--workers", "2", "--out", str(tmp_path / "reference")]) == 0
+    reference = _sweep_runs(tmp_path / "reference")
+    assert len(reference) == 8 and all(err is None for _, err, _ in reference)
+
+    def _cluster_state(dask_scheduler: Any) -> dict[str, Any]:
+        """Run on the scheduler (nested: pickled by value, so the scheduler needs no tests
+        package): results held, and the tasks each worker is processing."""
+        return {
+            "memory": sum(ts.state == "memory" for ts in dask_scheduler.tasks.values()),
+            "processing": {
+                addr: [str(ts.key) for ts in ws.processing]
+                for addr, ws in dask_scheduler.workers.items()
+            },
+        }
+
+    with _dask_cluster(tmp_path, 2) as (address, client, procs):
         pids = client.run(os.getpid)  # worker address -> pid
         assert sorted(pids.values()) == sorted(p.pid for p in procs[1:])
-
         cli = ServiceProcess(["sweep", *sweep, "--scheduler", address,
                               "--out", str(tmp_path / "cluster")], tmp_path / "sweep.log")
-        procs.append(cli)
+        procs.append(cli)  # killed with the cluster if the test fails
 
         def busy_worker() -> tuple[str, list[str]] | None:
             assert cli.proc.poll() is None, f"sweep ended before a kill:\n{cli.log_text()}"
@@ -123,12 +139,37 @@ def test_that_a_worker_killed_mid_sweep_loses_no_run(tmp_path: Path) -> None:
         assert killed.proc.wait(10) == -signal.SIGKILL
 
         assert cli.proc.wait(150) == 0, cli.log_text()
-        assert list(client.scheduler_info()["workers"]) != [victim]
-        assert len(client.scheduler_info()["workers"]) == 1  # the survivor did the rest
+        survivors = list(client.scheduler_info()["workers"])
+        assert len(survivors) == 1 and victim not in survivors  # the survivor did the rest
         runs = _sweep_runs(tmp_path / "cluster")
         assert runs == reference, f"in flight on the killed worker: {in_flight}"
-    finally:
-        if client is not None:
-            client.close()
-        for p in reversed(procs):
-            _kill_group(p)
+
+
+def test_that_the_falsifier_on_a_scheduler_finds_what_the_embedded_cluster_finds(
+    tmp_path: Path,
+) -> None:
+    spec = falsify.EvalSpec("paper", "mocap", 3.0, 2.0, 0, falsify.Bounds())
+    kw: dict[str, Any] = {"seed": 4, "popsize": 3, "progress": False}
+    embedded = falsify.falsify(spec, 6, workers=2, **kw)
+    with _dask_cluster(tmp_path, 2) as (address, _client, _procs):
+        remote = falsify.falsify(spec, 6, scheduler=address, **kw)
+    assert remote["evaluations"] == embedded["evaluations"] == 6
+    assert remote["history_best_m"] == embedded["history_best_m"]
+    assert remote["best"]["theta"] == embedded["best"]["theta"]
+    assert remote["best"]["objective"] == embedded["best"]["objective"] < 100.0
+
+
+@pytest.mark.fast
+def test_that_a_scheduler_address_must_be_tcp_host_port() -> None:
+    from services.lockstep.pool import scheduler_address
+
+    assert scheduler_address("tcp://10.0.0.7:8786") == "tcp://10.0.0.7:8786"
+    for bad in ("10.0.0.7:8786", "tcp://10.0.0.7", "tcp://:8786", "http://h:1", "tcp://h:99999"):
+        with pytest.raises(ValueError):
+            scheduler_address(bad)
+    with pytest.raises(SystemExit) as exc:
+        sweep_main(["montecarlo", "--runs", "1", "--scheduler", "localhost:8786"])
+    assert exc.value.code == 2
+    with pytest.raises(SystemExit) as exc:
+        falsify.main(["--scheduler", "tcp://localhost"])
+    assert exc.value.code == 2
