@@ -50,7 +50,12 @@ from services.evaluation.metrics import (
 )
 from services.localisation.sensing import DelayLine, SensingConfig, SensingModel, default_config
 from services.localisation.service import to_pose
-from services.mavlink_bridge.core import BridgeConfig, OffboardStateMachine, SafeVelocity
+from services.mavlink_bridge.core import (
+    BridgeConfig,
+    BridgeTrigger,
+    OffboardStateMachine,
+    SafeVelocity,
+)
 from services.safety_filter.command import safe_command
 from services.safety_filter.node import (
     CommandReplay,
@@ -60,7 +65,7 @@ from services.safety_filter.node import (
 )
 from services.sim import trajectories
 from services.sim.vehicle import MulticopterModel, Px4MulticopterParams
-from services.tracker.core import TrackerCore, TrackerServiceConfig
+from services.tracker.core import FUSED, TrackerCore, TrackerServiceConfig, TrackerTrigger
 from services.tracker.kalman_model import TrackerConfig
 from services.tracker.nominal import NominalConfig
 
@@ -78,15 +83,21 @@ WALL_CLOCK_KEYS: frozenset[str] = frozenset(
 class PipelineTiming:
     """Rates (Hz) and phases (s) of each stage's clock; phases model unsynchronised processes.
 
-    Default phases: the filter ticks half a period after the tracker and the bridge a quarter
-    of a filter period after the filter, i.e. the mean waits of free-running 50 Hz / 20 Hz
-    loops. At equal times stages run in the order telemetry, tracker, filter, bridge.
+    The tracker and the bridge are event-driven by default, as the services are: a delivered
+    pose is fused and published at its delivery time, a safe command is forwarded at the
+    filter's tick; their rates are then deadlines (a predicted track, a keep-alive setpoint).
+    The filter ticks on its clock, half a period after the tracker's phase. At equal times
+    stages run in the order telemetry, tracker, filter, bridge.
     """
 
     telemetry_rate_hz: float = 30.0  # PX4 LOCAL_POSITION_NED stream
-    tracker_rate_hz: float = 50.0
+    tracker_rate_hz: float = 50.0  # measurement trigger: the deadline; clock: the loop rate
     filter_rate_hz: float = 50.0
-    bridge_rate_hz: float = 20.0  # BridgeConfig.setpoint_rate_hz
+    bridge_rate_hz: float = 20.0  # BridgeConfig.setpoint_rate_hz (command trigger: keep-alive)
+    # As the services run (tracker/core.py, mavlink_bridge/core.py): the tracker publishes on
+    # each fused pose, the bridge forwards each cmd/safe at once; CLOCK gives the fixed loops.
+    tracker_trigger: TrackerTrigger = TrackerTrigger.MEASUREMENT
+    bridge_trigger: BridgeTrigger = BridgeTrigger.COMMAND
     record_rate_hz: float = 100.0  # truth logging for the metrics
     telemetry_phase_s: float = 0.0
     tracker_phase_s: float = 0.0
@@ -213,6 +224,8 @@ def run_scenario(
     seq = {"telemetry": 0, "track": 0, "desired": 0, "safe": 0}
     setpoint = np.zeros(3)
     t_vehicle_s = 0.0
+    last_track_out_s = -math.inf
+    last_bridge_s = -math.inf
 
     n_rec = math.floor((t_end + 1e-9) * tm.record_rate_hz) + 1
     rec_t = np.empty(n_rec)
@@ -247,6 +260,38 @@ def run_scenario(
             vehicle.step(t_s - t_vehicle_s, setpoint, armed=True)
             t_vehicle_s = t_s
 
+    def bridge_step(now: float) -> None:
+        """The bridge's gate at ``now``: forward the newest cmd/safe or brake; what flies."""
+        nonlocal setpoint, b_forwarded, last_resp_stamp, last_bridge_s
+        last_bridge_s = now
+        forwarded: SafeVelocity | None = None
+        if now >= t0 and safe is not None:
+            cmd = SafeVelocity(
+                safe.seq, safe.stamp, safe.valid_for_s, safe.velocity_ned_mps, safe.input_stamp
+            )
+            forwarded = gate.gate(cmd, safe_arrival_s, now, now)
+        if forwarded is None:
+            setpoint = np.zeros(3)  # hover before following starts; brake when stale
+        else:
+            setpoint = np.asarray(forwarded.velocity_ned_mps, dtype=float)
+            b_forwarded += 1
+            b_e2e.append(now - forwarded.input_stamp_s)
+            loc_stamp = safe_track_stamp.get(forwarded.seq)
+            if loc_stamp is not None:
+                b_age.append(now - loc_stamp)
+                if loc_stamp > last_resp_stamp:  # first command resting on this sample
+                    last_resp_stamp = loc_stamp
+                    b_resp.append(now - loc_stamp)
+        if now >= t0:
+            b_t.append(now - t0)
+            b_sp.append(_v3(setpoint))
+
+    def sense_one() -> None:
+        ts = sensing.next_sample_time_s()
+        m = sensing.measure(ts, target_at(ts).position_ned_m)
+        if m is not None:
+            delay.push(m)
+
     # Periodic clocks: (rate, phase, priority, kind). Times are phase + k/rate (no drift).
     clocks = [
         (tm.telemetry_rate_hz, tm.telemetry_phase_s, 0, "telemetry"),
@@ -261,13 +306,21 @@ def run_scenario(
         rate, phase, _, _ = clocks[i]
         return phase % (1.0 / rate) + ticks[i] / rate
 
+    event_driven_tracker = tm.tracker_trigger is TrackerTrigger.MEASUREMENT
     while True:
         i = min(range(len(clocks)), key=lambda j: (tick_time(j), clocks[j][2]))
-        now = tick_time(i)
+        now, prio, kind = tick_time(i), clocks[i][2], clocks[i][3]
+        if event_driven_tracker:  # the pose stream's own events, between the clocks' ticks
+            t_sense = sensing.next_sample_time_s()
+            if (t_sense, 0.5) < (now, prio):
+                now, prio, kind = t_sense, 0.5, "sense"
+            t_due = delay.next_due_s()
+            if t_due is not None and (t_due, 0.6) < (now, prio):
+                now, prio, kind = t_due, 0.6, "deliver"
         if now > t_end + 1e-9:
             break
-        ticks[i] += 1
-        kind = clocks[i][3]
+        if kind not in ("sense", "deliver"):
+            ticks[i] += 1
         advance_vehicle(now)
 
         if kind == "telemetry":
@@ -284,21 +337,27 @@ def run_scenario(
                 mode="OFFBOARD",
                 landed_state="in_air",
             )
-        elif kind == "tracker":
-            # Samples the sensor took up to now; those delivered by now reach the tracker.
-            while sensing.next_sample_time_s() <= now:
-                ts = sensing.next_sample_time_s()
-                m = sensing.measure(ts, target_at(ts).position_ned_m)
-                if m is not None:
-                    delay.push(m)
+        elif kind == "sense":  # the sensor takes a sample; it is delivered after its latency
+            sense_one()
+        elif kind in ("deliver", "tracker"):
+            if kind == "tracker" and tm.tracker_trigger is TrackerTrigger.CLOCK:
+                while sensing.next_sample_time_s() <= now:  # samples taken up to now
+                    sense_one()
+            fused = False
             for m in delay.pop_due(now):
-                tracker.ingest(to_pose(m, sent_at=m.deliver_at_s), now)
-            tracked = tracker.output(now, telemetry)
-            nominal_invalid += "nominal.invalid" in tracked.events
-            if tracked.track is not None:
-                track = tracked.track
-            if tracked.desired is not None:
-                desired = tracked.desired
+                fused |= tracker.ingest(to_pose(m, sent_at=m.deliver_at_s), now) in FUSED
+            due = kind == "tracker" and (
+                tm.tracker_trigger is TrackerTrigger.CLOCK
+                or now - last_track_out_s >= 1.0 / tm.tracker_rate_hz - 1e-9  # the deadline
+            )
+            if fused or due:
+                last_track_out_s = now
+                tracked = tracker.output(now, telemetry)
+                nominal_invalid += "nominal.invalid" in tracked.events
+                if tracked.track is not None:
+                    track = tracked.track
+                if tracked.desired is not None:
+                    desired = tracked.desired
         elif kind == "filter":
             out = node.step(now, track, telemetry, desired)
             seq["safe"] += 1
@@ -343,28 +402,12 @@ def run_scenario(
                             node_cfg.mode.value,
                         )
                     )
+            if tm.bridge_trigger is BridgeTrigger.COMMAND:
+                bridge_step(now)  # the new cmd/safe goes to the vehicle at once
         elif kind == "bridge":
-            forwarded: SafeVelocity | None = None
-            if now >= t0 and safe is not None:
-                cmd = SafeVelocity(
-                    safe.seq, safe.stamp, safe.valid_for_s, safe.velocity_ned_mps, safe.input_stamp
-                )
-                forwarded = gate.gate(cmd, safe_arrival_s, now, now)
-            if forwarded is None:
-                setpoint = np.zeros(3)  # hover before following starts; brake when stale
-            else:
-                setpoint = np.asarray(forwarded.velocity_ned_mps, dtype=float)
-                b_forwarded += 1
-                b_e2e.append(now - forwarded.input_stamp_s)
-                loc_stamp = safe_track_stamp.get(forwarded.seq)
-                if loc_stamp is not None:
-                    b_age.append(now - loc_stamp)
-                    if loc_stamp > last_resp_stamp:  # first command resting on this sample
-                        last_resp_stamp = loc_stamp
-                        b_resp.append(now - loc_stamp)
-            if now >= t0:
-                b_t.append(now - t0)
-                b_sp.append(_v3(setpoint))
+            keep_alive_due = now - last_bridge_s >= 1.0 / tm.bridge_rate_hz - 1e-9
+            if tm.bridge_trigger is BridgeTrigger.CLOCK or keep_alive_due:
+                bridge_step(now)
         else:  # record
             if n_r < n_rec and now >= t0 - 1e-9:
                 truth = vehicle.state

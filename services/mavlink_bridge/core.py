@@ -95,6 +95,13 @@ class BridgeConfig(BaseModel):
     land_timeout_s: float = Field(60.0, gt=0.0)
 
 
+class BridgeTrigger(StrEnum):
+    """What makes the bridge send a setpoint."""
+
+    COMMAND = "command"  # each new cmd/safe at once; setpoint_rate_hz is the keep-alive
+    CLOCK = "clock"  # a fixed-rate loop (the design before issue 15; the e2e bench's floor)
+
+
 class SetpointSource(StrEnum):
     FILTER = "filter"  # a fresh cmd/safe velocity
     BRAKE = "brake"  # zero velocity made by the bridge

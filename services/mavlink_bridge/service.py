@@ -13,7 +13,6 @@ import math
 import threading
 import time
 from collections.abc import Sequence
-from enum import StrEnum
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -30,6 +29,7 @@ from services.mavlink_bridge.core import (
     LANDED_TAKEOFF,
     AutopilotView,
     BridgeConfig,
+    BridgeTrigger,
     OffboardStateMachine,
     SafeVelocity,
 )
@@ -68,13 +68,6 @@ _LANDED_NAMES = {
     LANDED_TAKEOFF: "takeoff",
     LANDED_LANDING: "landing",
 }
-
-
-class BridgeTrigger(StrEnum):
-    """What makes the bridge send a setpoint."""
-
-    COMMAND = "command"  # each new cmd/safe at once; setpoint_rate_hz is the keep-alive
-    CLOCK = "clock"  # a fixed-rate loop (the design before issue 15; the e2e bench's floor)
 
 
 class BridgeServiceConfig(BaseModel):

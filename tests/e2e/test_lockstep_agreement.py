@@ -7,7 +7,6 @@ from pathlib import Path
 
 import pytest
 
-from services.localisation.sensing_config import default_config
 from services.lockstep.scenario import PipelineTiming, run_scenario
 from services.run.flight import SETTLE_S
 from services.sim.trajectories import make_trajectory
@@ -19,16 +18,15 @@ pytestmark = pytest.mark.e2e
 # speed moves the pair 0.08 m), and its sensing noise and dropouts are a different random
 # realisation (different wall-clock time base).
 #
-# The lock-step run is set up as the distributed pipeline runs, because the robust mean
-# distance is its approach transient and moves with each of these (measured, forward/mocap):
-# - the tracker is event-driven (a track and cmd/desired per fused pose): the lock-step
-#   tracker runs at the source's sample rate (50 Hz clock instead: +0.2 m);
-# - `safefollow run` scores until 2 s after the trajectory, while the pair settles;
-# - the distributed filter watches the hovering target for ~10 s (the follower's take-off)
-#   before it moves, so the tracker's start-up transient has left the filter's target-bounds
-#   window; the lock-step's 1 s hover leaves it in (+0.25 m): 3 s of hover here.
-# Measured: lock-step 7.22 m, distributed 7.16 / 7.20 m (two runs); with the default
-# lock-step timing and window 7.75 m.
+# The lock-step runs the services' own triggering (an event-driven tracker and bridge, the
+# filter on its 50 Hz clock) and is scored as `safefollow run` scores: until 2 s after the
+# trajectory, while the pair settles. The robust mean distance is mostly the approach
+# transient, so one more setting matters (measured, forward/mocap): the distributed filter
+# watches the hovering target for ~10 s (the follower's take-off) before it moves, so the
+# tracker's start-up transient has left the filter's target-bounds window; the lock-step's
+# default 1 s hover leaves it in (+0.23 m): 3 s of hover here. Measured: lock-step 7.12 m,
+# distributed 7.23 m; before the pipeline was event-driven 7.75 (lock-step, 1 s hover, 12 s
+# scored) against 7.16-7.20 m.
 TOLERANCE_M = 0.3
 
 
@@ -40,7 +38,7 @@ def test_that_lockstep_and_distributed_runs_agree(tmp_path: Path, mode: str) -> 
     config.write_text("[sim]\npx4_realities = false\n")
     distributed = fly(tmp_path / "run", "--scenario", "forward", "--source", "mocap",
                       "--mode", mode, "--no-land", "--config", str(config))
-    timing = PipelineTiming(tracker_rate_hz=default_config("mocap").rate_hz, warmup_s=3.0)
+    timing = PipelineTiming(warmup_s=3.0)
     trajectory_s = make_trajectory("forward").duration_s
     lockstep = run_scenario("forward", source="mocap", mode=mode, law="follow", timing=timing,
                             duration_s=trajectory_s + SETTLE_S).metrics

@@ -48,7 +48,8 @@ def test_that_series_and_metrics_are_consistent() -> None:
     lam = np.linalg.norm(r.target_position_ned_m - r.follower_position_ned_m, axis=1)
     np.testing.assert_allclose(r.distance_m, lam)
     assert m["min_distance"] == pytest.approx(lam.min())
-    assert len(r.setpoint_t_s) == pytest.approx(6.0 * 20, abs=1)  # 20 Hz setpoint stream
+    # the bridge forwards each 50 Hz cmd/safe at once (its 20 Hz is only the keep-alive)
+    assert len(r.setpoint_t_s) == pytest.approx(6.0 * 50, abs=1)
     assert len(r.filter_t_s) == pytest.approx(6.0 * 50, abs=1)  # 50 Hz filter
     assert m["setpoints_forwarded"] == m["setpoints_total"]  # nothing went stale
     assert 0.0 <= m["filter_active_fraction"] <= 1.0
