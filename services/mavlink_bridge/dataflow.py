@@ -7,7 +7,7 @@ DATAFLOW = ServiceDataflow(
     service="mavlink-bridge",
     summary="the only link to the autopilot: offboard state machine, command gate, telemetry",
     inputs=(
-        Port(SAFE_COMMAND, "newest kept, read each setpoint tick", "authenticated"),
+        Port(SAFE_COMMAND, "newest kept; each new one forwarded at once", "authenticated"),
         Port(OPERATOR, "on request", "authenticated; land / follow / hold"),
     ),
     outputs=(
@@ -19,5 +19,5 @@ DATAFLOW = ServiceDataflow(
             "PX4's safety parameters as read back (and set, by policy)",
         ),
     ),
-    links=("MAVLink 2 (UDP or serial): setpoints 20 Hz, commands, HEARTBEAT 1 Hz",),
+    links=("MAVLink 2 (UDP or serial): a setpoint per cmd/safe, 20 Hz keep-alive, HEARTBEAT 1 Hz",),
 )
