@@ -3,7 +3,7 @@
 Runs in its own container next to the compose stack (see compose.record.yaml beside this file):
 joins the zenoh network with the same environment as every service, records everything under
 the prefix to MCAP, waits while the bridge arms, takes off and follows and the target flies
-its trajectory, asks the bridge to land, then writes -- with ``services.run.flight.analyse``,
+its trajectory, asks the bridge to land, then writes -- with ``services.run.scoring.analyse``,
 the very code ``safefollow run`` uses -- ``metrics.json`` and the report (PNGs + HTML) into
 ``--out`` (a mounted volume), plus ``check.json``: what the container test asserts (follower
 altitude, target modes and bridge phases seen, which services reported status).
@@ -28,15 +28,11 @@ from pydantic import BaseModel, ConfigDict
 
 from schemas import BridgePhase, ServiceStatus, VehicleState
 from schemas.keys import Keys
-from services.run.flight import (
-    SETTLE_S,
-    LiveView,
-    _bridge_phase,
-    _subscribe_view,
-    analyse,
-    land_and_wait,
-)
+from services.run.flight import SETTLE_S
+from services.run.landing import land_and_wait
+from services.run.live import LiveView, _bridge_phase, _subscribe_view
 from services.run.recorder import McapRecorder, read_recording
+from services.run.scoring import analyse
 from services.runtime import RuntimeSettings, load_config
 from services.runtime.auth import CommandSigner, load_key
 from services.runtime.service import build_zenoh_config

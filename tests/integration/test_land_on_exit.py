@@ -10,7 +10,8 @@ import pytest
 
 from schemas.keys import Keys
 from services.mavlink_common import mavlink2
-from services.run.flight import LandingOutcome, LandOnExit, LiveView
+from services.run.landing import LandingOutcome, LandOnExit
+from services.run.live import LiveView
 from tests.integration.test_px4_emulation_mavlink import Client, _free_udp_port, px4_process
 
 pytestmark = pytest.mark.integration
