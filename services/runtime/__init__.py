@@ -1,5 +1,6 @@
 """Shared service runtime: config, zenoh session, liveliness, status, logging, shutdown."""
 
+from services.runtime.channels import Inbox, Mailbox, TypedPublisher
 from services.runtime.config import (
     DEFAULT_ZENOH_PORT,
     ConfigError,
@@ -7,7 +8,7 @@ from services.runtime.config import (
     ZenohSettings,
     load_config,
 )
-from services.runtime.service import Inbox, Mailbox, ServiceRuntime, TypedPublisher
+from services.runtime.service import ServiceRuntime
 
 __all__ = [
     "DEFAULT_ZENOH_PORT",
