@@ -221,6 +221,10 @@ class FilterStatus(StrEnum):
     RETREAT_BAD_INPUT = "retreat_bad_input"
     BRAKE_STALE_INPUT = "brake_stale_input"  # an input is older than its deadline
 
+    @property
+    def is_retreat(self) -> bool:
+        return self.value.startswith("retreat")
+
 
 class FilterMode(StrEnum):
     """Which barrier row the safety filter keeps (services/safety_filter/cbf.py)."""

@@ -9,10 +9,11 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import StrEnum
 from typing import Literal
 
 import numpy as np
+
+from schemas.models import FilterStatus  # the one definition: the core reports it as is
 
 RowKind = Literal["barrier", "limit"]
 # Direction used as n when the vehicles coincide: "other vehicle directly below" -> climb.
@@ -60,19 +61,6 @@ class ConstraintRow:
     def slack(self, u_ned_mps: np.ndarray) -> float:
         """b − a·u (m/s): ≥ 0 when satisfied."""
         return float(self.b - self.a @ u_ned_mps)
-
-
-class FilterStatus(StrEnum):
-    UNCHANGED = "unchanged"
-    FILTERED = "filtered"
-    RETREAT_COINCIDENT = "retreat_coincident"
-    RETREAT_INFEASIBLE = "retreat_infeasible"
-    RETREAT_SOLVER_ERROR = "retreat_solver_error"
-    RETREAT_BAD_INPUT = "retreat_bad_input"
-
-    @property
-    def is_retreat(self) -> bool:
-        return self.value.startswith("retreat")
 
 
 @dataclass(frozen=True, eq=False)

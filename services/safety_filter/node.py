@@ -271,7 +271,7 @@ class FilterNode:
         return NodeOutput(
             velocity_ned_mps=as_vec3(result.u_safe_ned_mps),
             desired_velocity_ned_mps=as_vec3(u_des),
-            status=FilterStatus(result.status.value),
+            status=result.status,
             h_m=result.h_m if math.isfinite(result.h_m) else -c.d_min_m,
             active_constraints=result.active_constraints,
             solver_status="ok" if result.barrier_satisfied else "barrier_unsatisfiable",
