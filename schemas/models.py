@@ -137,6 +137,25 @@ class StateSource(StrEnum):
     AUTOPILOT = "autopilot"  # the autopilot's own estimate (LOCAL_POSITION_NED)
 
 
+class Scenario(StrEnum):
+    """The target paths the sim and the lock-step fly (``replay`` flies a track file)."""
+
+    FORWARD = "forward"
+    BACKWARD = "backward"
+    TURNS = "turns"
+    ERRATIC = "erratic"
+    REPLAY = "replay"
+
+
+class LocalisationSource(StrEnum):
+    """The simulated localisation sources (a real one publishes under its own name, e.g. the
+    MAVLink adapter's ``mavlink``: message ``source`` fields stay names)."""
+
+    GPS = "gps"
+    MOCAP = "mocap"
+    UIPS = "uips"
+
+
 class TargetState(StrEnum):
     """Where the simulated target is in its trajectory (its ``VehicleState.mode``)."""
 

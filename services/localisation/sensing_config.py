@@ -4,13 +4,14 @@ defaults per source, after the paper's Table II (docs/paper.md)."""
 from __future__ import annotations
 
 import math
-from typing import Literal, get_args
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-SourceName = Literal["gps", "mocap", "uips"]
-SOURCES: tuple[str, ...] = get_args(SourceName)
+from schemas.models import LocalisationSource
+
+SourceName = LocalisationSource  # the simulated sources
+SOURCES: tuple[LocalisationSource, ...] = tuple(LocalisationSource)
 
 Vec3Tuple = tuple[float, float, float]
 
@@ -202,4 +203,4 @@ def default_config(source: SourceName) -> SensingConfig:
             burst_mean_bad_s=0.3,
             range_max_m=80.0,  # a beacon grid covering the flight area
         )
-    raise ValueError(f"unknown source {source!r}; expected one of {SOURCES}")
+    raise ValueError(f"unknown source {source!r}; expected one of {', '.join(SOURCES)}")

@@ -21,11 +21,12 @@ from typing import Literal, Protocol
 
 import numpy as np
 
+from schemas.models import Scenario
 from services.safety_filter.cbf import FilterConfig, FilterInputs, FilterMode, SafetyFilter
 
 _log = logging.getLogger(__name__)
 
-SCENARIOS: tuple[str, ...] = ("forward", "backward", "turns")
+SCENARIOS: tuple[Scenario, ...] = (Scenario.FORWARD, Scenario.BACKWARD, Scenario.TURNS)
 TargetSource = Literal["scripted", "sim"]
 
 _ALTITUDE_NED_M = -10.0  # both vehicles fly 10 m up (NED z down)

@@ -10,7 +10,9 @@ import math
 
 import numpy as np
 
-SCENARIOS: tuple[str, ...] = ("forward", "backward", "turns", "erratic", "replay")
+from schemas.models import Scenario
+
+SCENARIOS: tuple[Scenario, ...] = tuple(Scenario)  # the names, in order, for choices
 
 ALTITUDE_M = 10.0
 FOLLOWER_START_NED_M = (0.0, 0.0, -ALTITUDE_M)
@@ -35,7 +37,7 @@ def initial_follower_position_ned_m(
     near (5, 0, -10)).
     """
     if name not in SCENARIOS:
-        raise ValueError(f"unknown scenario {name!r}; choose from {SCENARIOS}")
+        raise ValueError(f"unknown scenario {name!r}; choose from {', '.join(SCENARIOS)}")
     d = START_DISTANCE_M if start_distance is None else float(start_distance)
     if not (math.isfinite(d) and d > 0.0):
         raise ValueError(f"start distance must be > 0 m, got {start_distance!r}")

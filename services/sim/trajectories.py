@@ -482,5 +482,5 @@ def make_trajectory(name: str, *, seed: int = 0, **params: Any) -> Trajectory:
     try:
         builder = _BUILDERS[name]
     except KeyError:
-        raise ValueError(f"unknown scenario {name!r}; choose from {SCENARIOS}") from None
+        raise ValueError(f"unknown scenario {name!r}; choose from {', '.join(SCENARIOS)}") from None
     return builder(seed, **params)
