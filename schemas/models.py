@@ -245,6 +245,25 @@ class FilterStatus(StrEnum):
         return self.value.startswith("retreat")
 
 
+class SolverOutcome(StrEnum):
+    """Who made a ``cmd/safe`` and how: the core (its barrier held or not), the stale-track
+    retreat through the core, or the node's own brake without the core."""
+
+    OK = "ok"  # the core computed it and its barrier holds
+    BARRIER_UNSATISFIABLE = "barrier_unsatisfiable"  # the core computed its best retreat
+    STALE_TRACK_RETREAT = "stale_track_retreat"  # robust: the core, from an aged track
+    NOT_RUN_STALE_INPUT = "not_run_stale_input"  # the node braked: an input is stale
+    NOT_RUN_NODE_ERROR = "not_run_node_error"  # the node failed: the shell sent zero velocity
+
+    @property
+    def computed_by_core(self) -> bool:
+        return self in (
+            SolverOutcome.OK,
+            SolverOutcome.BARRIER_UNSATISFIABLE,
+            SolverOutcome.STALE_TRACK_RETREAT,
+        )
+
+
 class FilterMode(StrEnum):
     """Which barrier row the safety filter keeps (services/safety_filter/cbf.py)."""
 
@@ -323,7 +342,10 @@ class SafeCommand(Message):
     active_constraints: tuple[Annotated[str, StringConstraints(max_length=64)], ...] = Field(
         default=(), max_length=256, description="names of the constraint rows at equality"
     )
-    solver_status: str = Field(max_length=64)
+    solver_status: SolverOutcome
+    stale_inputs: tuple[Name, ...] = Field(
+        default=(), max_length=8, description="the inputs older than their deadline"
+    )
     solve_time_us: NonNegFloat
     input_ages_s: dict[Name, NonNegFloat] = Field(
         default_factory=dict, description="age of each input at the tick (s)"

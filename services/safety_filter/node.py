@@ -27,6 +27,7 @@ from schemas.models import (
     FilterMode,
     FilterParameters,
     FilterStatus,
+    SolverOutcome,
     TrackState,
     VehicleState,
     VelocityCommand,
@@ -117,7 +118,7 @@ class NodeOutput:
     status: FilterStatus
     h_m: float
     active_constraints: tuple[str, ...]
-    solver_status: str
+    solver_status: SolverOutcome
     solve_time_us: float
     input_ages_s: dict[str, float]
     input_stamp: float
@@ -274,7 +275,11 @@ class FilterNode:
             status=result.status,
             h_m=result.h_m if math.isfinite(result.h_m) else -c.d_min_m,
             active_constraints=result.active_constraints,
-            solver_status="ok" if result.barrier_satisfied else "barrier_unsatisfiable",
+            solver_status=(
+                SolverOutcome.OK
+                if result.barrier_satisfied
+                else SolverOutcome.BARRIER_UNSATISFIABLE
+            ),
             solve_time_us=result.solve_time_us,
             input_ages_s=ages,
             input_stamp=input_stamp,
@@ -333,7 +338,7 @@ class FilterNode:
             status=FilterStatus.BRAKE_STALE_INPUT,
             h_m=result.h_m if math.isfinite(result.h_m) else -c.d_min_m,
             active_constraints=result.active_constraints,
-            solver_status=f"stale_track_retreat:{result.status.value}"[:64],
+            solver_status=SolverOutcome.STALE_TRACK_RETREAT,
             solve_time_us=result.solve_time_us,
             input_ages_s=ages,
             input_stamp=now_unix_s,  # a fresh decision, made because the track is old
@@ -343,15 +348,16 @@ class FilterNode:
             **_certified_by(result),
         )
 
-    def brake_output(self, now_unix_s: float, reason: str) -> NodeOutput:
-        """Zero velocity when the node itself failed (the shell's last line of defence)."""
+    def brake_output(self, now_unix_s: float) -> NodeOutput:
+        """Zero velocity when the node itself failed (the shell's last line of defence; it
+        logs why)."""
         return NodeOutput(
             velocity_ned_mps=ZERO,
             desired_velocity_ned_mps=ZERO,
             status=FilterStatus.RETREAT_SOLVER_ERROR,
             h_m=0.0,
             active_constraints=(),
-            solver_status=reason[:64],
+            solver_status=SolverOutcome.NOT_RUN_NODE_ERROR,
             solve_time_us=0.0,
             input_ages_s={},
             input_stamp=now_unix_s,
@@ -384,7 +390,7 @@ class FilterNode:
             status=FilterStatus.BRAKE_STALE_INPUT,
             h_m=h_m if math.isfinite(h_m) else 0.0,
             active_constraints=(),
-            solver_status="not_run:stale_" + "+".join(stale),
+            solver_status=SolverOutcome.NOT_RUN_STALE_INPUT,
             solve_time_us=0.0,
             input_ages_s=ages,
             # A brake is a fresh decision made because inputs are missing: stamped now, so the
@@ -467,6 +473,6 @@ class CommandReplay:
         return float(np.linalg.norm(result.u_safe_ned_mps - u))
 
 
-def computed_by_core(solver_status: str) -> bool:
+def computed_by_core(solver_status: SolverOutcome) -> bool:
     """Whether the live core computed a command (the node's own brakes it did not)."""
-    return not solver_status.startswith("not_run")
+    return solver_status.computed_by_core

@@ -125,7 +125,7 @@ def main(argv: Sequence[str]) -> int:
             except Exception as exc:  # never an unfiltered command: brake and report
                 rt.count("step_error")
                 rt.log.error("filter step failed: %r; braking", exc)
-                result = node.brake_output(now, f"step error: {type(exc).__name__}")
+                result = node.brake_output(now)
             out.put(safe_command(result, stamp=now, seq=seq, follower=cfg.follower,
                                  mode=cfg.filter.mode, valid_for_s=cfg.filter.valid_for_s))
             if result.target_out_of_bounds:

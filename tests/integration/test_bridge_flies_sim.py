@@ -34,6 +34,7 @@ from schemas import (
     OperatorRequest,
     SafeCommand,
     ServiceStatus,
+    SolverOutcome,
     VehicleState,
     decode,
     encode,
@@ -114,7 +115,7 @@ class CommandPublisher:
             stamp=stamp, seq=self.seq, follower=self.follower,
             velocity_ned_mps=self.velocity, desired_velocity_ned_mps=self.velocity,
             filter_mode="aware", status=FilterStatus.UNCHANGED, h_m=10.0,
-            solver_status="test", solve_time_us=0.0, input_stamp=stamp, valid_for_s=0.3,
+            solver_status=SolverOutcome.OK, solve_time_us=0.0, input_stamp=stamp, valid_for_s=0.3,
         )  # fmt: skip
 
     def _loop(self) -> None:
@@ -365,7 +366,7 @@ def _bad_safe_payloads() -> list[tuple[str, bytes, str]]:
     good = SafeCommand(
         stamp=time.time(), seq=10**9, follower="follower", velocity_ned_mps=(0.0, 3.0, 0.0),
         desired_velocity_ned_mps=(0.0, 3.0, 0.0), filter_mode="aware",
-        status=FilterStatus.UNCHANGED, h_m=10.0, solver_status="x", solve_time_us=0.0,
+        status=FilterStatus.UNCHANGED, h_m=10.0, solver_status=SolverOutcome.OK, solve_time_us=0.0,
         input_stamp=time.time(), valid_for_s=0.3,
     )  # fmt: skip
     enc = encoding_for(SafeCommand)

@@ -12,7 +12,7 @@ import zenoh
 from mcap.reader import make_reader
 
 from schemas import encode, encoding_for
-from schemas.models import FilterStatus, SafeCommand, VehicleState
+from schemas.models import FilterStatus, SafeCommand, SolverOutcome, VehicleState
 from services.run.recorder import McapRecorder, read_recording
 from services.view.core import ViewConfig
 from services.view.messages import ViewTopic
@@ -37,7 +37,7 @@ def test_that_a_recording_carries_the_scene_and_series_of_the_view(
             zsession.put(f"rec/{vehicle}/truth", encode(m), encoding=encoding_for(VehicleState))
         c = SafeCommand(stamp=t, seq=k, follower="follower", velocity_ned_mps=(1.5, 0, 0),
                         desired_velocity_ned_mps=(2, 0, 0), filter_mode="aware",
-                        status=FilterStatus.FILTERED, h_m=5.5, solver_status="solved",
+                        status=FilterStatus.FILTERED, h_m=5.5, solver_status=SolverOutcome.OK,
                         solve_time_us=100.0, input_stamp=t)
         zsession.put("rec/follower/cmd/safe", encode(c), encoding=encoding_for(SafeCommand))
     zsession.put("rec/follower/cmd/safe", b"\x00garbage")

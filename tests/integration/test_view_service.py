@@ -12,7 +12,7 @@ import pytest
 import zenoh
 
 from schemas import encode, encoding_for
-from schemas.models import FilterStatus, SafeCommand, VehicleState
+from schemas.models import FilterStatus, SafeCommand, SolverOutcome, VehicleState
 from tests.support import ServiceProcess, free_port, wait_for
 from tests.support.foxglove_ws import collect
 
@@ -52,7 +52,7 @@ def test_that_the_view_survives_bad_payloads_serves_good_ones_and_puts_nothing_o
                 c = SafeCommand(stamp=t, seq=k, follower="follower",
                                 velocity_ned_mps=(1.0, 0.0, 0.0),
                                 desired_velocity_ned_mps=(1.0, 0.0, 0.0), filter_mode="aware",
-                                status=FilterStatus.UNCHANGED, h_m=3.0, solver_status="solved",
+                                status=FilterStatus.UNCHANGED, h_m=3.0, solver_status=SolverOutcome.OK,
                                 solve_time_us=50.0, input_stamp=t)
                 zsession.put(f"{PREFIX}/follower/cmd/safe", encode(c),
                              encoding=encoding_for(SafeCommand))

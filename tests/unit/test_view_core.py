@@ -12,6 +12,7 @@ from foxglove.messages import FrameTransforms, SceneUpdate
 from schemas.models import (
     FilterStatus,
     SafeCommand,
+    SolverOutcome,
     SourceSelection,
     TrackState,
     VehicleState,
@@ -48,7 +49,7 @@ def safe(t: float, u: tuple[float, float, float], u_des: tuple[float, float, flo
          status: FilterStatus = FilterStatus.FILTERED, h_m: float = 1.5) -> SafeCommand:
     return SafeCommand(stamp=t, follower="follower", velocity_ned_mps=u,
                        desired_velocity_ned_mps=u_des, filter_mode="robust", status=status,
-                       h_m=h_m, solver_status="solved", solve_time_us=120.0, input_stamp=t)
+                       h_m=h_m, solver_status=SolverOutcome.OK, solve_time_us=120.0, input_stamp=t)
 
 
 def entities(update: dict) -> dict[str, dict]:
