@@ -16,7 +16,8 @@ import pytest
 import zenoh
 
 from schemas import BridgePhase, ServiceState, ServiceStatus, decode
-from services.mavlink_bridge.service import BridgeServiceConfig, MavlinkBridge
+from services.mavlink_bridge.config import BridgeServiceConfig
+from services.mavlink_bridge.service import MavlinkBridge
 from services.runtime import RuntimeSettings, ServiceRuntime, ZenohSettings
 from tests.support import free_port
 
