@@ -147,6 +147,13 @@ class Scenario(StrEnum):
     REPLAY = "replay"
 
 
+class NominalLaw(StrEnum):
+    """The tracker's nominal following laws (``VelocityCommand.law``)."""
+
+    PAPER = "paper"  # u_des = k·r, the paper's law: no stand-off
+    FOLLOW = "follow"  # hold the stand-off behind the target, with its velocity fed forward
+
+
 class LocalisationSource(StrEnum):
     """The simulated localisation sources (a real one publishes under its own name, e.g. the
     MAVLink adapter's ``mavlink``: message ``source`` fields stay names)."""
@@ -227,7 +234,7 @@ class VelocityCommand(Message):
 
     follower: Name
     velocity_ned_mps: Vec3
-    law: Name = Field(description="nominal law that produced it: paper, follow")
+    law: NominalLaw = Field(description="nominal law that produced it")
     input_stamp: Stamp = Field(description="stamp of the oldest input it was computed from")
 
 

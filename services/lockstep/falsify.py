@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from schemas.models import LocalisationSource
 from services.lockstep.pool import (
     SchedulerUnreachableError,
     engine,
@@ -400,7 +401,7 @@ def _parser() -> argparse.ArgumentParser:
         "follower closest, flown in lock-step",
     )
     p.add_argument("--mode", choices=("paper", "aware", "robust"), default="robust")
-    p.add_argument("--source", choices=("mocap", "gps", "uips"), default="mocap")
+    p.add_argument("--source", choices=tuple(LocalisationSource), default="mocap")
     p.add_argument("--budget", type=int, default=200, help="evaluations (lock-step runs)")
     p.add_argument(
         "--workers",

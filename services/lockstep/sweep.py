@@ -21,6 +21,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 # run_scenario and PipelineTiming are re-exported: the refactor identity check imports them here.
+from schemas.models import LocalisationSource, NominalLaw
 from services.lockstep.pool import SchedulerUnreachableError, scheduler_address
 from services.lockstep.scenario import PipelineTiming, run_scenario
 from services.lockstep.sweeps import PAPER_TABLE_I_M, sweep_alpha, sweep_latency, sweep_montecarlo
@@ -32,7 +33,10 @@ __all__ = ["PipelineTiming", "main", "run_scenario"]
 log = logging.getLogger(__name__)
 
 MODES: tuple[str, ...] = ("paper", "aware", "robust")
-SOURCES: tuple[str, ...] = ("mocap", "gps", "uips")
+# the order of the sweeps' tables: most precise first
+SOURCES: tuple[LocalisationSource, ...] = (
+    LocalisationSource.MOCAP, LocalisationSource.GPS, LocalisationSource.UIPS
+)
 
 
 def _csv_floats(text: str) -> list[float]:
@@ -73,7 +77,7 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--out", type=Path, default=None, help="output dir (out/sweep-<kind>)")
         sp.add_argument("--modes", type=modes, default=list(MODES), help="paper,aware,robust")
         sp.add_argument("--scenario", choices=trajectories.SCENARIOS, default=scenario)
-        sp.add_argument("--law", choices=("paper", "follow"), default=law, help="nominal law")
+        sp.add_argument("--law", choices=tuple(NominalLaw), default=law, help="nominal law")
         sp.add_argument(
             "--d-min",
             type=float,
@@ -112,7 +116,7 @@ def _parser() -> argparse.ArgumentParser:
     mc = sub.add_parser("montecarlo", help="erratic targets over seeds × sources × modes")
     common(mc, "erratic", "follow")
     mc.add_argument("--runs", type=int, required=True, help="seeds")
-    mc.add_argument("--sources", type=sources, default=["gps", "mocap", "uips"])
+    mc.add_argument("--sources", type=sources, default=list(LocalisationSource))
     mc.add_argument("--alpha", type=float, default=1.0)
     mc.add_argument(
         "--targets",

@@ -7,6 +7,7 @@ import argparse
 import os
 from pathlib import Path
 
+from schemas.models import LocalisationSource, NominalLaw, Scenario
 from services.run.launcher import DEFAULT_COMPOSE
 from services.runtime.args import _Parser
 from services.runtime.config import ConfigError, load_config
@@ -19,8 +20,8 @@ from services.safety_filter.service import SafetyFilterServiceConfig
 from services.sim.trajectories import read_track_csv, start_distance_m
 from services.tracker.nominal import NominalConfig
 
-SCENARIOS = ("forward", "backward", "turns", "erratic", "replay")
-SOURCES = ("gps", "mocap", "uips")
+SCENARIOS = tuple(Scenario)
+SOURCES = tuple(LocalisationSource)
 DESCRIPTION = "``safefollow run`` and ``safefollow up``."
 
 
@@ -28,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="safefollow run", description=DESCRIPTION)
     add_stack_arguments(p)
     p.add_argument("--source", choices=SOURCES, default="mocap")
-    p.add_argument("--law", choices=["paper", "follow"], default="follow")
+    p.add_argument("--law", choices=tuple(NominalLaw), default=NominalLaw.FOLLOW)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--filter-rate", type=float, default=None, help="filter tick rate (Hz)")
     p.add_argument("--out", default="out/run", help="output directory")

@@ -28,11 +28,12 @@ import contextlib
 import logging
 import math
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from schemas.models import NominalLaw
 from services.safety_filter.config import FilterConfig
 
 log = logging.getLogger(__name__)
@@ -45,8 +46,8 @@ class NominalConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    law: Literal["paper", "follow"] = Field(
-        default="follow", description="paper: u = k·r; follow: stand-off with feed-forward"
+    law: NominalLaw = Field(
+        default=NominalLaw.FOLLOW, description="paper: u = k·r; follow: stand-off with feed-forward"
     )
     v_max_gain_1ps: float = Field(default=1.0, gt=0.0, description="paper law gain k (1/s)")
     d_min_m: float = Field(
@@ -167,7 +168,7 @@ def nominal_command(
 
     r = p_t - p_f
     lam = float(np.linalg.norm(r))
-    if config.law == "paper":
+    if config.law is NominalLaw.PAPER:
         u = config.v_max_gain_1ps * r
         err = lam - config.d_min_m
     else:

@@ -25,7 +25,7 @@ from collections.abc import Sequence
 
 import zenoh
 
-from schemas import PayloadError, ServiceState, SourceSelection
+from schemas import NominalLaw, PayloadError, ServiceState, SourceSelection
 from services.runtime import ServiceRuntime, load_config
 from services.runtime.args import runtime_overrides, service_parser
 from services.tracker.core import (
@@ -43,7 +43,7 @@ def main(argv: Sequence[str]) -> int:
     parser.add_argument("--follower")
     parser.add_argument("--target")
     parser.add_argument("--source", help="initial localisation source")
-    parser.add_argument("--law", choices=["paper", "follow"], help="nominal following law")
+    parser.add_argument("--law", choices=tuple(NominalLaw), help="nominal following law")
     parser.add_argument("--rate", type=float, help="output rate (Hz)")
     args = parser.parse_args(list(argv))
     overrides = runtime_overrides(args)

@@ -39,7 +39,7 @@ from schemas import (
 )
 from schemas.export import JSON_DIR, expected_files
 from schemas.keys import InvalidKeyError
-from schemas.models import AutopilotParams, GeoOrigin, OriginSource, ParamPolicy
+from schemas.models import AutopilotParams, GeoOrigin, NominalLaw, OriginSource, ParamPolicy
 
 finite = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False, allow_infinity=False)
 nonneg = st.floats(min_value=0.0, max_value=1e6, allow_nan=False, allow_infinity=False)
@@ -85,7 +85,8 @@ STRATEGIES = {
     ),
     VelocityCommand: st.builds(
         VelocityCommand,
-        stamp=stamps, seq=seqs, follower=names, velocity_ned_mps=vec3, law=names,
+        stamp=stamps, seq=seqs, follower=names, velocity_ned_mps=vec3,
+        law=st.sampled_from(NominalLaw),
         input_stamp=stamps,
     ),
     SafeCommand: st.builds(
