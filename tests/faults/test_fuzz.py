@@ -180,17 +180,24 @@ def test_that_every_subscriber_survives_100k_random_and_mutated_payloads(
         # ... that nothing of the flood reached the autopilot ...
         bridge = _latest(statuses, "mavlink-bridge").counters
         assert bridge.get("bridge.setpoints.filter", 0) == 0
-        # ... and that it still works afterwards: one valid, fresh message to each service is
+        # ... and that it still works afterwards: valid, fresh messages to each service are
         # decoded and accepted (its ok counter moves), and the adapter's next pose is the newest
         # truth, not anything left over from the flood.
         for service, targets in TARGETS.items():
             key, sample = targets[0]
             before = _ok(_settled_counters(statuses, service), SAMPLES[sample])
-            fresh = SAMPLES[sample].model_copy(update={"stamp": time.time()})
-            zsession.put(key, encode(fresh), encoding=encoding_for(type(fresh)))
-            wait_for(lambda service=service, sample=sample, before=before: _ok(
-                _latest(statuses, service).counters, SAMPLES[sample]) > before,
-                30, f"{service} accepts a valid message after the flood")
+
+            def accepted(key: str = key, sample: str = sample, service: str = service,
+                         before: int = before) -> bool:
+                # A stream at 10 Hz, as a live service sees one, not a single put: right after
+                # the flood zenoh may still shed one (CI lost it once, 30 s without a count),
+                # and a flood sample stamped up to MAX_FUTURE_STAMP_S ahead is newer than "now"
+                # until that second has passed.
+                fresh = SAMPLES[sample].model_copy(update={"stamp": time.time()})
+                zsession.put(key, encode(fresh), encoding=encoding_for(type(fresh)))
+                return _ok(_latest(statuses, service).counters, SAMPLES[sample]) > before
+
+            wait_for(accepted, 30, f"{service} accepts valid messages after the flood", poll_s=0.1)
         poses = Collector()
         zsession.declare_subscriber(KEYS.pose("target", "mocap"),
                                     lambda s: poses.add(decode(s.payload.to_bytes(), PoseEstimate)))
