@@ -155,9 +155,7 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
     # commands in flight through the dead time). After one the recording lacks (a seq gap,
     # or a command whose track or telemetry was not recorded), the replay starts afresh and
     # the next dead time's worth of commands cannot be judged: counted, not checked.
-    memory_n = (
-        max(1, round(row_config.dead_time_s / row_config.tick_s)) if row_config is not None else 0
-    )
+    memory_n = row_config.dead_time_ticks if row_config is not None else 0
     unverified_until_seq = -1
     for c in commands:
         if c.seq <= last_seq:

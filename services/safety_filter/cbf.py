@@ -158,7 +158,7 @@ class SafetyFilter:
         self._qp = QpSolver()
         # robust: the commands sent during the last dead time, one per tick (the plan replays
         # them: they are what the vehicle will still do before a new command acts).
-        n_hist = max(1, round(config.dead_time_s / config.tick_s))
+        n_hist = config.dead_time_ticks
         self._history: deque[np.ndarray] = deque(maxlen=n_hist)
         self._last_escape: np.ndarray | None = None
 

@@ -183,6 +183,12 @@ class FilterConfig(BaseModel):
             return min(self.track_deadline_s, self.max_age_s)
         return self.track_deadline_s
 
+    @property
+    def dead_time_ticks(self) -> int:
+        """How many of its last commands the robust core replays as still in flight (one per
+        tick through the dead time)."""
+        return max(1, round(self.dead_time_s / self.tick_s))
+
 
 # PX4 parameter -> the FilterConfig field that must equal it: the filter plans its escapes
 # with what the vehicle will really fly (a command beyond PX4's limit is clipped by PX4, and a

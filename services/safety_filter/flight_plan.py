@@ -230,7 +230,7 @@ class _Plan:
         self.taus = _tau_grid(c)
         self.t_c = c.dead_time_s  # the candidate starts acting here
         self.t_b = c.dead_time_s + c.hold_s  # the backup starts acting here
-        n_hist = max(1, round(c.dead_time_s / c.tick_s))
+        n_hist = c.dead_time_ticks
         hist = [np.asarray(h, dtype=float) for h in list(history_ned_mps)[-n_hist:]]
         hist = [v_f.copy()] * (n_hist - len(hist)) + hist  # unknown past: "it kept v_f"
         # PX4's integrator holds the drag of the current speed (its steady state). The dead
