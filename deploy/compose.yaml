@@ -138,6 +138,7 @@ services:
       track: tracker/track
       telemetry: mavlink-bridge/telemetry
       cmd/desired: tracker/cmd/desired
+      cmd/takeoff: mavlink-bridge/cmd/takeoff
       autopilot/params: mavlink-bridge/autopilot/params
     x-outputs: [cmd/safe]
     command: ["safefollow", "service", "safety-filter", "--config", "${CONFIG}"]
@@ -165,7 +166,7 @@ services:
     <<: *service
     x-safefollow-alive: mavlink-bridge
     x-inputs: {cmd/safe: safety-filter/cmd/safe, operator: cli/operator}
-    x-outputs: [telemetry, origin, autopilot/params]
+    x-outputs: [cmd/takeoff, telemetry, origin, autopilot/params]
     command: ["safefollow", "service", "mavlink-bridge",
               "--autopilot", "${AUTOPILOT:-udpin:0.0.0.0:14540}"]
     depends_on:

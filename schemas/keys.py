@@ -67,6 +67,9 @@ class Keys:
     def cmd_desired(self, follower: str) -> str:
         return f"{self.prefix}/{_vehicle(follower, allow_wildcard=True)}/cmd/desired"
 
+    def cmd_takeoff(self, follower: str) -> str:
+        return f"{self.prefix}/{_vehicle(follower, allow_wildcard=True)}/cmd/takeoff"
+
     def cmd_safe(self, follower: str) -> str:
         return f"{self.prefix}/{_vehicle(follower, allow_wildcard=True)}/cmd/safe"
 

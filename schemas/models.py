@@ -148,10 +148,12 @@ class Scenario(StrEnum):
 
 
 class NominalLaw(StrEnum):
-    """The tracker's nominal following laws (``VelocityCommand.law``)."""
+    """What produced a nominal command (``VelocityCommand.law``): the tracker's following laws,
+    or the bridge's take-off climb (filtered like any other nominal)."""
 
     PAPER = "paper"  # u_des = k·r, the paper's law: no stand-off
     FOLLOW = "follow"  # hold the stand-off behind the target, with its velocity fed forward
+    TAKEOFF = "takeoff"  # the bridge's vertical climb to its take-off altitude
 
 
 class LocalisationSource(StrEnum):
@@ -335,6 +337,12 @@ class SafeCommand(Message):
     follower: Name
     velocity_ned_mps: Vec3
     desired_velocity_ned_mps: Vec3 = Field(description="u_des the filter started from")
+    nominal_law: NominalLaw | None = Field(
+        default=None,
+        description="the law of the nominal command u_des came from (None: the filter made its "
+        "own, braking or retreating); the bridge takes off only on commands filtered from its "
+        "take-off climb",
+    )
     filter_mode: FilterMode
     target_out_of_bounds: bool = Field(
         default=False, description="the track breaks the filter's configured target bounds"

@@ -115,6 +115,13 @@ TRACK = _spec("track", TrackState, Keys.track, ("follower", "target"), "tracker'
 DESIRED_COMMAND = _spec(
     "cmd/desired", VelocityCommand, Keys.cmd_desired, ("follower",), "nominal (unfiltered) law"
 )
+TAKEOFF_REQUEST = _spec(
+    "cmd/takeoff",
+    VelocityCommand,
+    Keys.cmd_takeoff,
+    ("follower",),
+    "the bridge's take-off climb, a nominal for the filter",
+)
 SAFE_COMMAND = _spec(
     "cmd/safe", SafeCommand, Keys.cmd_safe, ("follower",), "the safety filter's output"
 )
@@ -149,6 +156,7 @@ ALL_SPECS: tuple[TopicSpec[Any], ...] = (
     POSE,
     TRACK,
     DESIRED_COMMAND,
+    TAKEOFF_REQUEST,
     SAFE_COMMAND,
     TELEMETRY,
     ORIGIN,
@@ -181,6 +189,9 @@ class Topics:
     def desired_command(self, follower: str) -> Topic[VelocityCommand]:
         return DESIRED_COMMAND.at(self.keys, follower)
 
+    def takeoff_request(self, follower: str) -> Topic[VelocityCommand]:
+        return TAKEOFF_REQUEST.at(self.keys, follower)
+
     def safe_command(self, follower: str) -> Topic[SafeCommand]:
         return SAFE_COMMAND.at(self.keys, follower)
 
@@ -212,6 +223,7 @@ SPECS_BY_TOPICS_METHOD: dict[str, TopicSpec[Any]] = {
     "pose": POSE,
     "track": TRACK,
     "desired_command": DESIRED_COMMAND,
+    "takeoff_request": TAKEOFF_REQUEST,
     "safe_command": SAFE_COMMAND,
     "telemetry": TELEMETRY,
     "origin": ORIGIN,

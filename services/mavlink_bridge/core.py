@@ -13,8 +13,12 @@ resume when fresh commands return) and FAILED (a step timed out; the bridge asks
 The command gate: a velocity from the safety filter reaches the autopilot only if it is
 fresh — its ``stamp`` (when its inputs were true) and its arrival are both within the deadline
 — and its stamp does not go back (replay protection). Otherwise the bridge streams zero
-velocity (brake) and after ``hold_after_s`` switches PX4 to AUTO.LOITER. The only setpoints
-the bridge makes itself are zero (brake/hold) and the vertical take-off climb.
+velocity (brake) and after ``hold_after_s`` switches PX4 to AUTO.LOITER. The only setpoint
+the bridge makes itself is zero (brake/hold). Even the take-off climb is filtered: in TAKEOFF
+the bridge asks for its climb (``TickOutput.takeoff_request_ned_mps``, sent to the filter on
+``cmd/takeoff``) and streams only a fresh safe command filtered from that request
+(``nominal_law`` TAKEOFF), else zero. A target hovering over the take-off spot is kept d_min
+away like any other (an unfiltered climb flew real PX4 to 2.77 m of a 3 m d_min).
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ from enum import StrEnum
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from schemas.models import BridgePhase
+from schemas.models import BridgePhase, NominalLaw
 from services.px4_modes import (
     PX4_MAIN_AUTO,
     PX4_MAIN_OFFBOARD,
@@ -105,7 +109,6 @@ class BridgeTrigger(StrEnum):
 class SetpointSource(StrEnum):
     FILTER = "filter"  # a fresh cmd/safe velocity
     BRAKE = "brake"  # zero velocity made by the bridge
-    CLIMB = "climb"  # vertical take-off climb made by the bridge
 
 
 @dataclass
@@ -137,6 +140,7 @@ class SafeVelocity:
     valid_for_s: float
     velocity_ned_mps: tuple[float, float, float]
     input_stamp_s: float
+    nominal_law: NominalLaw | None = None  # what the filter filtered (TAKEOFF: our climb)
 
 
 @dataclass(frozen=True)
@@ -156,6 +160,8 @@ class TickOutput:
     commands: list[CommandRequest]
     forwarded: SafeVelocity | None = None  # the filter command sent this tick, if any
     detail: str = ""
+    # TAKEOFF: the climb the bridge asks the filter to clear (the shell sends it on cmd/takeoff)
+    takeoff_request_ned_mps: tuple[float, float, float] | None = None
 
 
 @dataclass
@@ -208,7 +214,7 @@ class OffboardStateMachine:
         self.counters: dict[str, int] = {
             "setpoints.filter": 0,
             "setpoints.brake": 0,
-            "setpoints.climb": 0,
+            "setpoints.takeoff_filtered": 0,
             "cmd.stale_blocked": 0,
             "cmd.replay_blocked": 0,
             "cmd.future_blocked": 0,
@@ -296,6 +302,7 @@ class OffboardStateMachine:
         fresh = self.gate(cmd, cmd_arrival_mono_s, now_mono_s, now_unix_s)
         ap_alive = now_mono_s - ap.heartbeat_mono_s <= c.heartbeat_timeout_s
         forwarded: SafeVelocity | None = None
+        takeoff_request: tuple[float, float, float] | None = None
 
         if self._land_requested and self.phase not in {BridgePhase.LANDING, BridgePhase.LANDED}:
             self._land_requested = False
@@ -389,9 +396,18 @@ class OffboardStateMachine:
             elif not ap.armed:
                 self._enter(BridgePhase.FAILED, now_mono_s, "disarmed during take-off")
             else:
-                # NED: climbing is negative z velocity; slow down over the last metre.
-                setpoint = (0.0, 0.0, -min(c.takeoff_climb_mps, max(0.3, error)))
-                source = SetpointSource.CLIMB
+                # NED: climbing is negative z velocity; slow down over the last metre. Only the
+                # filter's answer to this request flies; until it comes, zero (PX4 stays put).
+                takeoff_request = (0.0, 0.0, -min(c.takeoff_climb_mps, max(0.3, error)))
+                if (
+                    fresh is not None
+                    and fresh.nominal_law is NominalLaw.TAKEOFF
+                    and ap.in_mode(PX4_MAIN_OFFBOARD)
+                ):
+                    setpoint, source, forwarded = (
+                        fresh.velocity_ned_mps, SetpointSource.FILTER, fresh
+                    )
+                    self.counters["setpoints.takeoff_filtered"] += 1
         elif ph is BridgePhase.FOLLOW:
             if fresh is not None and ap.in_mode(PX4_MAIN_OFFBOARD):
                 setpoint, source, forwarded = fresh.velocity_ned_mps, SetpointSource.FILTER, fresh
@@ -440,7 +456,9 @@ class OffboardStateMachine:
         if forwarded is not None:
             self._last_forwarded_stamp_s = forwarded.stamp_s
         self.counters[f"setpoints.{source.value}"] += 1
-        return TickOutput(self.phase, setpoint, source, commands, forwarded, self.detail)
+        return TickOutput(
+            self.phase, setpoint, source, commands, forwarded, self.detail, takeoff_request
+        )
 
     def _fresh_ok(self, fresh: SafeVelocity | None, now_mono_s: float) -> bool:
         return (

@@ -1,7 +1,14 @@
 """The MAVLink bridge's node in the dataflow (schemas/dataflow.py)."""
 
 from schemas.dataflow import Port, ServiceDataflow
-from schemas.topics import AUTOPILOT_PARAMS, OPERATOR, ORIGIN, SAFE_COMMAND, TELEMETRY
+from schemas.topics import (
+    AUTOPILOT_PARAMS,
+    OPERATOR,
+    ORIGIN,
+    SAFE_COMMAND,
+    TAKEOFF_REQUEST,
+    TELEMETRY,
+)
 
 DATAFLOW = ServiceDataflow(
     service="mavlink-bridge",
@@ -11,6 +18,11 @@ DATAFLOW = ServiceDataflow(
         Port(OPERATOR, "on request", "authenticated; land / follow / hold"),
     ),
     outputs=(
+        Port(
+            TAKEOFF_REQUEST,
+            "each tick while taking off",
+            "signed; the climb the filter must clear before it flies",
+        ),
         Port(TELEMETRY, "each LOCAL_POSITION_NED the autopilot streams", "boot clock mapped"),
         Port(ORIGIN, "on change and 1 Hz", "from GPS_GLOBAL_ORIGIN or HOME_POSITION"),
         Port(

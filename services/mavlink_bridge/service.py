@@ -18,7 +18,7 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from schemas import BridgePhase, OperatorRequest, ServiceState
+from schemas import BridgePhase, NominalLaw, OperatorRequest, ServiceState, VelocityCommand
 from schemas.models import ParamPolicy
 from services.mavlink_bridge.clock import BootClock
 from services.mavlink_bridge.config import BridgeServiceConfig
@@ -69,6 +69,7 @@ class MavlinkBridge:
         # Only the safety filter may steer: with a command key configured, anything on
         # cmd/safe or operator without a valid tag is refused and counted.
         self._cmd = rt.mailbox(rt.topics.safe_command(cfg.follower), authenticated=True)
+        self._takeoff_pub = rt.publisher(rt.topics.takeoff_request(cfg.follower), signed=True)
         self.command_arrived = self._cmd.changed  # wakes the event-driven loop
         rt.subscribe(rt.topics.operator(cfg.follower), self._on_operator, authenticated=True)
         if rt.signer is None:
@@ -177,8 +178,16 @@ class MavlinkBridge:
                 cmd_msg.valid_for_s,
                 cmd_msg.velocity_ned_mps,
                 cmd_msg.input_stamp,
+                cmd_msg.nominal_law,
             )
         out = self.sm.tick(now_mono, time.time(), self.snapshot_view(), cmd, arrival)
+        if out.takeoff_request_ned_mps is not None:
+            now_unix = time.time()
+            self._takeoff_pub.put(VelocityCommand(
+                stamp=now_unix, follower=self.cfg.follower,
+                velocity_ned_mps=out.takeoff_request_ned_mps, law=NominalLaw.TAKEOFF,
+                input_stamp=now_unix,
+            ))
         for request in out.commands:
             self.rt.log.info("command: %s", request.reason)
             self.link.send_command(request.command, request.params)

@@ -130,6 +130,7 @@ from services.safety_filter.rows import (
     _barrier_rows_detail,
     barrier_rows,
     constraint_rows,
+    floor_z_ned_m,
     limit_rows,
     robust_terms,
     safety_plane_rows,
@@ -301,7 +302,7 @@ class SafetyFilter:
         n = _COINCIDENT_N_NED.copy() if coincident else r / lam
         h_m = lam - c.d_min_m
         planes = safety_plane_rows(c, pf, vf)
-        floor_z = None if c.altitude_floor_m is None else -float(c.altitude_floor_m)
+        floor_z = floor_z_ned_m(c, pf)
         plan = _Plan(c, pf, vf, self._history)
         dirs = _directions(n)
         if self._last_escape is not None:  # last tick's escape first: usually still good

@@ -23,6 +23,7 @@ def safe_command(
         follower=follower,
         velocity_ned_mps=result.velocity_ned_mps,
         desired_velocity_ned_mps=result.desired_velocity_ned_mps,
+        nominal_law=result.nominal_law,
         filter_mode=mode,
         status=result.status,
         h_m=result.h_m,

@@ -1,7 +1,14 @@
 """The safety filter's node in the dataflow (schemas/dataflow.py)."""
 
 from schemas.dataflow import Port, ServiceDataflow
-from schemas.topics import AUTOPILOT_PARAMS, DESIRED_COMMAND, SAFE_COMMAND, TELEMETRY, TRACK
+from schemas.topics import (
+    AUTOPILOT_PARAMS,
+    DESIRED_COMMAND,
+    SAFE_COMMAND,
+    TAKEOFF_REQUEST,
+    TELEMETRY,
+    TRACK,
+)
 
 DATAFLOW = ServiceDataflow(
     service="safety-filter",
@@ -10,6 +17,11 @@ DATAFLOW = ServiceDataflow(
         Port(TRACK, "newest kept"),
         Port(TELEMETRY, "newest kept", "follower state"),
         Port(DESIRED_COMMAND, "newest kept"),
+        Port(
+            TAKEOFF_REQUEST,
+            "newest kept",
+            "authenticated; the nominal instead of cmd/desired while fresh",
+        ),
         Port(AUTOPILOT_PARAMS, "newest kept", "PX4's velocity limits: the filter plans with them"),
     ),
     outputs=(

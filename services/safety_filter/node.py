@@ -27,6 +27,7 @@ from schemas.models import (
     FilterMode,
     FilterParameters,
     FilterStatus,
+    NominalLaw,
     SolverOutcome,
     TrackState,
     VehicleState,
@@ -129,6 +130,7 @@ class NodeOutput:
     a_target_used_mps2: float | None = None  # the bound the barrier planned with
     certificate_m: float | None = None  # robust: the backup certificate (m past d_min)
     escape_ned: tuple[float, float, float] | None = None  # robust: the escape that certified
+    nominal_law: NominalLaw | None = None  # the law u_des came from; None: the filter's own
 
 
 ZERO = (0.0, 0.0, 0.0)
@@ -140,6 +142,20 @@ def _certified_by(result: FilterResult) -> dict[str, Any]:
         "certificate_m": result.certificate_m if math.isfinite(result.certificate_m) else None,
         "escape_ned": None if result.escape_ned is None else as_vec3(result.escape_ned),
     }
+
+
+def choose_nominal(
+    desired: VelocityCommand | None,
+    takeoff: VelocityCommand | None,
+    now_unix_s: float,
+    deadline_s: float,
+) -> VelocityCommand | None:
+    """The nominal to filter: the bridge's take-off climb while it asks for one (fresh), else
+    the tracker's command. The climb is filtered like any nominal: a target hovering over the
+    take-off spot is kept d_min away, which an unfiltered climb would not do."""
+    if takeoff is not None and now_unix_s - takeoff.stamp <= deadline_s:
+        return takeoff
+    return desired
 
 
 class FilterNode:
@@ -243,10 +259,11 @@ class FilterNode:
         if follower is None or ages["state"] > c.state_deadline_s:
             stale.append("state")
         u_des = ZERO
+        law: NominalLaw | None = None
         if desired is None or ages["desired"] > c.desired_deadline_s:
             stale.append("desired")
         else:
-            u_des = desired.velocity_ned_mps
+            u_des, law = desired.velocity_ned_mps, desired.law
 
         # e2e latency is measured from the localisation sample the track rests on.
         if track is not None:
@@ -286,6 +303,7 @@ class FilterNode:
             stale_inputs=tuple(stale),
             track_seq=track.seq,
             state_seq=follower.seq,
+            nominal_law=law,
             **_certified_by(result),
         )
 

@@ -138,6 +138,25 @@ def _wall_row(
     return ConstraintRow(name, a, min(b_brake, config.alpha_per_s * gap_m), "barrier")
 
 
+# Below the floor (taking off) the backup plan may sag this far under the follower (its own
+# vertical velocity when the plan starts); the floor row allows no descent there.
+FLOOR_PLAN_SAG_M = 0.2
+
+
+def floor_z_ned_m(config: FilterConfig, follower_ned_m: np.ndarray) -> float | None:
+    """The altitude floor the backup plan keeps, as NED z (None: no floor).
+
+    Above the configured floor it is the floor. Below it, as on the ground before and during
+    take-off, it is the follower's own altitude (``FLOOR_PLAN_SAG_M`` lower): every way up
+    stays open. (The configured floor above a grounded follower made every plan fail, and the
+    filter's retreat a slide along the ground.) No descent is commanded below the floor (its
+    row), so this cannot ratchet the floor down.
+    """
+    if config.altitude_floor_m is None:
+        return None
+    return max(-float(config.altitude_floor_m), float(follower_ned_m[2]) + FLOOR_PLAN_SAG_M)
+
+
 def safety_plane_rows(
     config: FilterConfig, follower_ned_m: np.ndarray, follower_velocity_ned_mps: np.ndarray | None
 ) -> list[ConstraintRow]:
@@ -147,7 +166,13 @@ def safety_plane_rows(
     if config.altitude_floor_m is not None:
         # Altitude −z ≥ floor ⇔ gap = −z − floor ≥ 0; moving down (+z) closes it.
         gap = -float(pf[2]) - config.altitude_floor_m
-        rows.append(_wall_row(config, "floor", np.array([0.0, 0.0, 1.0]), gap, vf))
+        down = np.array([0.0, 0.0, 1.0])
+        if gap < 0.0:
+            # Below it (on the ground, taking off): no descent, every way up open. The braking
+            # row would demand a climb faster than the limit and make every command infeasible.
+            rows.append(ConstraintRow("floor", down, 0.0, "barrier"))
+        else:
+            rows.append(_wall_row(config, "floor", down, gap, vf))
     if config.geofence_ned_m is not None:
         lo = np.asarray(config.geofence_ned_m[0], dtype=float)
         hi = np.asarray(config.geofence_ned_m[1], dtype=float)
@@ -174,7 +199,7 @@ def _backup_rows_detail(
     lam = float(np.linalg.norm(r))
     coincident = lam < config.coincident_tol_m
     n = _COINCIDENT_N_NED.copy() if coincident else r / lam
-    floor_z = None if config.altitude_floor_m is None else -float(config.altitude_floor_m)
+    floor_z = floor_z_ned_m(config, pf)
     plan = _Plan(config, pf, vf, history)
     dirs = _directions(n)
     ub = dirs * _max_speed_along(config, dirs)[:, None]

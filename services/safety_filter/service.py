@@ -1,7 +1,8 @@
 """``safefollow service safety-filter``: the CBF-QP on every tick, the only source of cmd/safe.
 
 Thin shell around :class:`services.safety_filter.node.FilterNode`: mailboxes for the latest
-track, follower telemetry and nominal command, a fixed-rate loop (default 50 Hz), one warm
+track, follower telemetry, nominal command and the bridge's take-off climb (the nominal while
+it is asked for), a fixed-rate loop (default 50 Hz), one warm
 solver object for the life of the process.
 """
 
@@ -27,7 +28,7 @@ from services.runtime.args import runtime_overrides, service_parser
 from services.runtime.stats import LatencyStats
 from services.safety_filter.command import safe_command
 from services.safety_filter.config import FilterConfig, add_safety_arguments, safety_overrides
-from services.safety_filter.node import FilterNode
+from services.safety_filter.node import FilterNode, choose_nominal
 
 
 class SafetyFilterServiceConfig(BaseModel):
@@ -101,6 +102,8 @@ def main(argv: Sequence[str]) -> int:
         track_box = rt.mailbox(topics.track(cfg.follower, cfg.target))
         state_box = rt.mailbox(topics.telemetry(cfg.follower))
         desired_box = rt.mailbox(topics.desired_command(cfg.follower))
+        # The bridge's take-off climb: filtered like the tracker's command while it is asked for.
+        takeoff_box = rt.mailbox(topics.takeoff_request(cfg.follower), authenticated=True)
         # The autopilot's own limits, as the bridge read them back: the filter plans with them.
         params_box = rt.mailbox(topics.autopilot_params(cfg.follower))
         params_seen: AutopilotParams | None = None
@@ -121,7 +124,9 @@ def main(argv: Sequence[str]) -> int:
                             node.config.v_z_dn_max_mps,
                             f"; kept configured: {refused}" if refused else "")
             try:
-                result = node.step(now, track_box.get(), state_box.get(), desired_box.get())
+                nominal = choose_nominal(desired_box.get(), takeoff_box.get(), now,
+                                         cfg.filter.desired_deadline_s)
+                result = node.step(now, track_box.get(), state_box.get(), nominal)
             except Exception as exc:  # never an unfiltered command: brake and report
                 rt.count("step_error")
                 rt.log.error("filter step failed: %r; braking", exc)

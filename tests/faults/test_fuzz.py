@@ -197,7 +197,19 @@ def test_that_every_subscriber_survives_100k_random_and_mutated_payloads(
                 zsession.put(key, encode(fresh), encoding=encoding_for(type(fresh)))
                 return _ok(_latest(statuses, service).counters, SAMPLES[sample]) > before
 
-            wait_for(accepted, 30, f"{service} accepts valid messages after the flood", poll_s=0.1)
+            try:
+                wait_for(accepted, 30, f"{service} accepts valid messages after the flood",
+                         poll_s=0.1)
+            except AssertionError as exc:
+                # Say which half failed: no status any more (the process or its session is
+                # wedged) or statuses arriving with the ok counter frozen (its subscriber is).
+                st = _latest(statuses, service)
+                age = time.time() - st.stamp if st else None
+                proc = procs[list(TARGETS).index(service)]
+                raise AssertionError(
+                    f"{exc}; ok before {before}, latest status {age} s old, counters "
+                    f"{st.counters if st else None}; log tail:\n{proc.log_text()[-3000:]}"
+                ) from None
         poses = Collector()
         zsession.declare_subscriber(KEYS.pose("target", "mocap"),
                                     lambda s: poses.add(decode(s.payload.to_bytes(), PoseEstimate)))

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from schemas.models import BridgePhase
+from schemas.models import BridgePhase, NominalLaw
 from services.mavlink_bridge.core import (
     LANDED_IN_AIR,
     LANDED_ON_GROUND,
@@ -35,7 +35,10 @@ T0_UNIX = 1_700_000_000.0
 class Loop:
     """Steps the state machine at 20 Hz against a view the test edits like PX4 would."""
 
-    def __init__(self, **cfg: object) -> None:
+    def __init__(self, filter_takeoff: bool = True, **cfg: object) -> None:
+        # filter_takeoff: answer each take-off request the way the safety filter does when the
+        # climb is safe (passed through, nominal_law TAKEOFF), one tick later.
+        self.filter_takeoff = filter_takeoff
         self.sm = OffboardStateMachine(BridgeConfig(**cfg))
         self.ap = AutopilotView(heartbeat_mono_s=0.0, main_mode=PX4_MAIN_AUTO, sub_mode=3,
                                 landed_state=LANDED_ON_GROUND, altitude_m=0.0)
@@ -49,6 +52,11 @@ class Loop:
         for _ in range(n):
             self.t += DT
             self.ap.heartbeat_mono_s = self.t
+            request = self.outputs[-1].takeoff_request_ned_mps if self.outputs else None
+            if self.filter_takeoff and request is not None:
+                self.cmd = SafeVelocity(len(self.outputs), T0_UNIX + self.t - 0.02, 0.5, request,
+                                        T0_UNIX + self.t - 0.05, NominalLaw.TAKEOFF)
+                self.cmd_arrival = self.t
             out = self.sm.tick(self.t, T0_UNIX + self.t, self.ap, self.cmd, self.cmd_arrival)
             self.outputs.append(out)
             for c in out.commands:
@@ -95,6 +103,38 @@ def test_that_the_bridge_streams_before_offboard_then_arms_takes_off_and_follows
     loop.step()
     assert loop.outputs[-1].setpoint_source is SetpointSource.FILTER
     assert loop.outputs[-1].setpoint_ned_mps == (2.0, 0.5, 0.0)
+
+
+def test_that_the_take_off_climb_flies_only_as_the_filter_cleared_it() -> None:
+    loop = Loop(filter_takeoff=False, takeoff_altitude_m=3.0)
+    loop.run_until(BridgePhase.TAKEOFF)
+    loop.step(20)
+    # No answer from the filter: the bridge asks for its climb but streams zero, and PX4 stays.
+    takeoff = [o for o in loop.outputs if o.phase is BridgePhase.TAKEOFF][1:]  # after arming
+    assert takeoff and all(o.takeoff_request_ned_mps is not None for o in takeoff)
+    assert all(o.takeoff_request_ned_mps[2] < 0 for o in takeoff)  # type: ignore[index]
+    assert all(o.setpoint_ned_mps == (0.0, 0.0, 0.0) for o in takeoff)
+    assert loop.ap.altitude_m == 0.0
+    # A fresh command filtered from the tracker's law is no answer to the take-off request.
+    loop.cmd = SafeVelocity(1, T0_UNIX + loop.t, 0.5, (2.0, 0.0, -1.0), T0_UNIX + loop.t,
+                            NominalLaw.FOLLOW)
+    loop.cmd_arrival = loop.t
+    loop.step()
+    assert loop.outputs[-1].setpoint_ned_mps == (0.0, 0.0, 0.0)
+    assert loop.outputs[-1].setpoint_source is SetpointSource.BRAKE
+    # The filter's answer (here: the climb slowed and turned away from a target) is what flies.
+    cleared = (-0.8, 0.0, -0.4)
+    loop.cmd = SafeVelocity(2, T0_UNIX + loop.t, 0.5, cleared, T0_UNIX + loop.t,
+                            NominalLaw.TAKEOFF)
+    loop.cmd_arrival = loop.t
+    loop.step()
+    out = loop.outputs[-1]
+    assert out.setpoint_ned_mps == cleared and out.setpoint_source is SetpointSource.FILTER
+    assert loop.sm.counters["setpoints.takeoff_filtered"] == 1
+    # ... and the climb stops again when the answer goes stale.
+    loop.step(10)
+    assert loop.outputs[-1].setpoint_ned_mps == (0.0, 0.0, 0.0)
+    assert loop.sm.phase is BridgePhase.TAKEOFF
 
 
 def test_that_a_stale_command_is_never_forwarded_and_the_bridge_brakes_then_holds() -> None:
