@@ -70,6 +70,7 @@ class MavlinkBridge:
         # cmd/safe or operator without a valid tag is refused and counted.
         self._cmd = rt.mailbox(rt.topics.safe_command(cfg.follower), authenticated=True)
         self._takeoff_pub = rt.publisher(rt.topics.takeoff_request(cfg.follower), signed=True)
+        self._takeoff_sent_mono = -math.inf
         self.command_arrived = self._cmd.changed  # wakes the event-driven loop
         rt.subscribe(rt.topics.operator(cfg.follower), self._on_operator, authenticated=True)
         if rt.signer is None:
@@ -181,7 +182,13 @@ class MavlinkBridge:
                 cmd_msg.nominal_law,
             )
         out = self.sm.tick(now_mono, time.time(), self.snapshot_view(), cmd, arrival)
-        if out.takeoff_request_ned_mps is not None:
+        # At the setpoint rate, not per tick: each filtered answer wakes a tick, and a request
+        # per tick would feed back into a loop as fast as the two can go.
+        if (
+            out.takeoff_request_ned_mps is not None
+            and now_mono - self._takeoff_sent_mono >= 1.0 / self.cfg.bridge.setpoint_rate_hz
+        ):
+            self._takeoff_sent_mono = now_mono
             now_unix = time.time()
             self._takeoff_pub.put(VelocityCommand(
                 stamp=now_unix, follower=self.cfg.follower,

@@ -42,7 +42,7 @@ from schemas import (
 )
 from services.mavlink_common import mavlink2
 from services.sim.autopilot import AutopilotConfig
-from tests.support import ServiceProcess, free_port, wait_for
+from tests.support import ServiceProcess, TakeoffClearance, free_port, wait_for
 
 KEYS = Keys()
 M = TypeVar("M", bound=Message)
@@ -99,6 +99,8 @@ class CommandPublisher:
             KEYS.cmd_safe(follower), encoding=encoding_for(SafeCommand)
         )
         self.follower = follower
+        # The filter's other job: it answers the bridge's take-off requests (passed through).
+        self.takeoff = TakeoffClearance(session, follower, answer=False)
         self.velocity = (0.0, 0.0, 0.0)
         self.age_s = 0.0
         self.seq = 0
@@ -110,6 +112,9 @@ class CommandPublisher:
 
     def command(self) -> SafeCommand:
         self.seq += 1
+        request = self.takeoff.fresh_request()
+        if request is not None:
+            return self.takeoff.answer_to(request, self.seq)
         stamp = time.time() - self.age_s
         return SafeCommand(
             stamp=stamp, seq=self.seq, follower=self.follower,
@@ -140,6 +145,7 @@ class CommandPublisher:
         self._stop.set()
         self._thread.join(2.0)
         self._pub.undeclare()
+        self.takeoff.close()
 
 
 def phase_of(status: ServiceStatus) -> BridgePhase | None:

@@ -25,7 +25,7 @@ from schemas import (
     encoding_for,
 )
 from services.runtime.auth import CommandSigner, load_key
-from tests.support import REPO, Collector, ServiceProcess, free_port, wait_for
+from tests.support import REPO, Collector, ServiceProcess, TakeoffClearance, free_port, wait_for
 
 KEYS = Keys()
 
@@ -88,8 +88,11 @@ def rig(tmp_path: Path, zenoh_endpoint: str, zsession: zenoh.Session):
     keys_dir = _keys(tmp_path)
     r = BridgeRig(tmp_path, zenoh_endpoint, zsession, keys_dir / "command.key")
     r.signer = CommandSigner(load_key(keys_dir / "command.key"))  # type: ignore[attr-defined]
+    # The filter's part in the take-off, signed like the filter's commands.
+    clearance = TakeoffClearance(zsession, signer=r.signer)  # type: ignore[attr-defined]
     try:
         r.wait_phase(BridgePhase.FOLLOW, 40)
+        clearance.close()
         yield r
     finally:
         r.close()
@@ -118,6 +121,7 @@ def _put(session: zenoh.Session, cmd: SafeCommand, tag: bytes | None) -> tuple[b
 def test_that_a_rogue_publisher_gets_zero_commands_to_mavlink(rig: BridgeRig,
                                                               zsession: zenoh.Session) -> None:
     wrong = CommandSigner(bytes(32))
+    taken_off = _settled(rig, "bridge.setpoints.filter")  # the take-off's filtered climb
     for i in range(60):
         cmd = _command(10_000 + i, 4.0)
         _put(zsession, cmd, None)  # unsigned
@@ -126,22 +130,25 @@ def test_that_a_rogue_publisher_gets_zero_commands_to_mavlink(rig: BridgeRig,
         time.sleep(0.02)
     time.sleep(1.5)  # two status periods
     assert rig.counter("rx.SafeCommand.unauthenticated") >= 150
-    assert rig.counter("bridge.setpoints.filter") == 0, rig.latest()
+    assert rig.counter("bridge.setpoints.filter") == taken_off, rig.latest()
     # The genuine filter (same key) does steer, so the zero above is not vacuous.
     for i in range(40):
         cmd = _command(i + 1, 0.5)
         _put(zsession, cmd, rig.signer.tag(SafeCommand.schema_id(), encode(cmd)))  # type: ignore[attr-defined]
         time.sleep(0.05)
-    wait_for(lambda: rig.counter("bridge.setpoints.filter") > 10, 5, "genuine commands forwarded")
+    wait_for(lambda: rig.counter("bridge.setpoints.filter") > taken_off + 10, 5,
+             "genuine commands forwarded")
 
 
 def test_that_a_replayed_genuine_command_is_refused(rig: BridgeRig, zsession: zenoh.Session) -> None:
     recorded = []
+    taken_off = _settled(rig, "bridge.setpoints.filter")  # the take-off's filtered climb
     for i in range(40):
         cmd = _command(i + 1, 0.5)
         recorded.append(_put(zsession, cmd, rig.signer.tag(SafeCommand.schema_id(), encode(cmd))))  # type: ignore[attr-defined]
         time.sleep(0.05)
-    wait_for(lambda: rig.counter("bridge.setpoints.filter") > 10, 5, "genuine commands forwarded")
+    wait_for(lambda: rig.counter("bridge.setpoints.filter") > taken_off + 10, 5,
+             "genuine commands forwarded")
     forwarded_before = _settled(rig, "bridge.setpoints.filter")
     for payload, tag in recorded * 3:  # the genuine, signed bytes, one second later
         zsession.put(KEYS.cmd_safe("follower"), payload, encoding=encoding_for(SafeCommand),

@@ -16,6 +16,18 @@ from typing import Any
 
 import zenoh
 
+from schemas import (
+    FilterStatus,
+    Keys,
+    NominalLaw,
+    SafeCommand,
+    SolverOutcome,
+    VelocityCommand,
+    decode,
+    encode,
+    encoding_for,
+)
+
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -120,3 +132,62 @@ class Collector:
     def snapshot(self) -> list[Any]:
         with self._lock:
             return list(self.items)
+
+
+class TakeoffClearance:
+    """Stand-in for the safety filter during take-off, for tests that fly the bridge without
+    one: each ``cmd/takeoff`` request the bridge publishes is answered at once on ``cmd/safe``
+    with the climb passed through (``nominal_law`` TAKEOFF), tagged by ``signer`` if given.
+
+    ``answer=False``: only keep the newest request (a test publisher answers it itself, see
+    :meth:`fresh_request`), so that one publisher owns ``cmd/safe``.
+    """
+
+    def __init__(self, session: zenoh.Session, follower: str = "follower", *,
+                 signer: Any = None, answer: bool = True) -> None:
+        keys = Keys()
+        self._signer = signer
+        self._answer = answer
+        self._lock = threading.Lock()
+        self._latest: VelocityCommand | None = None
+        self._seq = 0
+        self.answered = 0
+        self._pub = session.declare_publisher(keys.cmd_safe(follower),
+                                              encoding=encoding_for(SafeCommand))
+        self._sub = session.declare_subscriber(keys.cmd_takeoff(follower), self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        request = decode(sample.payload.to_bytes(), VelocityCommand)
+        with self._lock:
+            self._latest = request
+        if self._answer:
+            self.put(self.answer_to(request, seq=None))
+
+    def fresh_request(self, max_age_s: float = 0.3) -> VelocityCommand | None:
+        with self._lock:
+            r = self._latest
+        return r if r is not None and time.time() - r.stamp <= max_age_s else None
+
+    def answer_to(self, request: VelocityCommand, seq: int | None) -> SafeCommand:
+        if seq is None:
+            self._seq += 1
+            seq = self._seq
+        now = time.time()
+        return SafeCommand(
+            stamp=now, seq=seq, follower=request.follower,
+            velocity_ned_mps=request.velocity_ned_mps,
+            desired_velocity_ned_mps=request.velocity_ned_mps, nominal_law=NominalLaw.TAKEOFF,
+            filter_mode="aware", status=FilterStatus.UNCHANGED, h_m=10.0,
+            solver_status=SolverOutcome.OK, solve_time_us=0.0, input_stamp=request.stamp,
+            valid_for_s=0.3,
+        )
+
+    def put(self, cmd: SafeCommand) -> None:
+        payload = encode(cmd)
+        tag = self._signer.tag(SafeCommand.schema_id(), payload) if self._signer else None
+        self._pub.put(payload, attachment=tag)
+        self.answered += 1
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self._pub.undeclare()
