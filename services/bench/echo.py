@@ -28,7 +28,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    settings = ZenohSettings(listen=("tcp/127.0.0.1:0",), connect=(args.connect,))
+    settings = ZenohSettings(mode="peer", listen=("tcp/127.0.0.1:0",), connect=(args.connect,))
     enc = encoding_for(TrackState)
     with zenoh.open(build_zenoh_config(settings)) as session:
         pub_raw = session.declare_publisher(f"{args.base}/pong/raw")

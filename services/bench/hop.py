@@ -69,7 +69,7 @@ def run(*, n: int, repeat: int, warmup: int, interval_s: float = 0.004,
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     base = f"safefollow-bench/hop/{os.getpid()}"
-    settings = ZenohSettings(listen=(endpoint,), connect=())
+    settings = ZenohSettings(mode="peer", listen=(endpoint,), connect=())
     enc = encoding_for(TrackState)
     lost = {"raw": 0, "codec": 0}
     reps: dict[str, list[list[float]]] = {"raw": [], "codec": []}

@@ -4,5 +4,5 @@ from schemas.dataflow import ServiceDataflow
 
 DATAFLOW = ServiceDataflow(
     service="router",
-    summary="zenoh rendezvous (a Python session in router mode); peers then talk directly",
+    summary="zenoh router (a Python session in router mode): every service is its client",
 )

@@ -1,6 +1,6 @@
 """``safefollow service router``: a zenoh router in a Python session.
 
-Peers connect to it to meet, then talk directly by gossip (and keep talking if it dies).
+Every service is its client (all traffic goes through it); peers, if configured, meet here.
 A Python session in router mode serves here, so the default stack needs no ``zenohd`` binary.
 """
 

@@ -121,9 +121,11 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
         (abort if stop.is_set() else stop).set()
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    session = zenoh.open(
-        build_zenoh_config(ZenohSettings(connect=(f"tcp/127.0.0.1:{zenoh_port}",)))
-    )
+    # The run's own session (recorder, live view, faults) is a peer: it opens before the router
+    # is up and waits for it; the services are the router's clients, so it reaches them there.
+    session = zenoh.open(build_zenoh_config(ZenohSettings(
+        mode="peer", listen=("tcp/127.0.0.1:0",), connect=(f"tcp/127.0.0.1:{zenoh_port}",)
+    )))
     recorder = None
     subs: list[Any] = []
     scheduler = FaultScheduler(FaultContext(session, keys, [], launcher.signal), [])

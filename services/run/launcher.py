@@ -277,7 +277,10 @@ class Launcher:
 
     def start(self) -> None:
         """Start every service in dependency order, each once its dependencies are alive."""
-        self._session = zenoh.open(build_zenoh_config(ZenohSettings(connect=(self.endpoint,))))
+        # A peer: it must open before the router it is about to start (a client could not).
+        self._session = zenoh.open(build_zenoh_config(ZenohSettings(
+            mode="peer", listen=("tcp/127.0.0.1:0",), connect=(self.endpoint,)
+        )))
         self._alive_sub = self._session.liveliness().declare_subscriber(
             self.keys.alive("*", "*"), self._on_alive, history=True
         )

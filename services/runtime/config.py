@@ -38,14 +38,19 @@ class FrozenModel(BaseModel):
 class ZenohSettings(FrozenModel):
     """How a service joins the zenoh network (see docs/deploy.md for topologies)."""
 
-    mode: Literal["peer", "client", "router"] = "peer"
+    # Client of the router by default. Peers meet by gossip and talk over direct links, and
+    # zenoh (1.10) never rebuilds a direct link that closed (a 1 s lease expiring on a loaded
+    # machine, a blocked put timing out) while both keep their router links, nor relays between
+    # them: two services stayed cut apart for good (CI's fuzz gate; real PX4 at load 10, the
+    # filter starved of telemetry). A client redials its router and is routed through it.
+    mode: Literal["peer", "client", "router"] = "client"
     listen: tuple[str, ...] = Field(
-        default=("tcp/127.0.0.1:0",),
-        description="endpoints to listen on; loopback with a random port by default",
+        default=(),
+        description="endpoints to listen on (clients listen on none; a peer: loopback, port 0)",
     )
     connect: tuple[str, ...] = Field(
         default=(f"tcp/127.0.0.1:{DEFAULT_ZENOH_PORT}",),
-        description="rendezvous endpoints (router or peer); peers then meet by gossip",
+        description="the router (a client's only link); a peer meets the others there",
     )
     multicast_scouting: bool = Field(
         default=False, description="off: it floods every interface and is blocked on many hosts"

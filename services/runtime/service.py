@@ -7,8 +7,8 @@ Rules this module enforces (docs/architecture.md "Zenoh in practice"):
 - Subscriber callbacks run on zenoh's threads and a slow one stalls the session: they only
   decode, store the latest value (or append to a bounded inbox) and signal. Bad payloads are
   counted and logged (rate-limited), never passed on, and never raise into zenoh.
-- Each service sets a short transport lease so a frozen (SIGSTOPped) peer is dropped, and its
-  liveliness token with it, within about 2 s.
+- Each service sets a short transport lease so a frozen (SIGSTOPped) service is dropped, and
+  its liveliness token with it, within about 2 s; as the router's client it redials afterwards.
 - SIGTERM and SIGINT set one stop event; loops wait on it, so shutdown takes well under 1 s.
 
 The mailboxes, inboxes and typed publishers are in ``channels.py``, the zenoh config in
@@ -46,7 +46,7 @@ from services.runtime.channels import (
 from services.runtime.config import RuntimeSettings
 from services.runtime.faults import FaultState
 from services.runtime.logs import RateLimitedLog, setup_logging
-from services.runtime.zenoh_config import build_zenoh_config
+from services.runtime.zenoh_config import build_zenoh_config, open_session
 
 # Imported from here by many callers: the channels and the zenoh config live next door.
 __all__ = [
@@ -127,7 +127,7 @@ class ServiceRuntime:
         if self._install_signals and threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, self._on_signal)
             signal.signal(signal.SIGINT, self._on_signal)
-        self._session = zenoh.open(build_zenoh_config(self.settings.zenoh))
+        self._session = open_session(self.settings.zenoh)
         try:
             token = self._session.liveliness().declare_token(
                 self.keys.alive(self.service, self.instance)

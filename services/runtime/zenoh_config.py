@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import json
+import logging
+import time
 
 import zenoh
 
 from services.runtime.config import ZenohSettings
+
+log = logging.getLogger(__name__)
 
 
 def build_zenoh_config(settings: ZenohSettings) -> zenoh.Config:
@@ -22,3 +26,21 @@ def build_zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     for path, value in settings.extra.items():
         conf.insert_json5(path, json.dumps(value))
     return conf
+
+
+# How long a client waits for its router at start (a launcher may start both at once).
+ROUTER_WAIT_S = 30.0
+
+
+def open_session(settings: ZenohSettings, wait_s: float = ROUTER_WAIT_S) -> zenoh.Session:
+    """Open a session; a client whose router is not up yet retries for ``wait_s`` (zenoh
+    refuses to open a client with no router, where a peer would wait on its own)."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            return zenoh.open(build_zenoh_config(settings))
+        except zenoh.ZError as exc:
+            if settings.mode != "client" or time.monotonic() > deadline:
+                raise
+            log.info("no zenoh router at %s yet (%s): retrying", settings.connect, exc)
+            time.sleep(0.2)

@@ -124,6 +124,33 @@ def _settled_counters(statuses: Collector, service: str, limit_s: float = 90.0) 
     return st.counters if st else {}
 
 
+# How far the flood may run ahead of what a service has counted. A BLOCK put that cannot be
+# queued for zenoh's block/wait_before_close (5 s) closes the transport to that subscriber, and
+# zenoh does not re-make a closed peer-to-peer link while both peers keep their router links
+# (the router does not forward between peers): the service would be cut off from this session
+# for good (CI: "... accepts valid messages after the flood" timed out, no status any more).
+# A few thousand payloads stay well inside the link's queues and socket buffers.
+MAX_AHEAD = 5000
+
+
+def _keep_within_reach(statuses: Collector, service: str, counted: int) -> None:
+    """Wait until ``service`` has counted (ok, rejected or failed) ``counted`` payloads, or its
+    count has stopped moving (payloads lost on the way; whether it still works is checked
+    after the flood)."""
+    last, since = -2, time.monotonic()
+    while True:
+        st = _latest(statuses, service)
+        n = sum(v for k, v in st.counters.items() if k.startswith("rx.") and k.rsplit(".", 1)[-1]
+                in ("ok", "rejected", "error", "unauthenticated")) if st else -1
+        if n >= counted:
+            return
+        if n != last:
+            last, since = n, time.monotonic()
+        elif time.monotonic() - since > 3.5:  # three status periods without one more count
+            return
+        time.sleep(0.05)
+
+
 def _ok(counters: dict[str, int], sample: object) -> int:
     return counters.get(f"rx.{type(sample).SCHEMA_NAME}.ok", 0)
 
@@ -156,16 +183,17 @@ def test_that_every_subscriber_survives_100k_random_and_mutated_payloads(
         t0 = time.monotonic()
         rng = random.Random(7)
         encoded = {name: encode(msg) for name, msg in SAMPLES.items()}
-        for targets in TARGETS.values():
+        for service, targets in TARGETS.items():
+            counted0 = _rx(_latest(statuses, service).counters)  # type: ignore[union-attr]
             for i in range(PAYLOADS_PER_SERVICE):
+                if i % 1000 == 0:
+                    _keep_within_reach(statuses, service, counted0 + i - MAX_AHEAD)
                 key, sample = targets[i % len(targets)]
                 # The right encoding, so the payload parser (not the encoding check) is
                 # fuzzed; BLOCK so that no payload is lost on the way and each is counted.
                 zsession.put(key, mutate(rng, encoded[sample]),
                              encoding=encoding_for(type(SAMPLES[sample])),
                              congestion_control=zenoh.CongestionControl.BLOCK)
-                if i % 2000 == 0:
-                    time.sleep(0.01)  # let the callbacks breathe; zenoh would block otherwise
         print(f"flood sent in {time.monotonic() - t0:.1f} s")
         for proc in procs:
             assert proc.proc.poll() is None, proc.log_text()[-3000:]

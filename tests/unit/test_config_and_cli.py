@@ -22,10 +22,10 @@ class _Cfg(BaseModel):
     runtime: RuntimeSettings = RuntimeSettings()
 
 
-def test_that_defaults_are_loopback_peer_without_multicast_on_our_own_port() -> None:
+def test_that_defaults_are_a_loopback_client_without_multicast_on_our_own_port() -> None:
     cfg = load_config(_Cfg, env={})
     z = cfg.runtime.zenoh
-    assert z.mode == "peer" and not z.multicast_scouting
+    assert z.mode == "client" and not z.multicast_scouting and z.listen == ()
     assert z.connect == (f"tcp/127.0.0.1:{DEFAULT_ZENOH_PORT}",) and DEFAULT_ZENOH_PORT != 7447
     assert all("127.0.0.1" in ep for ep in z.listen + z.connect)
     conf = build_zenoh_config(z)
