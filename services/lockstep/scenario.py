@@ -163,6 +163,7 @@ def run_scenario(
     vehicle_params: Px4MulticopterParams | None = None,
     trajectory: trajectories.Trajectory | None = None,
     trajectory_params: dict[str, Any] | None = None,
+    follower_start_ned_m: tuple[float, float, float] | None = None,
 ) -> RunResult:
     """Fly ``scenario`` in lock-step and score it (see the module docstring).
 
@@ -170,6 +171,8 @@ def run_scenario(
     feed-forward), unless ``nominal_config`` is given. ``mode``/``alpha``/``d_min_m`` configure
     the filter node (``filter_overrides`` sets any other ``FilterNodeConfig`` field).
     ``trajectory`` replaces the scenario's (its ``name`` is still used for the start point).
+    ``follower_start_ned_m``: where the follower hovers at the start, in the trajectory's frame
+    (default: the scenario's start point; a distributed run's take-off may end elsewhere).
     Raises ValueError on a bad configuration; a trajectory that cannot be built raises too.
     """
     wall0 = time.perf_counter()
@@ -199,7 +202,12 @@ def run_scenario(
     vehicle_seed = int(ss.generate_state(1)[0])
     # the follower starts at the stand-off when that is beyond the scenarios' 5 m (d_min 6 m)
     start_d = trajectories.start_distance_m(nom_cfg.stand_off_m)
-    start = np.asarray(trajectories.initial_follower_position_ned_m(traj.name, start_d), float)
+    start = np.asarray(
+        follower_start_ned_m
+        if follower_start_ned_m is not None
+        else trajectories.initial_follower_position_ned_m(traj.name, start_d),
+        float,
+    )
     vehicle = MulticopterModel(vehicle_params, initial_position_ned_m=start, seed=vehicle_seed)
     sensing = SensingModel(sens_cfg, seed=seed, vehicle=TARGET)
     delay = DelayLine()

@@ -20,31 +20,19 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
-from mcap.reader import make_reader
 
 from schemas import BridgePhase, ServiceStatus, StateSource, TargetState, VehicleState
 from schemas.keys import Keys
 from tests.px4.sitl import REPO, Px4Sitl, StackRun, run_stack
+from tests.support.recording import read_messages
 
 pytestmark = [pytest.mark.px4, pytest.mark.timeout(420)]
 
 D_MIN_M = 3.0
-
-
-def read_messages(path: Path, models: tuple[type, ...]) -> Iterator[tuple[str, Any]]:
-    """(key, message) of only these schemas, in log-time order: a schema that changed in
-    the shared tree since the recording (another message type) does not stop the check."""
-    by_id = {m.schema_id(): m for m in models}
-    with path.open("rb") as fh:
-        for schema, channel, msg in make_reader(fh).iter_messages(log_time_order=True):
-            model = by_id.get(schema.name) if schema is not None else None
-            if model is not None:
-                yield channel.topic.lstrip("/"), model.model_validate(json.loads(msg.data))
 
 
 def recording_facts(
