@@ -437,10 +437,14 @@ class OffboardStateMachine:
         elif ph is BridgePhase.LANDING:
             if ap.landed_state == LANDED_ON_GROUND and not ap.armed:
                 self._enter(BridgePhase.LANDED, now_mono_s, "landed and disarmed")
+            elif self._in_phase_s(now_mono_s) > c.land_timeout_s:
+                # Before the disarm retries: an autopilot that vanished on the ground (its last
+                # word "on ground, armed") had the bridge asking to disarm for hours, and the run
+                # waiting on it past its own timeout.
+                why = "" if ap_alive else ": autopilot silent"
+                self._enter(BridgePhase.FAILED, now_mono_s, f"landing timed out{why}")
             elif ap.landed_state == LANDED_ON_GROUND and self._in_phase_s(now_mono_s) > 3.0:
                 commands += self._command(DISARM, now_mono_s)
-            elif self._in_phase_s(now_mono_s) > c.land_timeout_s:
-                self._enter(BridgePhase.FAILED, now_mono_s, "landing timed out")
             elif not ap.in_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND):
                 commands += self._command(LAND, now_mono_s)
         elif ph is BridgePhase.FAILED and ap.armed and not ap.in_mode(PX4_MAIN_AUTO):

@@ -222,6 +222,23 @@ def test_that_land_is_requested_and_the_bridge_waits_for_touchdown() -> None:
     assert loop.sm.phase is BridgePhase.LANDED
 
 
+def test_that_a_landing_whose_autopilot_went_silent_on_the_ground_ends_at_the_timeout() -> None:
+    # Seen on a stray run: PX4 gone, its last word "on ground, armed"; the bridge asked to
+    # disarm every 1.5 s for 2.5 hours and the run waited on it past its own timeout.
+    loop = Loop(takeoff_altitude_m=2.0, land_timeout_s=20.0)
+    loop.run_until(BridgePhase.FOLLOW)
+    loop.sm.request_land()
+    loop.step()
+    loop.ap.landed_state, loop.ap.armed = LANDED_ON_GROUND, True
+    t_land = loop.t
+    while loop.sm.phase is BridgePhase.LANDING and loop.t < t_land + 25.0:
+        loop.t += DT  # no heartbeat any more, nothing answers the disarm
+        loop.sm.tick(loop.t, T0_UNIX + loop.t, loop.ap, None, 0.0)
+    assert loop.sm.phase is BridgePhase.FAILED, loop.sm.detail
+    assert "landing timed out: autopilot silent" in loop.sm.detail
+    assert loop.t - t_land == pytest.approx(20.0, abs=0.2)
+
+
 def test_that_offboard_is_not_assumed_from_an_accepted_ack() -> None:
     loop = Loop(mode_switch_timeout_s=2.0)
     loop.run_until(BridgePhase.OFFBOARD_REQUEST)
