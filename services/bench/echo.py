@@ -17,8 +17,7 @@ from collections.abc import Sequence
 import zenoh
 
 from schemas import PayloadError, TrackState, decode, encode, encoding_for
-from services.runtime.config import ZenohSettings
-from services.runtime.service import build_zenoh_config
+from services.runtime.zenoh_config import build_zenoh_config, loopback_peer
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -28,7 +27,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    settings = ZenohSettings(mode="peer", listen=("tcp/127.0.0.1:0",), connect=(args.connect,))
+    settings = loopback_peer(args.connect)
     enc = encoding_for(TrackState)
     with zenoh.open(build_zenoh_config(settings)) as session:
         pub_raw = session.declare_publisher(f"{args.base}/pong/raw")

@@ -20,7 +20,7 @@ DATAFLOW = ServiceDataflow(
     outputs=(
         Port(
             TAKEOFF_REQUEST,
-            "each tick while taking off",
+            "setpoint rate (20 Hz) while taking off",
             "signed; the climb the filter must clear before it flies",
         ),
         Port(TELEMETRY, "each LOCAL_POSITION_NED the autopilot streams", "boot clock mapped"),

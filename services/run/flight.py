@@ -47,8 +47,7 @@ from services.run.recorder import McapRecorder
 from services.run.scoring import analyse
 from services.runtime.args import _Parser
 from services.runtime.auth import CommandSigner, load_key, write_key
-from services.runtime.config import ZenohSettings
-from services.runtime.service import build_zenoh_config
+from services.runtime.zenoh_config import build_zenoh_config, loopback_peer
 from services.view.core import ViewConfig
 
 # How long after the trajectory ends the follower keeps being scored (it settles behind it).
@@ -123,9 +122,7 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     # The run's own session (recorder, live view, faults) is a peer: it opens before the router
     # is up and waits for it; the services are the router's clients, so it reaches them there.
-    session = zenoh.open(build_zenoh_config(ZenohSettings(
-        mode="peer", listen=("tcp/127.0.0.1:0",), connect=(f"tcp/127.0.0.1:{zenoh_port}",)
-    )))
+    session = zenoh.open(build_zenoh_config(loopback_peer(f"tcp/127.0.0.1:{zenoh_port}")))
     recorder = None
     subs: list[Any] = []
     scheduler = FaultScheduler(FaultContext(session, keys, [], launcher.signal), [])

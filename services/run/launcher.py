@@ -29,8 +29,8 @@ import yaml
 import zenoh
 
 from schemas.keys import Keys
-from services.runtime.config import ConfigError, ZenohSettings
-from services.runtime.service import build_zenoh_config
+from services.runtime.config import ConfigError
+from services.runtime.zenoh_config import build_zenoh_config, loopback_peer
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_COMPOSE = REPO / "deploy" / "compose.yaml"
@@ -278,9 +278,7 @@ class Launcher:
     def start(self) -> None:
         """Start every service in dependency order, each once its dependencies are alive."""
         # A peer: it must open before the router it is about to start (a client could not).
-        self._session = zenoh.open(build_zenoh_config(ZenohSettings(
-            mode="peer", listen=("tcp/127.0.0.1:0",), connect=(self.endpoint,)
-        )))
+        self._session = zenoh.open(build_zenoh_config(loopback_peer(self.endpoint)))
         self._alive_sub = self._session.liveliness().declare_subscriber(
             self.keys.alive("*", "*"), self._on_alive, history=True
         )

@@ -28,6 +28,13 @@ def build_zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     return conf
 
 
+def loopback_peer(connect: str) -> ZenohSettings:
+    """A peer on loopback (a random port) meeting others at ``connect``: for sessions that must
+    open before the router they start (the run's recorder, the launcher) and the bench's raw
+    hops; services are the router's clients."""
+    return ZenohSettings(mode="peer", listen=("tcp/127.0.0.1:0",), connect=(connect,))
+
+
 # How long a client waits for its router at start (a launcher may start both at once).
 ROUTER_WAIT_S = 30.0
 

@@ -151,7 +151,6 @@ class TakeoffClearance:
         self._lock = threading.Lock()
         self._latest: VelocityCommand | None = None
         self._seq = 0
-        self.answered = 0
         self._pub = session.declare_publisher(keys.cmd_safe(follower),
                                               encoding=encoding_for(SafeCommand))
         self._sub = session.declare_subscriber(keys.cmd_takeoff(follower), self._on)
@@ -186,7 +185,6 @@ class TakeoffClearance:
         payload = encode(cmd)
         tag = self._signer.tag(SafeCommand.schema_id(), payload) if self._signer else None
         self._pub.put(payload, attachment=tag)
-        self.answered += 1
 
     def close(self) -> None:
         self._sub.undeclare()
