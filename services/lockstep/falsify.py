@@ -174,9 +174,11 @@ class EvalSpec:
     bounds: Bounds
 
 
-def fly(spec: EvalSpec, **track: Any) -> Any:
+def fly(spec: EvalSpec, *, replay_check: bool = False, **track: Any) -> Any:
     """The lock-step flight of one track (``trajectory=`` or ``trajectory_params=``) and its
-    stop, as ``spec`` configures it: every evaluation, rerun and replay goes through here."""
+    stop, as ``spec`` configures it: every evaluation, rerun and replay goes through here.
+    The search scores distance only, so it skips the command replay check (a fifth of a
+    run's cost); the worst track's rerun checks its commands too."""
     from services.lockstep.scenario import run_scenario  # lazy: worker start-up stays light
 
     return run_scenario(
@@ -186,6 +188,7 @@ def fly(spec: EvalSpec, **track: Any) -> Any:
         seed=spec.seed,
         d_min_m=spec.d_min_m,
         duration_s=spec.duration_s + STOP_S,  # the flight and its stop
+        replay_check=replay_check,
         **track,
     )
 
@@ -348,8 +351,11 @@ def _write_outputs(out: Path, spec: EvalSpec, result: dict[str, Any], wall_s: fl
     if theta is not None:
         traj = build_track(theta, spec.bounds, duration_s=spec.duration_s)
         _write_track(out / "worst_track.csv", theta, spec)
-        r = fly(spec, trajectory=traj)
+        r = fly(spec, trajectory=traj, replay_check=True)
         summary["worst_rerun_min_distance_m"] = float(r.metrics["min_distance"])
+        summary["worst_rerun_barrier_row_violation_max_mps"] = float(
+            r.metrics["barrier_row_violation_max_mps"]
+        )
         # What `--track worst_track.csv` flies: the replay reader resamples and smooths the
         # recording (a spline), so it is close to, not identical with, the searched track.
         replayed = fly(spec, trajectory_params={"path": str(out / "worst_track.csv")})

@@ -164,6 +164,7 @@ def run_scenario(
     trajectory: trajectories.Trajectory | None = None,
     trajectory_params: dict[str, Any] | None = None,
     follower_start_ned_m: tuple[float, float, float] | None = None,
+    replay_check: bool = True,
 ) -> RunResult:
     """Fly ``scenario`` in lock-step and score it (see the module docstring).
 
@@ -173,6 +174,9 @@ def run_scenario(
     ``trajectory`` replaces the scenario's (its ``name`` is still used for the start point).
     ``follower_start_ned_m``: where the follower hovers at the start, in the trajectory's frame
     (default: the scenario's start point; a distributed run's take-off may end elsewhere).
+    ``replay_check``: in robust mode, replay every command through a second core to check it
+    against the barrier (``barrier_row_violation_max_mps``); it costs about a fifth of a run,
+    so the searches that score only distances (falsifier, Monte Carlo) turn it off (then NaN).
     Raises ValueError on a bad configuration; a trajectory that cannot be built raises too.
     """
     wall0 = time.perf_counter()
@@ -377,7 +381,8 @@ def run_scenario(
             # the robust condition, replayed on the inputs from the first tick (CommandReplay)
             replay_v = None
             if (
-                node_cfg.mode is FilterMode.ROBUST
+                replay_check
+                and node_cfg.mode is FilterMode.ROBUST
                 and track is not None
                 and telemetry is not None
                 and computed_by_core(out.solver_status)

@@ -125,6 +125,11 @@ def _parser() -> argparse.ArgumentParser:
         help="3d: seeded 3-D erratic targets from above and below (default); level: --scenario",
     )
     mc.add_argument("--target-duration", type=float, default=12.0, help="3d target track (s)")
+    mc.add_argument(
+        "--replay-check",
+        action="store_true",
+        help="robust: also replay every command through a second core (row check; ~+25%% time)",
+    )
     return p
 
 

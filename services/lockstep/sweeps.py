@@ -335,6 +335,7 @@ def _montecarlo_job(args: argparse.Namespace, seed: int, source: str, mode: str)
         scenario = "replay"
         kw["trajectory"] = random_track(seed, duration_s=args.target_duration)
         kw.setdefault("duration_s", args.target_duration + 3.0)  # flight + its stop
+    kw["replay_check"] = args.replay_check
     return Job(f"seed{seed}-{source}-{mode}", scenario, kw)
 
 

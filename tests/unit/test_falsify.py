@@ -90,3 +90,16 @@ def test_that_the_cli_writes_track_plots_and_summary(tmp_path: Path) -> None:
     assert again == 0
     summary2 = json.loads((tmp_path / "g" / "falsify.json").read_text())
     assert summary2["worst_theta"] == summary["worst_theta"]  # seeded
+
+
+@pytest.mark.montecarlo
+def test_that_skipping_the_replay_check_changes_nothing_but_the_row_figure() -> None:
+    # The searches turn the robust command replay off for speed: the flight must not change.
+    spec = falsify.EvalSpec("robust", "mocap", 3.0, 4.0, 0, BOUNDS)
+    traj = falsify.build_track(falsify.dive_prior(), BOUNDS, duration_s=spec.duration_s)
+    checked = falsify.fly(spec, trajectory=traj, replay_check=True)
+    fast = falsify.fly(spec, trajectory=traj)
+    assert fast.metrics["min_distance"] == checked.metrics["min_distance"]
+    assert np.array_equal(fast.filter_u_safe_ned_mps, checked.filter_u_safe_ned_mps)
+    assert np.isfinite(checked.metrics["barrier_row_violation_max_mps"])
+    assert np.isnan(fast.metrics["barrier_row_violation_max_mps"])
