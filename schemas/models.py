@@ -327,6 +327,13 @@ class FilterParameters(BaseModel):
         default=(), max_length=16,
         description="the PX4 parameters the limits above were read from (empty: configured)",
     )
+    tick_s: PositiveFloat | None = Field(
+        default=None,
+        description="the filter's period (1/rate); the robust core replays one command per tick",
+    )
+    dead_time_s: PositiveFloat | None = Field(
+        default=None, description="command-to-vehicle dead time the robust core plans with"
+    )
 
 
 class SafeCommand(Message):

@@ -123,9 +123,6 @@ class FilterConfig(BaseModel):
     backup_accel_err_mps2: NonNegative = Field(
         3.0, le=50.0, description="unmodelled acceleration the backup plan's error ball covers"
     )
-    tick_s: Positive = Field(
-        0.02, le=1.0, description="filter period: the core replays its last commands per tick"
-    )
     hold_s: Positive = Field(
         0.07, le=1.0, description="longest one command acts: tick + 20 Hz bridge hold (s)"
     )
@@ -175,6 +172,23 @@ class FilterConfig(BaseModel):
                     f"geofence_ned_m needs min < max per axis, got {self.geofence_ned_m}"
                 )
         return self
+
+    @model_validator(mode="after")
+    def _hold_covers_a_tick(self) -> FilterConfig:
+        # A command flies at least until the next one: a hold shorter than the period would
+        # plan with a command replaced sooner than it really is.
+        if self.hold_s < self.tick_s - 1e-12:
+            raise ValueError(
+                f"hold_s {self.hold_s} s is shorter than the filter period 1/rate_hz "
+                f"{self.tick_s:.4g} s: a command acts until the next one"
+            )
+        return self
+
+    @property
+    def tick_s(self) -> float:
+        """The filter's period. The robust core replays its last commands one per tick, so
+        its period is the node's, never a second setting that could disagree with it."""
+        return 1.0 / self.rate_hz
 
     @property
     def effective_track_deadline_s(self) -> float:

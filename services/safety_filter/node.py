@@ -189,6 +189,8 @@ class FilterNode:
             v_z_up_max_mps=c.v_z_up_max_mps,
             v_z_dn_max_mps=c.v_z_dn_max_mps,
             limits_from_autopilot=self.limits_from_autopilot,
+            tick_s=c.tick_s,
+            dead_time_s=c.dead_time_s,
         )
 
     def follow_autopilot(self, values: Mapping[str, float]) -> dict[str, str]:

@@ -172,3 +172,17 @@ def test_that_a_safe_command_refuses_an_unknown_mode() -> None:
             desired_velocity_ned_mps=(0, 0, 0), filter_mode="robustish", status="unchanged",
             h_m=1.0, solver_status="ok", solve_time_us=0.0, input_stamp=1.0,
         )
+
+
+def test_that_the_robust_cores_period_is_the_filters_rate_and_is_reported() -> None:
+    # The robust core replays its last commands one per tick through the dead time: a period
+    # set apart from the rate would replay 15 commands as 0.3 s when at 100 Hz they are 0.15 s.
+    argv = ["--rate", "100"]
+    cfg = build_config(argv, env={}).filter
+    assert cfg.tick_s == pytest.approx(0.01) and cfg.dead_time_ticks == 30
+    params = FilterNode(cfg).parameters()
+    assert params.tick_s == pytest.approx(0.01) and params.dead_time_s == cfg.dead_time_s
+    assert FilterConfig().dead_time_ticks == 15  # 50 Hz, 0.3 s
+    with pytest.raises(ValueError, match="shorter than the filter period"):
+        FilterConfig(rate_hz=10.0)  # a 0.07 s hold cannot cover a 0.1 s period
+    assert FilterConfig(rate_hz=10.0, hold_s=0.15).tick_s == pytest.approx(0.1)
