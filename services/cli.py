@@ -42,6 +42,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "services.lockstep.falsify:main",
         "CMA-ES adversary: the target track that brings the follower closest",
     ),
+    "consistency": (
+        "services.evaluation.consistency:main",
+        "NEES of the tracker's covariance against the truth, per source",
+    ),
     "keys": ("services.tools_cli:keys_main", "make a command-signing key for a deployment"),
     "fault": ("services.run.faults:fault_main", "inject a fault into a running stack"),
     "bench": ("services.bench.cli:main", "benchmarks: qp, codec, hop, e2e, scale, lockstep"),

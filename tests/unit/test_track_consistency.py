@@ -1,0 +1,91 @@
+"""The track's covariance against the truth (NEES over seeds, services.evaluation.consistency):
+the method tells a true covariance from a false one, and each source's track is not
+over-confident where the safety filter's margins rest on it. Measured figures: docs/robust-cbf.md."""
+
+from __future__ import annotations
+
+import functools
+import json
+from pathlib import Path
+
+import pytest
+
+from services.evaluation.consistency import (
+    THREE_D,
+    ConsistencyResult,
+    chi2_band,
+    main,
+    track_consistency,
+)
+from services.tracker.kalman_model import TrackerConfig
+
+SEEDS = range(30)
+
+
+@functools.cache
+def _figures(source: str) -> ConsistencyResult:
+    """One run per source, shared by the position and the velocity test."""
+    return track_consistency(source, scenario=THREE_D, seeds=SEEDS, duration_s=12.0)
+
+
+@pytest.mark.fast
+def test_that_the_chi2_band_matches_the_tables() -> None:
+    # χ²(60) 2.5 % and 97.5 % quantiles: 40.482, 83.298 (any χ² table)
+    lo, hi = chi2_band(60)
+    assert lo == pytest.approx(40.482, rel=2e-3) and hi == pytest.approx(83.298, rel=2e-3)
+
+
+@pytest.mark.montecarlo
+def test_that_a_tracker_told_the_target_barely_accelerates_is_found_over_confident() -> None:
+    # q 400× too small for targets that turn at 3.5 m/s²: the covariance shrinks, the error not.
+    r = track_consistency(
+        "mocap",
+        scenario=THREE_D,
+        seeds=range(10),
+        duration_s=8.0,
+        tracker_config=TrackerConfig(initial_source="mocap", accel_psd_m2ps3=0.01),
+    )
+    vel = r.blocks["velocity"]
+    assert vel.mean_nees_per_dof > 3.0 * vel.band_per_dof[1], vel
+
+
+@pytest.mark.montecarlo
+@pytest.mark.parametrize("source", ["mocap", "uips", "gps"])
+def test_that_the_velocity_covariance_is_not_over_confident(source: str) -> None:
+    # The barrier's velocity margin is k_sigma_vel σ_v: it must not rest on too small a σ_v.
+    vel = _figures(source).blocks["velocity"]
+    assert vel.mean_nees_per_dof <= vel.band_per_dof[1], vel
+
+
+@pytest.mark.montecarlo
+@pytest.mark.parametrize(
+    "source",
+    [
+        "mocap",
+        "uips",
+        pytest.param(
+            "gps",
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="the tracker fuses GPS's slowly varying bias as white noise, so its "
+                "position covariance shrinks below the bias (NEES/dof ≈ 1.5): docs/robust-cbf.md",
+            ),
+        ),
+    ],
+)
+def test_that_the_position_covariance_is_not_over_confident(source: str) -> None:
+    pos = _figures(source).blocks["position"]
+    assert pos.mean_nees_per_dof <= pos.band_per_dof[1], pos
+
+
+@pytest.mark.montecarlo
+def test_that_the_cli_prints_the_table_and_writes_json(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["--sources", "uips", "--seeds", "3", "--duration", "5", "--out", str(tmp_path)]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "| uips | velocity |" in out
+    (doc,) = json.loads((tmp_path / "consistency.json").read_text())
+    assert doc["source"] == "uips" and doc["seeds"] == 3
+    assert main(["--scenario", "nope", "--seeds", "3"]) == 2
