@@ -214,6 +214,8 @@ def evaluate(spec: EvalSpec, theta: Sequence[float]) -> dict[str, Any]:
         "filter_status_counts",
         "target_observed",
         "sim_per_cpu",
+        "closeness",
+        "smoothness",
     )
     return {"objective": float(m["min_distance"]), "metrics": {k: m.get(k) for k in keep}}
 

@@ -42,6 +42,7 @@ from schemas.models import (
 )
 from schemas.models import as_vec3 as _v3  # the one 3-vector helper
 from services.evaluation.bounds import TargetBounds, check_target_bounds
+from services.evaluation.closeness import closeness_metrics, smoothness_metrics
 from services.evaluation.metrics import (
     barrier_row_violation,
     distance_metrics,
@@ -441,6 +442,19 @@ def run_scenario(
     active = float(np.mean(statuses != FilterStatus.UNCHANGED.value)) if len(statuses) else 0.0
     status_counts = {s: int(np.sum(statuses == s)) for s in sorted(set(f_status))}
     resp = np.asarray(b_resp, dtype=float)
+    # How close and how smooth, scored as the distributed run scores them (same functions).
+    metrics["closeness"] = closeness_metrics(
+        series.t_s, series.distance_m, nom_cfg.stand_off_m, d_min_m
+    )
+    metrics["smoothness"] = smoothness_metrics(
+        rec_t,
+        rec_vf,
+        rec_pf,
+        rec_pt,
+        np.asarray(f_t),
+        np.asarray(f_u, dtype=float).reshape(-1, 3),
+        statuses != FilterStatus.UNCHANGED.value,
+    )
     wall_s = time.perf_counter() - wall0
     cpu_s = time.process_time() - cpu0
     sim_s = t_end

@@ -68,10 +68,48 @@ def _speed_line(
 
 
 def _metric(r: JobResult, key: str) -> float:
+    """A run's metric by name; a dotted name reaches into a nested one
+    (``smoothness.safe_cmd_jump_mps.p99``). NaN when the run failed or lacks it."""
     if r.metrics is None or r.error is not None:
         return math.nan
-    v = r.metrics.get(key)
+    v: Any = r.metrics
+    for part in key.split("."):
+        v = v.get(part) if isinstance(v, dict) else None
     return float(v) if isinstance(v, int | float) else math.nan
+
+
+def _nanmean(x: np.ndarray) -> float:
+    return float(np.nanmean(x)) if np.any(np.isfinite(x)) else math.nan
+
+
+def _nanmedian(x: np.ndarray) -> float:
+    return float(np.nanmedian(x)) if np.any(np.isfinite(x)) else math.nan
+
+
+_CLOSENESS_COLUMNS = (
+    ("λ − d_min mean (m)", "closeness.margin_over_d_min_m"),
+    ("stand-off error mean (m)", "closeness.standoff_error_m.mean"),
+    ("stand-off error rms (m)", "closeness.standoff_error_m.rms"),
+    ("vz std (m/s)", "smoothness.vertical_speed_std_mps"),
+    ("altitude excursion (m)", "smoothness.altitude_excursion_m"),
+    ("cmd jump p50 (m/s)", "smoothness.safe_cmd_jump_mps.p50"),
+    ("cmd jump p99 (m/s)", "smoothness.safe_cmd_jump_mps.p99"),
+    ("filter active (s)", "smoothness.filter_active_s"),
+)
+
+
+def closeness_section(
+    results: Sequence[JobResult],
+) -> tuple[str, list[str], list[list[str]]]:
+    """Every run's closeness and smoothness (services/evaluation/closeness.py), one row each."""
+    from services.lockstep import tables
+
+    headers = ["run", *(h for h, _ in _CLOSENESS_COLUMNS)]
+    rows = [
+        [r.label, *(tables.fmt(_metric(r, key)) for _, key in _CLOSENESS_COLUMNS)]
+        for r in results
+    ]
+    return ("Closeness and smoothness", headers, rows)
 
 
 def _common_kwargs(args: argparse.Namespace) -> dict[str, Any]:
@@ -196,7 +234,7 @@ def sweep_alpha(args: argparse.Namespace) -> int:
         wall_s,
         payload,
         "Mean distance vs α (paper Table I)",
-        [("Table I", headers, rows)],
+        [("Table I", headers, rows), closeness_section(results)],
         notes,
         images,
     )
@@ -272,7 +310,7 @@ def sweep_latency(args: argparse.Namespace) -> int:
         wall_s,
         payload,
         "Response time and mean distance per localisation source (paper Table II)",
-        [("Table II", headers, rows)],
+        [("Table II", headers, rows), closeness_section(results)],
         notes,
         images,
     )
@@ -297,6 +335,9 @@ def summarise_montecarlo(results: Sequence[JobResult], d_min_m: float) -> dict[s
         close = np.array([_metric(r, "tracking_closeness_m") for r in scored])
         viol = np.array([_metric(r, "violation_time_s") for r in scored])
         resp = np.array([_metric(r, "response_time_s") for r in scored])
+        margin = np.array([_metric(r, "closeness.margin_over_d_min_m") for r in scored])
+        vz_std = np.array([_metric(r, "smoothness.vertical_speed_std_mps") for r in scored])
+        jump99 = np.array([_metric(r, "smoothness.safe_cmd_jump_mps.p99") for r in scored])
         n = len(scored)
         summary[key] = {
             "runs": len(rs),
@@ -312,6 +353,11 @@ def summarise_montecarlo(results: Sequence[JobResult], d_min_m: float) -> dict[s
             "tracking_closeness_m": float(close.mean()) if n else math.nan,
             "violation_time_s_mean": float(viol.mean()) if n else math.nan,
             "response_time_s": float(np.nanmean(resp)) if n else math.nan,
+            # closeness and smoothness (issue 14): means over the runs, and the median run's
+            # tick-to-tick command jump p99
+            "margin_over_d_min_m": _nanmean(margin),
+            "vertical_speed_std_mps": _nanmean(vz_std),
+            "safe_cmd_jump_p99_mps_median": _nanmedian(jump99),
             "min_distances": mins.tolist(),
         }
     return summary
@@ -364,6 +410,9 @@ def sweep_montecarlo(args: argparse.Namespace) -> int:
         "λ_mean − d_follow (m)",
         "t(λ<d) mean (s)",
         "response (s)",
+        "λ − d_min mean (m)",
+        "vz std (m/s)",
+        "cmd jump p99 (m/s)",
     ]
     rows = [
         [
@@ -378,6 +427,9 @@ def sweep_montecarlo(args: argparse.Namespace) -> int:
             tables.fmt(s["tracking_closeness_m"]),
             tables.fmt(s["violation_time_s_mean"]),
             tables.fmt(s["response_time_s"], 4),
+            tables.fmt(s["margin_over_d_min_m"]),
+            tables.fmt(s["vertical_speed_std_mps"]),
+            tables.fmt(s["safe_cmd_jump_p99_mps_median"]),
         ]
         for key, s in summary.items()
     ]

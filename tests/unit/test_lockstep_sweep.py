@@ -61,6 +61,14 @@ def test_that_series_and_metrics_are_consistent() -> None:
     assert m["target_observed"]["accel_mps2"] == pytest.approx(stated, rel=1e-2)
     # The filter's output satisfies its own barrier row on the inputs it saw.
     assert m["barrier_row_violation_max_mps"] <= 1e-6
+    # Closeness and smoothness, scored by the functions the distributed run uses.
+    close, smooth = m["closeness"], m["smoothness"]
+    assert close["margin_over_d_min_m"] == pytest.approx(m["mean_distance"] - 3.0, abs=0.05)
+    assert close["standoff_error_m"]["rms"] >= abs(close["standoff_error_m"]["mean"])
+    vz = r.follower_velocity_ned_mps[:, 2]
+    assert smooth["vertical_speed_std_mps"] == pytest.approx(float(np.std(vz)))
+    jumps = np.linalg.norm(np.diff(r.filter_u_safe_ned_mps, axis=0), axis=1)
+    assert smooth["safe_cmd_jump_mps"]["max"] == pytest.approx(float(jumps.max()))
 
 
 def test_that_response_time_grows_with_the_source_latency() -> None:
@@ -153,6 +161,8 @@ def test_that_sweep_latency_writes_its_table_and_plots(tmp_path: Path) -> None:
     assert rows["gps"][2] == "0.1090" and rows["mocap"][2] == "0.0156"
     resp = {r["config"]["source"]: r["metrics"]["response_time_s"] for r in data["runs"]}
     assert resp["gps"] > resp["mocap"]
+    md = (out / "latency.md").read_text()
+    assert "## Closeness and smoothness" in md and "| gps-paper |" in md
 
 
 def test_that_sweep_montecarlo_runs_in_two_processes(tmp_path: Path) -> None:
@@ -166,6 +176,8 @@ def test_that_sweep_montecarlo_runs_in_two_processes(tmp_path: Path) -> None:
     assert set(summary) == {"aware/mocap"}
     assert summary["aware/mocap"]["scored"] + summary["aware/mocap"]["target_out_of_bounds"] == 4
     assert 0.0 <= summary["aware/mocap"]["violation_rate"] <= 1.0
+    assert summary["aware/mocap"]["vertical_speed_std_mps"] >= 0.0
+    assert summary["aware/mocap"]["safe_cmd_jump_p99_mps_median"] > 0.0
     # Deterministic across process pools: the same seeds give the same per-run metrics.
     out1 = tmp_path / "mc1"
     argv1 = [*argv[:-1], str(out1), "--workers", "1"]
