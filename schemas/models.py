@@ -327,9 +327,9 @@ class FilterParameters(BaseModel):
         default=(), max_length=16,
         description="the PX4 parameters the limits above were read from (empty: configured)",
     )
-    tick_s: PositiveFloat | None = Field(
+    rate_hz: PositiveFloat | None = Field(
         default=None,
-        description="the filter's period (1/rate); the robust core replays one command per tick",
+        description="the filter's tick rate; the robust core replays one command per tick",
     )
     dead_time_s: PositiveFloat | None = Field(
         default=None, description="command-to-vehicle dead time the robust core plans with"

@@ -25,22 +25,24 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from schemas.models import LocalisationSource
 from services.localisation.sensing import DelayLine, SensingConfig, SensingModel, default_config
 from services.localisation.service import to_pose
+from services.lockstep.falsify import TargetFamily
 from services.sim import trajectories
 from services.tracker.core import TrackerCore, TrackerServiceConfig
 from services.tracker.kalman_model import TrackerConfig
 
-THREE_D = "3d"  # scenario name of the seeded 3-D erratic family (services.lockstep.falsify)
 _FOLLOWER = "follower"
 _TARGET = "target"
 _Z_975 = 1.959963984540054  # standard normal 97.5 % quantile
 
 
 def chi2_band(dof_total: int) -> tuple[float, float]:
-    """Two-sided 95 % band of χ²(dof_total), by Wilson–Hilferty (relative error < 1e-3 for
-    dof_total ≥ 30, which every use here exceeds)."""
+    """Two-sided 95 % band of χ²(dof_total), by Wilson–Hilferty (relative error below 0.3 %
+    from 30 degrees of freedom on, ~1 % at 10: the CLI asks for at least 10 seeds)."""
     k = float(dof_total)
     c = 2.0 / (9.0 * k)
     return k * (1.0 - c - _Z_975 * math.sqrt(c)) ** 3, k * (1.0 - c + _Z_975 * math.sqrt(c)) ** 3
@@ -51,13 +53,40 @@ _BLOCKS = {"position": slice(0, 3), "velocity": slice(3, 6), "state": slice(0, 6
 
 @dataclass(frozen=True)
 class NeesFigures:
-    """One block's consistency over the seeds."""
+    """One block's consistency over the seeds. ``band_per_dof`` is the 95 % band of one output
+    time's seed mean; ``mean_nees_per_dof`` averages that seed mean over the times."""
 
     dof: int
     mean_nees_per_dof: float
     inside_band: float  # share of output times whose seed-mean NEES is inside the 95 % band
     band_per_dof: tuple[float, float]
-    rms_error: float  # m or m/s, over seeds and times
+    rms_error_norm: float  # rms |e| over seeds and times: m (position), m/s (velocity), mixed
+
+
+class ConsistencyConfig(BaseModel):
+    """What one consistency check flies (the only copy of its defaults; the CLI's too)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    scenario: str = Field(
+        default=TargetFamily.THREE_D.value,
+        min_length=1,
+        description="a built-in trajectory, or 3d (the Monte Carlo's family)",
+    )
+    seeds: int = Field(default=50, ge=10, le=100_000, description="seeds 0..N-1")
+    duration_s: float = Field(default=12.0, gt=0.0, le=3600.0, description="per seed (s)")
+    output_rate_hz: float = Field(default=50.0, gt=0.0, le=1000.0, description="track outputs")
+    settle_s: float = Field(
+        default=3.0, ge=0.0, description="outputs before this are dropped (initialisation)"
+    )
+
+    @model_validator(mode="after")
+    def _scores_something(self) -> ConsistencyConfig:
+        if self.duration_s <= self.settle_s:
+            raise ValueError(
+                f"duration_s {self.duration_s} s must exceed settle_s {self.settle_s} s"
+            )
+        return self
 
 
 @dataclass(frozen=True)
@@ -79,7 +108,7 @@ def _one_seed(
     settle_s: float,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per output time: the normalised squared errors per block (T, 3) and the errors (T, 6)."""
-    if scenario == THREE_D:  # the Monte Carlo's and the falsifier's family
+    if scenario == TargetFamily.THREE_D:  # the Monte Carlo's and the falsifier's family
         from services.lockstep.falsify import random_track
 
         traj = random_track(seed, duration_s=duration_s)
@@ -124,24 +153,20 @@ def _one_seed(
 
 
 def track_consistency(
-    source: str,
+    source: LocalisationSource,
+    config: ConsistencyConfig | None = None,
     *,
-    scenario: str = "erratic",
-    seeds: Sequence[int] = tuple(range(50)),
-    duration_s: float = 20.0,
-    output_rate_hz: float = 50.0,
-    settle_s: float = 3.0,
     sensing_config: SensingConfig | None = None,
     tracker_config: TrackerConfig | None = None,
 ) -> ConsistencyResult:
-    """NEES of ``source``'s track over ``seeds`` (see the module docstring). ``scenario``: a
-    built-in trajectory, or ``"3d"`` for the seeded 3-D erratic family of the Monte Carlo."""
-    if not seeds:
-        raise ValueError("need at least one seed")
-    s_cfg = sensing_config or default_config(source)  # type: ignore[arg-type]
+    """NEES of ``source``'s track over the configured seeds (see the module docstring)."""
+    cfg = config or ConsistencyConfig()
+    s_cfg = sensing_config or default_config(LocalisationSource(source))
     t_cfg = tracker_config or TrackerConfig(initial_source=s_cfg.source)
+    scenario, settle_s, seeds = cfg.scenario, cfg.settle_s, range(cfg.seeds)
     runs = [
-        _one_seed(s_cfg, t_cfg, scenario, s, duration_s, output_rate_hz, settle_s) for s in seeds
+        _one_seed(s_cfg, t_cfg, scenario, s, cfg.duration_s, cfg.output_rate_hz, settle_s)
+        for s in seeds
     ]
     nees = np.stack([r[0] for r in runs])  # (N, T, 3)
     errs = np.stack([r[1] for r in runs])  # (N, T, 6)
@@ -159,7 +184,7 @@ def track_consistency(
             mean_nees_per_dof=float(mean_t.mean() / dof),
             inside_band=float(np.mean((mean_t >= lo) & (mean_t <= hi))),
             band_per_dof=(float(lo / dof), float(hi / dof)),
-            rms_error=float(np.sqrt(np.mean(errs[:, valid, sl] ** 2) * dof)),
+            rms_error_norm=float(np.sqrt(np.mean(errs[:, valid, sl] ** 2) * dof)),
         )
     return ConsistencyResult(s_cfg.source, scenario, n, int(valid.sum()), blocks)
 
@@ -183,14 +208,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         type=lambda s: [LocalisationSource(x) for x in s.split(",")],
         default=list(LocalisationSource),
     )
-    p.add_argument("--scenario", default=THREE_D, help="a built-in trajectory, or 3d (default)")
-    p.add_argument("--seeds", type=int, default=50)
-    p.add_argument("--duration", type=float, default=12.0, help="per seed (s)")
+    defaults = ConsistencyConfig()
+    p.add_argument("--scenario", default=defaults.scenario, help="a built-in trajectory, or 3d")
+    p.add_argument("--seeds", type=int, default=defaults.seeds, help="at least 10")
+    p.add_argument("--duration", type=float, default=defaults.duration_s, help="per seed (s)")
     p.add_argument("--accel-psd", type=float, default=None, help="tracker q (m²/s³) to try")
     p.add_argument("--out", type=Path, default=None, help="write consistency.json here")
     args = p.parse_args(list(sys.argv[1:] if argv is None else argv))
-    if args.seeds < 2:
-        p.error("--seeds must be at least 2")
+    try:
+        cfg = ConsistencyConfig(
+            scenario=args.scenario, seeds=args.seeds, duration_s=args.duration
+        )
+    except ValueError as exc:
+        p.error(str(exc))
     results = []
     print("| source | block | NEES/dof (1 = true) | inside 95 % band | band | rms error |")
     print("|---|---|---|---|---|---|")
@@ -201,13 +231,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             else TrackerConfig(initial_source=src, accel_psd_m2ps3=args.accel_psd)
         )
         try:
-            r = track_consistency(
-                src,
-                scenario=args.scenario,
-                seeds=range(args.seeds),
-                duration_s=args.duration,
-                tracker_config=t_cfg,
-            )
+            r = track_consistency(src, cfg, tracker_config=t_cfg)
         except ValueError as exc:
             print(f"safefollow consistency: {exc}", file=sys.stderr)
             return 2
@@ -216,7 +240,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             lo, hi = b.band_per_dof
             print(
                 f"| {src} | {name} | {b.mean_nees_per_dof:.2f} | {b.inside_band:.2f} "
-                f"| {lo:.2f}–{hi:.2f} | {b.rms_error:.3f} |"
+                f"| {lo:.2f}–{hi:.2f} | {b.rms_error_norm:.3f} |"
             )
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)

@@ -33,6 +33,7 @@ import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +55,13 @@ KNOTS = 6
 DIM = 3 + 4 * KNOTS  # start (range, azimuth, elevation) + per knot (velocity 3-D, lead)
 FAIL_PENALTY_M = 100.0  # objective of a candidate that broke its bounds or failed
 STOP_S = 3.0  # after its duration every track brakes to rest within this (s)
+
+
+class TargetFamily(StrEnum):
+    """Which targets a Monte Carlo (or a consistency check) draws."""
+
+    THREE_D = "3d"  # seeded tracks of this module's family: any direction, dives, orbits
+    LEVEL = "level"  # a built-in scenario (erratic: the 5-15 m band)
 
 
 @dataclass(frozen=True)

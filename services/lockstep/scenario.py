@@ -177,7 +177,7 @@ def run_scenario(
     (default: the scenario's start point; a distributed run's take-off may end elsewhere).
     ``replay_check``: in robust mode, replay every command through a second core to check it
     against the barrier (``barrier_row_violation_max_mps``); it costs about a fifth of a run,
-    so the searches that score only distances (falsifier, Monte Carlo) turn it off (then NaN).
+    so the searches that do not read that figure (falsifier, Monte Carlo) turn it off (NaN).
     Raises ValueError on a bad configuration; a trajectory that cannot be built raises too.
     """
     wall0 = time.perf_counter()

@@ -22,6 +22,7 @@ from pathlib import Path
 
 # run_scenario and PipelineTiming are re-exported: the refactor identity check imports them here.
 from schemas.models import LocalisationSource, NominalLaw
+from services.lockstep.falsify import TargetFamily
 from services.lockstep.pool import SchedulerUnreachableError, scheduler_address
 from services.lockstep.scenario import PipelineTiming, run_scenario
 from services.lockstep.sweeps import PAPER_TABLE_I_M, sweep_alpha, sweep_latency, sweep_montecarlo
@@ -120,8 +121,9 @@ def _parser() -> argparse.ArgumentParser:
     mc.add_argument("--alpha", type=float, default=1.0)
     mc.add_argument(
         "--targets",
-        choices=("3d", "level"),
-        default="3d",
+        type=TargetFamily,
+        choices=tuple(TargetFamily),
+        default=TargetFamily.THREE_D,
         help="3d: seeded 3-D erratic targets from above and below (default); level: --scenario",
     )
     mc.add_argument("--target-duration", type=float, default=12.0, help="3d target track (s)")

@@ -21,6 +21,7 @@ import numpy as np
 
 from services.evaluation.metrics import summarise
 from services.localisation.sensing import default_config
+from services.lockstep.falsify import TargetFamily
 from services.lockstep.pool import Job, JobResult, run_jobs
 from services.tracker.nominal import NominalConfig
 
@@ -375,7 +376,7 @@ def _montecarlo_job(args: argparse.Namespace, seed: int, source: str, mode: str)
         "seed": seed,
     }
     scenario = args.scenario
-    if args.targets == "3d" and args.track is None:
+    if args.targets is TargetFamily.THREE_D and args.track is None:
         from services.lockstep.falsify import random_track
 
         scenario = "replay"
@@ -412,7 +413,7 @@ def sweep_montecarlo(args: argparse.Namespace) -> int:
         "response (s)",
         "λ − d_min mean (m)",
         "vz std (m/s)",
-        "cmd jump p99 (m/s)",
+        "median run's cmd jump p99 (m/s)",
     ]
     rows = [
         [

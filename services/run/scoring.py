@@ -142,7 +142,11 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
     # paper/aware derived independently of the filter; robust by replaying the recorded
     # commands through a fresh core on the recorded inputs (services/safety_filter/node.py).
     row_config = (
-        base.model_copy(update=reported.model_dump(include=set(FilterConfig.model_fields)))
+        base.model_copy(
+            # what the filter reported it used (rate_hz sets the replay's tick); a field an
+            # older filter did not report stays the run's own
+            update=reported.model_dump(include=set(FilterConfig.model_fields), exclude_none=True)
+        )
         if reported is not None
         else None
     )

@@ -124,7 +124,10 @@ class FilterConfig(BaseModel):
         3.0, le=50.0, description="unmodelled acceleration the backup plan's error ball covers"
     )
     hold_s: Positive = Field(
-        0.07, le=1.0, description="longest one command acts: tick + 20 Hz bridge hold (s)"
+        0.07,
+        le=1.0,
+        description="longest one command acts: a filter period plus the next one's lateness "
+        "(0.02 + 0.05 s: one period of the bridge's 20 Hz keep-alive); at least the period (s)",
     )
     backup_horizon_s: Positive = Field(
         6.0, le=60.0, description="backup rollout length; beyond it the gap must be opening"

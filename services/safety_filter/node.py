@@ -189,7 +189,7 @@ class FilterNode:
             v_z_up_max_mps=c.v_z_up_max_mps,
             v_z_dn_max_mps=c.v_z_dn_max_mps,
             limits_from_autopilot=self.limits_from_autopilot,
-            tick_s=c.tick_s,
+            rate_hz=c.rate_hz,
             dead_time_s=c.dead_time_s,
         )
 

@@ -181,7 +181,7 @@ def test_that_the_robust_cores_period_is_the_filters_rate_and_is_reported() -> N
     cfg = build_config(argv, env={}).filter
     assert cfg.tick_s == pytest.approx(0.01) and cfg.dead_time_ticks == 30
     params = FilterNode(cfg).parameters()
-    assert params.tick_s == pytest.approx(0.01) and params.dead_time_s == cfg.dead_time_s
+    assert params.rate_hz == 100.0 and params.dead_time_s == cfg.dead_time_s
     assert FilterConfig().dead_time_ticks == 15  # 50 Hz, 0.3 s
     with pytest.raises(ValueError, match="shorter than the filter period"):
         FilterConfig(rate_hz=10.0)  # a 0.07 s hold cannot cover a 0.1 s period

@@ -113,6 +113,7 @@ STRATEGIES = {
             v_target_used_mps=st.floats(0.1, 50.0),
             target_out_of_bounds=st.booleans(), out_of_bounds_ticks=st.integers(0, 2**31),
             v_target_seen_mps=nonneg, a_target_seen_mps2=nonneg,
+            rate_hz=st.none() | st.floats(1.0, 1000.0), dead_time_s=st.none() | st.floats(0.01, 2.0),
         ),
     ),
     FaultCommand: st.builds(

@@ -10,8 +10,9 @@ from pathlib import Path
 
 import pytest
 
+from schemas.models import LocalisationSource
 from services.evaluation.consistency import (
-    THREE_D,
+    ConsistencyConfig,
     ConsistencyResult,
     chi2_band,
     main,
@@ -19,13 +20,13 @@ from services.evaluation.consistency import (
 )
 from services.tracker.kalman_model import TrackerConfig
 
-SEEDS = range(30)
+CHECK = ConsistencyConfig(seeds=30)  # the 3-D family, 12 s per seed
 
 
 @functools.cache
-def _figures(source: str) -> ConsistencyResult:
+def _figures(source: LocalisationSource) -> ConsistencyResult:
     """One run per source, shared by the position and the velocity test."""
-    return track_consistency(source, scenario=THREE_D, seeds=SEEDS, duration_s=12.0)
+    return track_consistency(source, CHECK)
 
 
 @pytest.mark.fast
@@ -39,10 +40,8 @@ def test_that_the_chi2_band_matches_the_tables() -> None:
 def test_that_a_tracker_told_the_target_barely_accelerates_is_found_over_confident() -> None:
     # q 400× too small for targets that turn at 3.5 m/s²: the covariance shrinks, the error not.
     r = track_consistency(
-        "mocap",
-        scenario=THREE_D,
-        seeds=range(10),
-        duration_s=8.0,
+        LocalisationSource.MOCAP,
+        ConsistencyConfig(seeds=10, duration_s=8.0),
         tracker_config=TrackerConfig(initial_source="mocap", accel_psd_m2ps3=0.01),
     )
     vel = r.blocks["velocity"]
@@ -50,8 +49,8 @@ def test_that_a_tracker_told_the_target_barely_accelerates_is_found_over_confide
 
 
 @pytest.mark.montecarlo
-@pytest.mark.parametrize("source", ["mocap", "uips", "gps"])
-def test_that_the_velocity_covariance_is_not_over_confident(source: str) -> None:
+@pytest.mark.parametrize("source", list(LocalisationSource))
+def test_that_the_velocity_covariance_is_not_over_confident(source: LocalisationSource) -> None:
     # The barrier's velocity margin is k_sigma_vel σ_v: it must not rest on too small a σ_v.
     vel = _figures(source).blocks["velocity"]
     assert vel.mean_nees_per_dof <= vel.band_per_dof[1], vel
@@ -61,10 +60,10 @@ def test_that_the_velocity_covariance_is_not_over_confident(source: str) -> None
 @pytest.mark.parametrize(
     "source",
     [
-        "mocap",
-        "uips",
+        LocalisationSource.MOCAP,
+        LocalisationSource.UIPS,
         pytest.param(
-            "gps",
+            LocalisationSource.GPS,
             marks=pytest.mark.xfail(
                 strict=True,
                 reason="the tracker fuses GPS's slowly varying bias as white noise, so its "
@@ -73,7 +72,7 @@ def test_that_the_velocity_covariance_is_not_over_confident(source: str) -> None
         ),
     ],
 )
-def test_that_the_position_covariance_is_not_over_confident(source: str) -> None:
+def test_that_the_position_covariance_is_not_over_confident(source: LocalisationSource) -> None:
     pos = _figures(source).blocks["position"]
     assert pos.mean_nees_per_dof <= pos.band_per_dof[1], pos
 
@@ -82,10 +81,12 @@ def test_that_the_position_covariance_is_not_over_confident(source: str) -> None
 def test_that_the_cli_prints_the_table_and_writes_json(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    argv = ["--sources", "uips", "--seeds", "3", "--duration", "5", "--out", str(tmp_path)]
+    argv = ["--sources", "uips", "--seeds", "10", "--duration", "5", "--out", str(tmp_path)]
     assert main(argv) == 0
     out = capsys.readouterr().out
     assert "| uips | velocity |" in out
     (doc,) = json.loads((tmp_path / "consistency.json").read_text())
-    assert doc["source"] == "uips" and doc["seeds"] == 3
-    assert main(["--scenario", "nope", "--seeds", "3"]) == 2
+    assert doc["source"] == "uips" and doc["seeds"] == 10
+    assert main(["--scenario", "nope"]) == 2
+    with pytest.raises(SystemExit):  # a duration inside the settling time scores nothing
+        main(["--duration", "2"])
