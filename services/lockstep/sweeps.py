@@ -444,7 +444,12 @@ def sweep_montecarlo(args: argparse.Namespace) -> int:
     ]
     d_follow = NominalConfig().d_follow_m
     notes = [
-        f"Scenario {args.scenario}, {args.runs} seeds from {args.seed}, α {args.alpha}, "
+        (
+            f"Targets: seeded 3-D erratic tracks of {args.target_duration:g} s and a stop"
+            if args.targets is TargetFamily.THREE_D and args.track is None
+            else f"Scenario {args.scenario}"
+        )
+        + f", {args.runs} seeds from {args.seed}, α {args.alpha}, "
         f"d_min {args.d_min} m, nominal law '{args.law}' (d_follow {d_follow} m). Violation "
         "rate: share of scored runs with any λ < d_min. Runs whose target broke its stated "
         "speed/acceleration/jerk bounds are listed as 'target out of bounds' and not scored.",
