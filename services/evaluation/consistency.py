@@ -197,8 +197,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     from dataclasses import asdict
     from pathlib import Path
 
-    from schemas.models import LocalisationSource
-
     p = argparse.ArgumentParser(
         prog="safefollow consistency",
         description="Is the tracker's covariance true? NEES of the track against the truth.",
