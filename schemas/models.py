@@ -281,6 +281,13 @@ class FilterMode(StrEnum):
     ROBUST = "robust"  # margins for lag, estimate error, target bounds (docs/robust-cbf.md)
 
 
+class FilterTrigger(StrEnum):
+    """What makes the safety filter compute a command (services/safety_filter/service.py)."""
+
+    TRACK = "track"  # each new track at once (with its nominal); rate_hz is the deadline
+    CLOCK = "clock"  # a fixed-rate loop at rate_hz (the design before issue 15)
+
+
 PositiveFloat = Annotated[float, Field(gt=0.0, le=1e6, allow_inf_nan=False)]
 
 
@@ -329,7 +336,11 @@ class FilterParameters(BaseModel):
     )
     rate_hz: PositiveFloat | None = Field(
         default=None,
-        description="the filter's tick rate; the robust core replays one command per tick",
+        description="trigger=track: the deadline rate (a command at least this often); "
+        "trigger=clock: the tick rate",
+    )
+    trigger: FilterTrigger | None = Field(
+        default=None, description="what makes the filter compute a command"
     )
     dead_time_s: PositiveFloat | None = Field(
         default=None, description="command-to-vehicle dead time the robust core plans with"

@@ -67,7 +67,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="bench hop result to compare with (measured now if missing)")
     sp.add_argument("--timeout", type=float, default=150.0, help="per run (s)")
     sp.add_argument("--triggers", type=_csv(str), default=["measurement", "clock"],
-                    help="tracker triggers to run (clock: the old fixed-rate loop, the before)")
+                    help="pipeline triggers to run (measurement: event-driven, the default; clock: "
+                         "every stage on its fixed-rate loop, the before)")
     sp = sub.add_parser("scale", help="N follower/target pairs at 50 Hz, CPU per process")
     sp.add_argument("--out", help="output directory (default out/bench-scale)")
     sp.add_argument("--pairs", type=_csv(int), default=[1, 2, 4, 8])

@@ -1,9 +1,11 @@
 """Bench ``e2e``: localisation sample → tracker → filter → bridge → MAVLink setpoint.
 
 One ``safefollow run --scenario forward --source mocap --filter-rate R --no-land --quiet`` per
-rate and tracker trigger (``--config`` with ``[tracker] trigger = ...``: ``measurement``, the
-event-driven tracker, and ``clock``, the fixed-rate loop it replaced, run interleaved so the
-before/after is measured on the same machine state), every service its own process. From each
+rate and pipeline trigger, every service its own process: ``measurement``, the services'
+defaults (a pose runs the tracker, a track the filter, a command the bridge, at once; the
+rates are deadlines), and ``clock``, the fixed-rate loops they replaced (``--config`` with
+``[tracker] trigger``, ``[safety_filter.filter] trigger`` and ``[mavlink_bridge] trigger``),
+run interleaved so that the before/after is measured on the same machine state. From each
 run: ``metrics.json`` (``e2e_latency_ms``, measured by the bridge as setpoint send time − stamp
 of the localisation sample the command rests on, and ``commands.safe_command_max_gap_ms``) and,
 from ``recording.mcap``, the last ``ServiceStatus`` counters of every service (the filter's
@@ -11,8 +13,8 @@ from ``recording.mcap``, the last ``ServiceStatus`` counters of every service (t
 
 Baseline, measured in the same invocation: the one-way hop p50 of ``bench hop`` (read from
 ``--hop-json``, or measured now) × 3 hops, plus the mocap latency and the pipeline's tick
-periods. A stage that runs on a clock makes a sample wait for its next tick (the filter, the
-bridge at 20 Hz, and the tracker with ``trigger = clock``); an event-driven stage adds no wait.
+periods. A stage that runs on a clock makes a sample wait for its next tick (with ``clock``:
+the tracker, the filter, the bridge at 20 Hz); an event-driven stage adds no wait.
 The model gives the floor (hops + sensor latency), the mean with uniformly random phases (half
 of every clocked period) and the worst case (every clocked period in full).
 """
@@ -58,11 +60,12 @@ def _hop_us(hop_json: Path) -> tuple[float, float, str]:
 
 
 def model_ms(rate_hz: float, hop_us: float, trigger: str = "clock") -> dict[str, float]:
-    m_rate, m_lat = _mocap()
+    _, m_lat = _mocap()
     floor = m_lat * 1e3 + HOPS * hop_us / 1e3
-    periods = [1e3 / m_rate, 1e3 / rate_hz, 1e3 / BRIDGE_RATE_HZ]
-    if trigger == "clock":
-        periods.append(1e3 / TRACKER_RATE_HZ)
+    # the clocked stages a sample may wait for (none in the event-driven pipeline)
+    periods = (
+        [1e3 / TRACKER_RATE_HZ, 1e3 / rate_hz, 1e3 / BRIDGE_RATE_HZ] if trigger == "clock" else []
+    )
     return {
         "floor": floor,
         "sum_of_hops": HOPS * hop_us / 1e3,
@@ -70,6 +73,14 @@ def model_ms(rate_hz: float, hop_us: float, trigger: str = "clock") -> dict[str,
         "mean_random_phase": floor + sum(periods) / 2,
         "worst": floor + sum(periods),
     }
+
+
+# The whole pipeline's triggers: the services' defaults, or every stage on its clock.
+_PIPELINE_CONFIG = {
+    "measurement": "",
+    "clock": '[tracker]\ntrigger = "clock"\n[safety_filter.filter]\ntrigger = "clock"\n'
+             '[mavlink_bridge]\ntrigger = "clock"\n',
+}
 
 
 def _statuses(path: Path) -> dict[str, dict[str, int]]:
@@ -95,8 +106,8 @@ def run(*, rates: list[float], out_dir: Path, hop_json: Path, timeout_s: float,
     out_dir.mkdir(parents=True, exist_ok=True)
     for rate, trigger in [(r, t) for r in rates for t in (triggers or ["measurement"])]:
         run_dir = out_dir / f"rate-{rate:g}-{trigger}"
-        config = (out_dir / f"tracker-{trigger}.toml").resolve()
-        config.write_text(f'[tracker]\ntrigger = "{trigger}"\n')
+        config = (out_dir / f"pipeline-{trigger}.toml").resolve()
+        config.write_text(_PIPELINE_CONFIG[trigger])
         cmd = [sys.executable, "-m", "services.cli", "run", "--scenario", "forward",
                "--source", "mocap", "--filter-rate", f"{rate:g}", "--no-land", "--quiet",
                "--config", str(config), "--out", str(run_dir)]

@@ -58,6 +58,7 @@ from services.mavlink_bridge.core import (
     SafeVelocity,
 )
 from services.safety_filter.command import safe_command
+from services.safety_filter.config import FilterTrigger
 from services.safety_filter.node import (
     CommandReplay,
     FilterNode,
@@ -239,6 +240,9 @@ def run_scenario(
     t_vehicle_s = 0.0
     last_track_out_s = -math.inf
     last_bridge_s = -math.inf
+    # track-triggered: a command at the latest one period after the last (the service's
+    # deadline, relative to its last step as rt.triggered keeps it)
+    last_filter_s = tm.filter_phase_s - 1.0 / node_cfg.rate_hz
 
     n_rec = math.floor((t_end + 1e-9) * tm.record_rate_hz) + 1
     rec_t = np.empty(n_rec)
@@ -299,6 +303,58 @@ def run_scenario(
             b_t.append(now - t0)
             b_sp.append(_v3(setpoint))
 
+    def filter_step(now: float) -> None:
+        """The filter at ``now`` on the newest inputs; its command goes out (and with the
+        command-triggered bridge, to the vehicle at once)."""
+        nonlocal safe, safe_arrival_s, safe_track_stamp, last_filter_s
+        last_filter_s = now
+        out = node.step(now, track, telemetry, desired)
+        seq["safe"] += 1
+        safe = safe_command(out, stamp=now, seq=seq["safe"], follower=FOLLOWER,
+                            mode=node_cfg.mode, valid_for_s=node_cfg.valid_for_s)
+        safe_arrival_s = now
+        if track is not None:
+            safe_track_stamp = {safe.seq: track.oldest_input_stamp}
+        # the robust condition, replayed on the inputs from the first tick (CommandReplay)
+        replay_v = None
+        if (
+            replay_check
+            and node_cfg.mode is FilterMode.ROBUST
+            and track is not None
+            and telemetry is not None
+            and computed_by_core(out.solver_status)
+        ):
+            replay_v = replay.check(now, track, telemetry, out.velocity_ned_mps,
+                                    out.escape_ned)
+        if now >= t0:
+            f_t.append(now - t0)
+            f_status.append(out.status.value)
+            f_h.append(out.h_m)
+            f_u.append(out.velocity_ned_mps)
+            f_ud.append(out.desired_velocity_ned_mps)
+            if out.solve_time_us > 0.0:
+                f_solve.append(out.solve_time_us)
+            if node_cfg.mode is FilterMode.ROBUST:
+                if replay_v is not None and out.status in (
+                    FilterStatus.UNCHANGED,
+                    FilterStatus.FILTERED,
+                ):
+                    f_row.append(replay_v)
+            elif track is not None and telemetry is not None:
+                f_row.append(
+                    barrier_row_violation(
+                        np.asarray(telemetry.position_ned_m),
+                        np.asarray(track.position_ned_m),
+                        np.asarray(track.velocity_ned_mps),
+                        np.asarray(out.velocity_ned_mps),
+                        alpha,
+                        d_min_m,
+                        node_cfg.mode.value,
+                    )
+                )
+        if tm.bridge_trigger is BridgeTrigger.COMMAND:
+            bridge_step(now)  # the new cmd/safe goes to the vehicle at once
+
     def sense_one() -> None:
         ts = sensing.next_sample_time_s()
         m = sensing.measure(ts, target_at(ts).position_ned_m)
@@ -330,9 +386,13 @@ def run_scenario(
             t_due = delay.next_due_s()
             if t_due is not None and (t_due, 0.6) < (now, prio):
                 now, prio, kind = t_due, 0.6, "deliver"
+        if node_cfg.trigger is FilterTrigger.TRACK:
+            t_deadline = last_filter_s + 1.0 / node_cfg.rate_hz
+            if (t_deadline, 2.5) < (now, prio):
+                now, prio, kind = t_deadline, 2.5, "filter_deadline"
         if now > t_end + 1e-9:
             break
-        if kind not in ("sense", "deliver"):
+        if kind not in ("sense", "deliver", "filter_deadline"):
             ticks[i] += 1
         advance_vehicle(now)
 
@@ -371,53 +431,13 @@ def run_scenario(
                     track = tracked.track
                 if tracked.desired is not None:
                     desired = tracked.desired
-        elif kind == "filter":
-            out = node.step(now, track, telemetry, desired)
-            seq["safe"] += 1
-            safe = safe_command(out, stamp=now, seq=seq["safe"], follower=FOLLOWER,
-                                mode=node_cfg.mode, valid_for_s=node_cfg.valid_for_s)
-            safe_arrival_s = now
-            if track is not None:
-                safe_track_stamp = {safe.seq: track.oldest_input_stamp}
-            # the robust condition, replayed on the inputs from the first tick (CommandReplay)
-            replay_v = None
-            if (
-                replay_check
-                and node_cfg.mode is FilterMode.ROBUST
-                and track is not None
-                and telemetry is not None
-                and computed_by_core(out.solver_status)
-            ):
-                replay_v = replay.check(now, track, telemetry, out.velocity_ned_mps,
-                                        out.escape_ned)
-            if now >= t0:
-                f_t.append(now - t0)
-                f_status.append(out.status.value)
-                f_h.append(out.h_m)
-                f_u.append(out.velocity_ned_mps)
-                f_ud.append(out.desired_velocity_ned_mps)
-                if out.solve_time_us > 0.0:
-                    f_solve.append(out.solve_time_us)
-                if node_cfg.mode is FilterMode.ROBUST:
-                    if replay_v is not None and out.status in (
-                        FilterStatus.UNCHANGED,
-                        FilterStatus.FILTERED,
-                    ):
-                        f_row.append(replay_v)
-                elif track is not None and telemetry is not None:
-                    f_row.append(
-                        barrier_row_violation(
-                            np.asarray(telemetry.position_ned_m),
-                            np.asarray(track.position_ned_m),
-                            np.asarray(track.velocity_ned_mps),
-                            np.asarray(out.velocity_ned_mps),
-                            alpha,
-                            d_min_m,
-                            node_cfg.mode.value,
-                        )
-                    )
-            if tm.bridge_trigger is BridgeTrigger.COMMAND:
-                bridge_step(now)  # the new cmd/safe goes to the vehicle at once
+                if tracked.track is not None and node_cfg.trigger is FilterTrigger.TRACK:
+                    filter_step(now)  # a new track runs the filter at once, as the service
+        elif kind in ("filter", "filter_deadline"):
+            # the filter's clock runs it only as the fixed-rate loop; track-triggered, its
+            # deadline event does (one period after its last command)
+            if (kind == "filter") == (node_cfg.trigger is FilterTrigger.CLOCK):
+                filter_step(now)
         elif kind == "bridge":
             keep_alive_due = now - last_bridge_s >= 1.0 / tm.bridge_rate_hz - 1e-9
             if tm.bridge_trigger is BridgeTrigger.CLOCK or keep_alive_due:

@@ -158,9 +158,9 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
     # The robust replay needs every command the core computed, in order (its memory is the
     # commands in flight through the dead time). After one the recording lacks (a seq gap,
     # or a command whose track or telemetry was not recorded), the replay starts afresh and
-    # the next dead time's worth of commands cannot be judged: counted, not checked.
-    memory_n = row_config.dead_time_ticks if row_config is not None else 0
-    unverified_until_seq = -1
+    # the commands of the next dead time cannot be judged: counted, not checked.
+    memory_s = row_config.dead_time_s if row_config is not None else 0.0
+    unverified_until_s = -math.inf
     for c in commands:
         if c.seq <= last_seq:
             if c.seq > RESTART_SEQ:
@@ -172,7 +172,7 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
         tr, st = tracks.get(c.track_seq or -1), telemetry.get(c.state_seq or -1)
         if row_config is not None and (missed or tr is None or st is None):
             replay = CommandReplay(row_config)
-            unverified_until_seq = c.seq + memory_n
+            unverified_until_s = c.stamp + memory_s
         if tr is None or st is None or row_config is None or replay is None:
             continue
         if row_config.mode is FilterMode.ROBUST:
@@ -193,7 +193,7 @@ def analyse(out_dir: Path, args: argparse.Namespace, facts: dict[str, Any]) -> d
         if not (t0 <= c.stamp <= t1) or c.status.value not in ("unchanged", "filtered"):
             continue
         robust = row_config.mode is FilterMode.ROBUST
-        if robust and c.seq <= unverified_until_seq:
+        if robust and c.stamp <= unverified_until_s + 1e-9:
             unverifiable += 1
             continue
         checked += 1

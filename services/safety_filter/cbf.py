@@ -138,6 +138,9 @@ from services.safety_filter.rows import (
 
 _log = logging.getLogger(__name__)
 
+# The robust memory's bound (commands): a dead time at 1 kHz with room to spare.
+_HISTORY_MAX = 4096
+
 # u_des counts as satisfying a row up to this slack (m/s); far below the 1e-6 check.
 _UNCHANGED_TOL = 1e-12
 
@@ -157,10 +160,10 @@ class SafetyFilter:
         self._config = config
         self._limit_rows = limit_rows(config)
         self._qp = QpSolver()
-        # robust: the commands sent during the last dead time, one per tick (the plan replays
-        # them: they are what the vehicle will still do before a new command acts).
-        n_hist = config.dead_time_ticks
-        self._history: deque[np.ndarray] = deque(maxlen=n_hist)
+        # robust: the commands sent during the last dead time with their issue times (the
+        # plan replays them: they are what the vehicle will still do before a new command
+        # acts), and the one in force before them. Bounded whatever the trigger's rate.
+        self._history: deque[tuple[float, np.ndarray]] = deque(maxlen=_HISTORY_MAX)
         self._last_escape: np.ndarray | None = None
 
     @property
@@ -180,7 +183,7 @@ class SafetyFilter:
     def carry_memory_from(self, other: SafetyFilter) -> None:
         """Take over ``other``'s memory (the commands still in flight through the dead time,
         last tick's escape): it is about the vehicle, not the bound or the limits."""
-        self._history = deque(other._history, maxlen=self._history.maxlen)
+        self._history = deque(other._history, maxlen=_HISTORY_MAX)
         self._last_escape = None if other._last_escape is None else other._last_escape.copy()
 
     def record_flown(self, u_ned_mps: np.ndarray | Sequence[float]) -> None:
@@ -188,7 +191,7 @@ class SafetyFilter:
         flew is the recorded command, whatever the replay made of it). No-op while the
         memory is empty (paper/aware keep none)."""
         if self._history:
-            self._history[-1] = np.asarray(u_ned_mps, dtype=float).copy()
+            self._history[-1] = (self._history[-1][0], np.asarray(u_ned_mps, dtype=float).copy())
 
     def prefer_escape(self, escape_ned: np.ndarray | Sequence[float] | None) -> None:
         """Try this backup escape first on the next call, as the live core did after the tick
@@ -202,6 +205,27 @@ class SafetyFilter:
         if not (np.all(np.isfinite(d)) and abs(norm - 1.0) < 1e-6):
             raise ValueError(f"escape direction must be a unit vector, got {escape_ned!r}")
         self._last_escape = d.copy()  # as recorded, bit for bit (float64 on the wire)
+
+    def _issue_time(self, stamp_s: float | None) -> float:
+        """This command's issue time: the caller's stamp, else one period after the last
+        (the fixed-rate clock). A stamp before the last command's (a clock step back, a
+        restarted caller) starts the memory afresh: the plan cannot place those commands."""
+        if stamp_s is None:
+            return self._history[-1][0] + self._config.tick_s if self._history else 0.0
+        stamp_s = float(stamp_s)
+        if not math.isfinite(stamp_s):
+            raise ValueError(f"stamp_s must be finite, got {stamp_s!r}")
+        if self._history and stamp_s < self._history[-1][0]:
+            self._history.clear()
+        return stamp_s
+
+    def _remember(self, now_s: float, u_ned_mps: np.ndarray) -> None:
+        """Keep this command, and drop those no plan will need again: the next call is later,
+        so a command replaced before now − dead time never acts inside its dead time."""
+        self._history.append((now_s, np.array(u_ned_mps, dtype=float)))
+        window_start_s = now_s - self._config.dead_time_s
+        while len(self._history) > 1 and self._history[1][0] <= window_start_s + 1e-9:
+            self._history.popleft()
 
     # -- public entry point ---------------------------------------------------------------
     def filter(self, inputs: FilterInputs) -> FilterResult:
@@ -303,7 +327,9 @@ class SafetyFilter:
         h_m = lam - c.d_min_m
         planes = safety_plane_rows(c, pf, vf)
         floor_z = floor_z_ned_m(c, pf)
-        plan = _Plan(c, pf, vf, self._history)
+        now_s = self._issue_time(inputs.stamp_s)
+        plan = _Plan(c, pf, vf, [u for _, u in self._history], [t for t, _ in self._history],
+                     now_s)
         dirs = _directions(n)
         if self._last_escape is not None:  # last tick's escape first: usually still good
             dirs = np.vstack([self._last_escape[None], dirs])
@@ -325,7 +351,7 @@ class SafetyFilter:
             rows_t: list[ConstraintRow],
         ) -> FilterResult:
             ok = math.isfinite(value) and value >= 0.0
-            self._history.append(np.array(u, dtype=float))
+            self._remember(now_s, u)
             self._last_escape = dirs[j].copy() if ok else None
             us = (time.perf_counter() - t0) * 1e6
             if coincident and status in (FilterStatus.UNCHANGED, FilterStatus.FILTERED):

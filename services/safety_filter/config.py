@@ -17,7 +17,7 @@ from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from schemas.models import FilterMode
+from schemas.models import FilterMode, FilterTrigger
 
 
 class LimitShape(StrEnum):
@@ -156,7 +156,15 @@ class FilterConfig(BaseModel):
         description="on a breach the barrier plans with max(bound, seen) × this",
     )
     # --- the node's clock and deadlines -------------------------------------------------------
-    rate_hz: float = Field(50.0, ge=1.0, le=1000.0, allow_inf_nan=False)
+    rate_hz: float = Field(
+        50.0,
+        ge=1.0,
+        le=1000.0,
+        allow_inf_nan=False,
+        description="trigger=track: a command goes out at least this often (the deadline); "
+        "trigger=clock: the loop rate (Hz)",
+    )
+    trigger: FilterTrigger = FilterTrigger.TRACK
     track_deadline_s: Positive = Field(
         0.5, le=5.0, description="oldest target measurement the filter will act on"
     )
@@ -189,8 +197,8 @@ class FilterConfig(BaseModel):
 
     @property
     def tick_s(self) -> float:
-        """The filter's period. The robust core replays its last commands one per tick, so
-        its period is the node's, never a second setting that could disagree with it."""
+        """The filter's period (its deadline when track-triggered): the longest a command goes
+        unreplaced, never a second setting that could disagree with ``rate_hz``."""
         return 1.0 / self.rate_hz
 
     @property
@@ -202,8 +210,8 @@ class FilterConfig(BaseModel):
 
     @property
     def dead_time_ticks(self) -> int:
-        """How many of its last commands the robust core replays as still in flight (one per
-        tick through the dead time)."""
+        """How many commands at the deadline rate fill the dead time (the fixed-rate case of
+        the robust core's memory; the core itself keeps each command with its issue time)."""
         return max(1, round(self.dead_time_s / self.tick_s))
 
 

@@ -47,6 +47,10 @@ class FilterInputs:
     follower_velocity_ned_mps: np.ndarray | None = None
     target_covariance: np.ndarray | None = None
     target_age_s: float = 0.0
+    # robust mode: when this command is computed (s, any clock the caller keeps monotonic);
+    # the core plans the commands still in flight by their issue times. None: one period
+    # (1/rate_hz) after the previous call, the fixed-rate clock.
+    stamp_s: float | None = None
 
 
 @dataclass(frozen=True, eq=False)

@@ -215,8 +215,64 @@ def _history_operator(
     return A, B, W
 
 
+def _segment_maps(config: FilterConfig, lengths_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_segment_map` for many lengths at once: Φ (L, axis, 3, 3), Γ (L, axis, 3). The
+    axes are independent, so each basis state is set on all three at once."""
+    L = lengths_s.shape[0]
+    phi = np.empty((L, 3, 3, 3))
+    gam = np.empty((L, 3, 3))
+    zero, one = np.zeros(3), np.ones(3)
+    for col, (x0, v0, i0, u) in enumerate(
+        ((one, zero, zero, zero), (zero, one, zero, zero), (zero, zero, one, zero),
+         (zero, zero, zero, one))
+    ):
+        x, v, i = _flow_linear(config, x0, v0, i0, u, lengths_s)  # each (L, axis)
+        out = np.stack([x, v, i], axis=-1)  # (L, axis, state)
+        if col < 3:
+            phi[:, :, :, col] = out
+        else:
+            gam[:] = out
+    return phi, gam
+
+
+def dead_time_segments(
+    config: FilterConfig,
+    v_f: np.ndarray,
+    history_ned_mps: Sequence[np.ndarray],
+    issued_s: Sequence[float] | None,
+    now_s: float | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """What the vehicle flies through the dead time D: commands (n, 3) and how long each acts
+    (n,), from τ = 0 (now) to τ = D. A command issued at t acts from t + D, so the one in force
+    at τ = 0 is the last issued by now − D (unknown: "it kept v_f") and each later one takes
+    over at τ = t − (now − D). Without issue times (``issued_s`` None), one command per period
+    1/rate_hz, the last one a period ago: the fixed-rate clock."""
+    c = config
+    if issued_s is None or now_s is None:
+        n_hist = c.dead_time_ticks
+        hist = [np.asarray(h, dtype=float) for h in list(history_ned_mps)[-n_hist:]]
+        hist = [v_f.copy()] * (n_hist - len(hist)) + hist
+        return np.array(hist).reshape(n_hist, 3), np.full(n_hist, c.dead_time_s / n_hist)
+    window_start_s = now_s - c.dead_time_s
+    in_force = v_f
+    cmds: list[np.ndarray] = []
+    starts_s: list[float] = []
+    for t_s, u in zip(issued_s, history_ned_mps, strict=True):
+        if t_s <= window_start_s + 1e-9:
+            in_force = u  # already acting at τ = 0
+        elif t_s < now_s - 1e-9:  # the command issued now (or "later") is the candidate's
+            cmds.append(u)
+            starts_s.append(t_s - window_start_s)
+    bounds_s = np.array([0.0, *starts_s, c.dead_time_s])
+    return np.array([in_force, *cmds], dtype=float).reshape(-1, 3), np.diff(bounds_s)
+
+
 class _Plan:
-    """The follower's planned motion: history (dead time), candidate (one hold), backup."""
+    """The follower's planned motion: history (dead time), candidate (one hold), backup.
+
+    ``history_ned_mps``: the commands sent before this one, oldest first; ``issued_s`` their
+    issue times and ``now_s`` this one's (see :func:`dead_time_segments`; None: one per
+    period)."""
 
     def __init__(
         self,
@@ -224,26 +280,47 @@ class _Plan:
         p_f: np.ndarray,
         v_f: np.ndarray,
         history_ned_mps: Sequence[np.ndarray],
+        issued_s: Sequence[float] | None = None,
+        now_s: float | None = None,
     ) -> None:
         self.config = config
         c = config
         self.taus = _tau_grid(c)
         self.t_c = c.dead_time_s  # the candidate starts acting here
         self.t_b = c.dead_time_s + c.hold_s  # the backup starts acting here
-        n_hist = c.dead_time_ticks
-        hist = [np.asarray(h, dtype=float) for h in list(history_ned_mps)[-n_hist:]]
-        hist = [v_f.copy()] * (n_hist - len(hist)) + hist  # unknown past: "it kept v_f"
+        cmds, lengths_s = dead_time_segments(c, v_f, history_ned_mps, issued_s, now_s)
         # PX4's integrator holds the drag of the current speed (its steady state). The dead
-        # time and the candidate's hold use the linear loop (precomputed maps), the backup
+        # time and the candidate's hold use the linear loop (closed-form maps), the backup
         # the saturated one: its first command is the large step.
-        A, B, W = _history_operator(c, n_hist)
         s0 = np.stack([p_f, v_f, c.follower_drag_per_s * v_f], axis=1).astype(float)  # (3, 3)
-        U = _clamp_setpoint(c, np.array(hist))  # (n_hist, axis)
-        st = np.einsum("aij,aj->ai", A[-1], s0) + np.einsum("jai,ja->ai", B[-1], U)
-        x_b = np.einsum("kai,ai->ka", A[:, :, 0, :], s0) + np.einsum(
-            "kja,ja->ka", B[:, :, :, 0], U
-        )
-        self.x_hist = W @ x_b  # grid points inside the dead time, from the boundaries
+        U = _clamp_setpoint(c, cmds)  # (n, axis)
+        n_hist = c.dead_time_ticks
+        inside = self.taus[self.taus < c.dead_time_s - 1e-12]
+        if lengths_s.shape[0] == n_hist and np.all(
+            np.abs(lengths_s - c.dead_time_s / n_hist) < 1e-9
+        ):
+            # One command per period (the fixed-rate clock): the precomputed operator.
+            A, B, W = _history_operator(c, n_hist)
+            st = np.einsum("aij,aj->ai", A[-1], s0) + np.einsum("jai,ja->ai", B[-1], U)
+            x_b = np.einsum("kai,ai->ka", A[:, :, 0, :], s0) + np.einsum(
+                "kja,ja->ka", B[:, :, :, 0], U
+            )
+            self.x_hist = W @ x_b  # grid points inside the dead time, from the boundaries
+        else:
+            # Commands at their own times: segment by segment to the boundaries, then each
+            # grid point inside the dead time from its segment's start, in closed form.
+            phi, gam = _segment_maps(c, lengths_s)
+            st = s0
+            starts = [st]
+            for k in range(lengths_s.shape[0]):
+                st = np.einsum("aij,aj->ai", phi[k], st) + gam[k] * U[k][:, None]
+                starts.append(st)
+            t_bound = np.concatenate([[0.0], np.cumsum(lengths_s)])
+            k_in = np.clip(np.searchsorted(t_bound, inside, side="right") - 1, 0,
+                           lengths_s.shape[0] - 1)
+            s_in = np.array(starts)[k_in]  # (M, axis, state)
+            self.x_hist = _flow_linear(c, s_in[:, :, 0], s_in[:, :, 1], s_in[:, :, 2],
+                                       U[k_in], inside - t_bound[k_in])[0]
         self.state_c0 = st  # (axis, [x, v, I]) when the candidate starts acting
         self.x_c0, self.v_c0, self.i_c0 = st[:, 0], st[:, 1], st[:, 2]
         self._phi_h, self._gam_h = _segment_map(c, c.hold_s)

@@ -190,6 +190,7 @@ class FilterNode:
             v_z_dn_max_mps=c.v_z_dn_max_mps,
             limits_from_autopilot=self.limits_from_autopilot,
             rate_hz=c.rate_hz,
+            trigger=c.trigger,
             dead_time_s=c.dead_time_s,
         )
 
@@ -349,6 +350,7 @@ class FilterNode:
                 follower_velocity_ned_mps=v_f,
                 target_covariance=np.asarray(track.covariance, dtype=float).reshape(6, 6),
                 target_age_s=ages["track"],
+                stamp_s=now_unix_s,
             )
         )
         self.last_result = result
@@ -454,6 +456,7 @@ def filter_inputs(
         follower_velocity_ned_mps=v_f,
         target_covariance=np.asarray(track.covariance, dtype=float).reshape(6, 6),
         target_age_s=track_age_s,
+        stamp_s=now_unix_s,  # the plan places the commands in flight by their issue times
     )
 
 

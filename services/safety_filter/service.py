@@ -1,9 +1,12 @@
-"""``safefollow service safety-filter``: the CBF-QP on every tick, the only source of cmd/safe.
+"""``safefollow service safety-filter``: the CBF-QP on every new track, the only source of
+cmd/safe.
 
 Thin shell around :class:`services.safety_filter.node.FilterNode`: mailboxes for the latest
 track, follower telemetry, nominal command and the bridge's take-off climb (the nominal while
-it is asked for), a fixed-rate loop (default 50 Hz), one warm
-solver object for the life of the process.
+it is asked for), one warm solver object for the life of the process. Event-driven by default
+(``filter.trigger = "track"``): a new track runs the filter at once, with the nominal the
+tracker computed from it, and ``rate_hz`` is only the deadline (a command at least this often,
+braking on stale inputs). ``trigger = "clock"`` is the fixed-rate loop.
 """
 
 from __future__ import annotations
@@ -11,7 +14,7 @@ from __future__ import annotations
 import time
 from collections.abc import Mapping, Sequence
 
-from pydantic import BaseModel, ConfigDict, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from schemas import (
     FilterStatus,
@@ -25,9 +28,15 @@ from schemas.keys import check_chunk
 from schemas.models import AutopilotParams
 from services.runtime import RuntimeSettings, ServiceRuntime, load_config
 from services.runtime.args import runtime_overrides, service_parser
+from services.runtime.channels import Mailbox
 from services.runtime.stats import LatencyStats
 from services.safety_filter.command import safe_command
-from services.safety_filter.config import FilterConfig, add_safety_arguments, safety_overrides
+from services.safety_filter.config import (
+    FilterConfig,
+    FilterTrigger,
+    add_safety_arguments,
+    safety_overrides,
+)
 from services.safety_filter.node import FilterNode, choose_nominal
 
 
@@ -36,6 +45,9 @@ class SafetyFilterServiceConfig(BaseModel):
 
     follower: str = "follower"
     target: str = "target"
+    # Woken by a track, wait this long at most for the nominal the tracker computes from it
+    # (it is published right after the track); without it the newest nominal is used.
+    desired_wait_s: float = Field(0.002, ge=0.0, le=0.05, allow_inf_nan=False)
     filter: FilterConfig = FilterConfig()
     runtime: RuntimeSettings = RuntimeSettings()
 
@@ -92,6 +104,23 @@ def warm_up(config: FilterConfig, now_unix_s: float) -> None:
         node.step(now_unix_s + 0.02 * k, track, state, desired)
 
 
+def wait_for_nominal(
+    track: TrackState | None, desired_box: Mailbox[VelocityCommand], wait_s: float
+) -> None:
+    """Wait up to ``wait_s`` for the nominal the tracker computes from ``track`` (same seq,
+    published right after it), so that a track-triggered step does not use the previous one."""
+    if track is None:
+        return
+    deadline_mono_s = time.monotonic() + wait_s
+    while True:
+        desired_box.changed.clear()  # cleared before the check: a put after it wakes the wait
+        desired = desired_box.get()
+        left_s = deadline_mono_s - time.monotonic()
+        if (desired is not None and desired.seq >= track.seq) or left_s <= 0.0:
+            return
+        desired_box.changed.wait(left_s)
+
+
 def main(argv: Sequence[str]) -> int:
     cfg = build_config(argv)
     warm_up(cfg.filter, time.time())
@@ -112,7 +141,15 @@ def main(argv: Sequence[str]) -> int:
         # Every status says which parameters the filter is using (runs record these).
         rt.status_fields["filter_parameters"] = node.parameters()
         rt.set_state(ServiceState.OK, f"mode={cfg.filter.mode} d_min={cfg.filter.d_min_m}")
-        for seq, _tick in enumerate(rt.every(cfg.filter.rate_hz), start=1):
+        track_triggered = cfg.filter.trigger is FilterTrigger.TRACK
+        ticks = (
+            rt.triggered(track_box.changed, cfg.filter.rate_hz)
+            if track_triggered
+            else rt.every(cfg.filter.rate_hz)
+        )
+        for seq, _tick in enumerate(ticks, start=1):
+            if track_triggered:
+                wait_for_nominal(track_box.get(), desired_box, cfg.desired_wait_s)
             now = time.time()
             params = params_box.get()
             if params is not None and params is not params_seen:

@@ -48,9 +48,12 @@ def test_that_series_and_metrics_are_consistent() -> None:
     lam = np.linalg.norm(r.target_position_ned_m - r.follower_position_ned_m, axis=1)
     np.testing.assert_allclose(r.distance_m, lam)
     assert m["min_distance"] == pytest.approx(lam.min())
-    # the bridge forwards each 50 Hz cmd/safe at once (its 20 Hz is only the keep-alive)
-    assert len(r.setpoint_t_s) == pytest.approx(6.0 * 50, abs=1)
-    assert len(r.filter_t_s) == pytest.approx(6.0 * 50, abs=1)  # 50 Hz filter
+    # Event-driven, as the services: each delivered 120 Hz mocap pose runs the tracker and the
+    # filter at once, and the bridge forwards each cmd/safe at once (its 20 Hz is only the
+    # keep-alive); the filter's 50 Hz is a deadline, kept relative to its last command.
+    assert len(r.setpoint_t_s) == len(r.filter_t_s)
+    assert len(r.filter_t_s) > 6.0 * 100
+    assert float(np.max(np.diff(r.filter_t_s))) <= 1.0 / 50.0 + 1e-9
     assert m["setpoints_forwarded"] == m["setpoints_total"]  # nothing went stale
     assert 0.0 <= m["filter_active_fraction"] <= 1.0
     assert m["qp_solve_us"]["p50"] > 0.0
@@ -71,12 +74,20 @@ def test_that_series_and_metrics_are_consistent() -> None:
     assert smooth["safe_cmd_jump_mps"]["max"] == pytest.approx(float(jumps.max()))
 
 
+def test_that_the_clocked_filter_adds_its_ticks_to_the_response() -> None:
+    # The before of issue 15: a 50 Hz filter loop makes each sample wait for its next tick.
+    clocked = run_scenario("forward", source="mocap", mode="paper", law="paper",
+                           duration_s=4.0, filter_overrides={"trigger": "clock"})
+    assert len(clocked.filter_t_s) == pytest.approx(4.0 * 50, abs=1)
+    assert 0.007 < clocked.metrics["response_time_s"] < 0.005 + 0.02 + 0.005
+
+
 def test_that_response_time_grows_with_the_source_latency() -> None:
     mocap = run_scenario("forward", source="mocap", mode="paper", law="paper", duration_s=4.0)
     gps = run_scenario("forward", source="gps", mode="paper", law="paper", duration_s=4.0)
-    # At least the sensor latency, at most latency + tracker/filter ticks + setpoint hold.
-    assert 0.005 < mocap.metrics["response_time_s"] < 0.005 + 0.02 + 0.02 + 0.05
-    assert 0.100 < gps.metrics["response_time_s"] < 0.100 + 0.02 + 0.02 + 0.05
+    # Event-driven: the sensor latency (mean 5 / 100 ms) and nothing more, within its spread.
+    assert 0.004 < mocap.metrics["response_time_s"] < 0.006
+    assert 0.095 < gps.metrics["response_time_s"] < 0.110
     assert mocap.metrics["e2e_latency_ms"]["p50"] > 0.0
 
 
