@@ -155,6 +155,7 @@ services:
       SAFEFOLLOW__FILTER__K_SIGMA_VEL: "${K_SIGMA_VEL}"
       SAFEFOLLOW__FILTER__ROBUST_ALPHA_PER_S: "${ROBUST_ALPHA}"
       SAFEFOLLOW__FILTER__RATE_HZ: "${FILTER_RATE}"
+      SAFEFOLLOW__FILTER__TRIGGER: "${FILTER_TRIGGER}"
     depends_on:
       tracker: {condition: service_healthy}
     healthcheck:

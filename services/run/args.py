@@ -7,7 +7,7 @@ import argparse
 import os
 from pathlib import Path
 
-from schemas.models import LocalisationSource, NominalLaw, Scenario
+from schemas.models import FilterTrigger, LocalisationSource, NominalLaw, Scenario
 from services.run.launcher import DEFAULT_COMPOSE
 from services.runtime.args import _Parser
 from services.runtime.config import ConfigError, load_config
@@ -31,7 +31,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--source", choices=SOURCES, default="mocap")
     p.add_argument("--law", choices=tuple(NominalLaw), default=NominalLaw.FOLLOW)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--filter-rate", type=float, default=None, help="filter tick rate (Hz)")
+    p.add_argument("--filter-rate", type=float, default=None,
+                   help="filter deadline rate (Hz); with --filter-trigger clock its tick rate")
+    p.add_argument("--filter-trigger", choices=tuple(FilterTrigger), default=None,
+                   help="track (default): a new track runs the filter at once; clock: a "
+                   "fixed-rate loop")
     p.add_argument("--out", default="out/run", help="output directory")
     p.add_argument("--prefix", default="safefollow")
     p.add_argument("--compose", default=str(DEFAULT_COMPOSE))
@@ -100,6 +104,8 @@ def resolve_stack_arguments(parser: argparse.ArgumentParser, args: argparse.Name
     overrides = {"filter": safety_overrides(args, os.environ)}
     if getattr(args, "filter_rate", None) is not None:
         overrides["filter"]["rate_hz"] = args.filter_rate
+    if getattr(args, "filter_trigger", None) is not None:
+        overrides["filter"]["trigger"] = args.filter_trigger
     try:
         args.filter = load_config(
             SafetyFilterServiceConfig, args.config, section="safety_filter", overrides=overrides

@@ -78,6 +78,7 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
         "MAVLINK_SIM_PORT": str(sim_port),
         "PREFIX": prefix,
         "FILTER_RATE": str(args.filter_rate) if args.filter_rate is not None else "",
+        "FILTER_TRIGGER": args.filter_trigger or "",
         "AUTOPILOT": args.autopilot or f"udpin:0.0.0.0:{bridge_port}",
         "FOLLOWER_AUTOPILOT": "external" if args.autopilot else "internal",
         "FOLLOWER_STATE": args.autopilot_state,

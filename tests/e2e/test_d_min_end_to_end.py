@@ -35,6 +35,7 @@ def test_that_run_d_min_is_what_the_filter_keeps(tmp_path: Path, d_min: float) -
     assert reported is not None, "the filter reported no parameters"
     assert reported["d_min_m"] == d_min and m["config"]["d_min_m"] == d_min
     assert reported["mode"] == "robust"  # the default everywhere
+    assert reported["trigger"] == "track"  # event-driven by default
     assert m["run"]["error"] is None
     assert m["scored_duration_s"] > 5.0
     assert m["min_distance"] >= d_min, m["min_distance"]
@@ -51,3 +52,19 @@ def test_that_run_d_min_is_what_the_filter_keeps(tmp_path: Path, d_min: float) -
     # the truth checked against the filter's bounds, with the measured peaks
     assert set(m["target_observed"]) == {"speed_mps", "accel_mps2", "jerk_mps3"}
     assert m["target_bounds"]["speed_mps"] == reported["v_target_max_mps"]
+
+
+def test_that_run_filter_trigger_and_rate_are_what_the_filter_runs_on(tmp_path: Path) -> None:
+    # The fixed-rate loop, at a rate that is not the default: reported, and flown at that rate.
+    m = _run(
+        tmp_path / "clock", "--scenario", "forward", "--source", "mocap",
+        "--filter-trigger", "clock", "--filter-rate", "40", "--no-land",
+    )
+    reported = m["config"]["filter"]
+    assert reported["trigger"] == "clock" and reported["rate_hz"] == 40.0
+    assert m["run"]["error"] is None and m["min_distance"] >= reported["d_min_m"]
+    cmds = m["commands"]
+    # 40 Hz over the scored flight (track-triggered, mocap's 120 Hz tracks give ~117 Hz)
+    rate_hz = cmds["published"] / m["scored_duration_s"]
+    assert 36.0 < rate_hz < 42.0, (cmds["published"], m["scored_duration_s"])
+    assert cmds["barrier_row_violations"] == 0, cmds

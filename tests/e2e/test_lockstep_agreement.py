@@ -23,8 +23,9 @@ pytestmark = pytest.mark.e2e
 # speed moves the pair 0.08 m), and its sensing noise and dropouts are a different random
 # realisation (different wall-clock time base).
 #
-# The lock-step runs the services' own triggering (an event-driven tracker and bridge, the
-# filter on its 50 Hz clock) and is scored as `safefollow run` scores: until 2 s after the
+# The lock-step runs the services' own triggering (a pose runs the tracker, a track the filter,
+# a command the bridge, each at once; their rates are deadlines) and is scored as
+# `safefollow run` scores: until 2 s after the
 # trajectory, while the pair settles. The robust mean distance is mostly the approach
 # transient, so one more setting matters (measured, forward/mocap): the distributed filter
 # watches the hovering target for ~10 s (the follower's take-off) before it moves, so the
