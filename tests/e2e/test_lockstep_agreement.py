@@ -31,8 +31,11 @@ pytestmark = pytest.mark.e2e
 # watches the hovering target for ~10 s (the follower's take-off) before it moves, so the
 # tracker's start-up transient has left the filter's target-bounds window; the lock-step's
 # default 1 s hover leaves it in (+0.23 m): 3 s of hover here. Measured at the 5 m start:
-# lock-step 7.12 m, distributed 7.23 m (before the take-off was filtered); at the 8 m stand-off
-# now: min 7.64 / 7.63 m, mean 8.22 / 8.39 m (lock-step / distributed).
+# lock-step 7.12 m, distributed 7.23 m (before the take-off was filtered); at the 8 m stand-off:
+# mean 8.22 / 8.39 m (lock-step / distributed) with the filter on its 50 Hz clock, 8.21 / 8.55
+# track-triggered, until the PX4 emulation stopped dropping the time since its last physics
+# step at every setpoint it received (the more setpoints, the slower its vehicle flew); since
+# then mean 8.21 / 8.17 m track-triggered (8.22 / 8.18 on the clock), min 7.63 / 7.59 m.
 TOLERANCE_M = 0.3
 STAND_OFF_M = 8.0
 

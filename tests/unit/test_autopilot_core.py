@@ -482,3 +482,27 @@ def test_status_object() -> None:
     assert st.offboard_setpoint_rate_hz == pytest.approx(20.0, abs=1.5)
     assert st.landed_state is LandedState.IN_AIR
     assert st.counters["rx_setpoints"] > 50
+
+
+@pytest.mark.parametrize("setpoint_period_s", [0.004, 1.0 / 120.0, 0.05])
+def test_that_the_response_does_not_depend_on_the_setpoint_rate(setpoint_period_s: float) -> None:
+    # A message between two physics steps used to move the clock without flying the vehicle:
+    # each setpoint dropped the time since the last step (250 Hz setpoints froze it).
+    def response(period_s: float) -> list[float]:
+        h = Harness()
+        _offboard_flying(h)  # airborne, climbing at 1 m/s
+        out = []
+        t_next = h.t_s
+        for _ in range(250):  # 1 s of 4 ms physics steps, setpoints at their own times
+            h.t_s = round(h.t_s + DT_S, 9)
+            while t_next <= h.t_s + 1e-9:
+                h.t_s, t_step = t_next, h.t_s  # the message arrives between two steps
+                h.velocity_setpoint((3.0, 0.0, 0.0))
+                h.t_s = t_step
+                t_next += period_s
+            h.core.step(h.t_s)
+            out.append(float(h.vehicle.state.velocity_ned_mps[0]))
+        return out
+
+    np.testing.assert_allclose(response(setpoint_period_s), response(0.02), atol=0.05)
+    assert response(setpoint_period_s)[-1] > 1.5  # it does accelerate toward 3 m/s

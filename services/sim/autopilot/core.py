@@ -179,8 +179,12 @@ class Px4AutopilotCore(
         return out
 
     def handle_message(self, msg: Any, now_s: float) -> None:
-        """Handle one decoded incoming MAVLink message. Never raises on bad content."""
-        self._t_s = max(self._t_s, now_s)
+        """Handle one decoded incoming MAVLink message at ``now_s``. Never raises on bad
+        content. The vehicle is first flown up to ``now_s``: moving the clock without it would
+        drop the time since the last step from the simulation (each setpoint between two
+        physics ticks slowed the vehicle; at 120 Hz setpoints by about a fifth)."""
+        if now_s > self._t_s:
+            self.step(now_s)
         self.counters["rx_total"] += 1
         try:
             mtype = msg.get_type()
