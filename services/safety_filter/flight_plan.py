@@ -12,6 +12,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from numba import njit
 
 from services.safety_filter.config import FilterConfig
 
@@ -215,24 +216,43 @@ def _history_operator(
     return A, B, W
 
 
-def _segment_maps(config: FilterConfig, lengths_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_segment_map` for many lengths at once: Φ (L, axis, 3, 3), Γ (L, axis, 3). The
-    axes are independent, so each basis state is set on all three at once."""
+@njit(cache=True, nogil=True)
+def _dead_time_kernel(
+    s0, cmds, lengths_s, inside_s, a, s1, s2, cd
+):  # pragma: no cover - compiled
+    """The linear loop of :func:`_flow_linear` through the dead time's segments, per axis:
+    positions at the grid points ``inside_s`` (each from its segment's start, in closed form)
+    and the state (x, v, I) at the end. Segment k holds ``cmds[k]`` over ``lengths_s[k]``."""
     L = lengths_s.shape[0]
-    phi = np.empty((L, 3, 3, 3))
-    gam = np.empty((L, 3, 3))
-    zero, one = np.zeros(3), np.ones(3)
-    for col, (x0, v0, i0, u) in enumerate(
-        ((one, zero, zero, zero), (zero, one, zero, zero), (zero, zero, one, zero),
-         (zero, zero, zero, one))
-    ):
-        x, v, i = _flow_linear(config, x0, v0, i0, u, lengths_s)  # each (L, axis)
-        out = np.stack([x, v, i], axis=-1)  # (L, axis, state)
-        if col < 3:
-            phi[:, :, :, col] = out
-        else:
-            gam[:] = out
-    return phi, gam
+    M = inside_s.shape[0]
+    x_hist = np.empty((M, 3))
+    end = np.empty((3, 3))
+    for ax in range(3):
+        x, v, i = s0[ax, 0], s0[ax, 1], s0[ax, 2]
+        aa, r1, r2 = a[ax], s1[ax], s2[ax]
+        t_start = 0.0
+        m = 0
+        for k in range(L):
+            u = cmds[k, ax]
+            t_end = t_start + lengths_s[k]
+            zv = v - u
+            zi = i - cd * u
+            c1 = ((aa + r2) * zv - zi) / (r2 - r1)
+            c2 = (zi - (aa + r1) * zv) / (r2 - r1)
+            while m < M and (inside_s[m] < t_end or k == L - 1):
+                dt = inside_s[m] - t_start
+                x_hist[m, ax] = (x + u * dt + c1 * (math.exp(r1 * dt) - 1.0) / r1
+                                 + c2 * (math.exp(r2 * dt) - 1.0) / r2)
+                m += 1
+            dt = lengths_s[k]
+            e1 = math.exp(r1 * dt)
+            e2 = math.exp(r2 * dt)
+            x = x + u * dt + c1 * (e1 - 1.0) / r1 + c2 * (e2 - 1.0) / r2
+            v = u + c1 * e1 + c2 * e2
+            i = cd * u + c1 * (aa + r1) * e1 + c2 * (aa + r2) * e2
+            t_start = t_end
+        end[ax, 0], end[ax, 1], end[ax, 2] = x, v, i
+    return x_hist, end
 
 
 def dead_time_segments(
@@ -307,20 +327,13 @@ class _Plan:
             )
             self.x_hist = W @ x_b  # grid points inside the dead time, from the boundaries
         else:
-            # Commands at their own times: segment by segment to the boundaries, then each
-            # grid point inside the dead time from its segment's start, in closed form.
-            phi, gam = _segment_maps(c, lengths_s)
-            st = s0
-            starts = [st]
-            for k in range(lengths_s.shape[0]):
-                st = np.einsum("aij,aj->ai", phi[k], st) + gam[k] * U[k][:, None]
-                starts.append(st)
-            t_bound = np.concatenate([[0.0], np.cumsum(lengths_s)])
-            k_in = np.clip(np.searchsorted(t_bound, inside, side="right") - 1, 0,
-                           lengths_s.shape[0] - 1)
-            s_in = np.array(starts)[k_in]  # (M, axis, state)
-            self.x_hist = _flow_linear(c, s_in[:, :, 0], s_in[:, :, 1], s_in[:, :, 2],
-                                       U[k_in], inside - t_bound[k_in])[0]
+            # Commands at their own times: segment by segment in closed form (compiled: a
+            # 120 Hz track gives 36 segments), each grid point inside from its segment's start.
+            _, a, s1, s2 = _loop_modes(c)
+            self.x_hist, st = _dead_time_kernel(
+                s0, np.ascontiguousarray(U), lengths_s, inside, a, s1, s2,
+                float(c.follower_drag_per_s),
+            )
         self.state_c0 = st  # (axis, [x, v, I]) when the candidate starts acting
         self.x_c0, self.v_c0, self.i_c0 = st[:, 0], st[:, 1], st[:, 2]
         self._phi_h, self._gam_h = _segment_map(c, c.hold_s)
