@@ -12,9 +12,9 @@ from schemas.topics import (
 
 DATAFLOW = ServiceDataflow(
     service="safety-filter",
-    summary="CBF-QP (piqp) on every tick; the only producer of cmd/safe",
+    summary="CBF-QP (piqp) on every new track; the only producer of cmd/safe",
     inputs=(
-        Port(TRACK, "newest kept"),
+        Port(TRACK, "newest kept; each new one runs the filter at once"),
         Port(TELEMETRY, "newest kept", "follower state"),
         Port(DESIRED_COMMAND, "newest kept"),
         Port(
@@ -27,7 +27,8 @@ DATAFLOW = ServiceDataflow(
     outputs=(
         Port(
             SAFE_COMMAND,
-            "50 Hz tick (rate_hz), always: brake when an input is stale",
+            "each new track at once, with its nominal (waits <= 2 ms for it); 50 Hz deadline "
+            "(rate_hz) without one (trigger = clock: a fixed loop); brake when an input is stale",
             "signed when a command key is configured",
         ),
     ),
