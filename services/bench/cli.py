@@ -4,7 +4,8 @@
     safefollow bench codec     [--n N] [--repeat R] [--warmup W]
     safefollow bench hop       [--n N] [--repeat R] [--warmup W] [--interval S]
     safefollow bench e2e       [--rates 50,100,250] [--hop-json out/bench-hop/hop.json]
-    safefollow bench scale     [--pairs 1,2,4,8] [--duration S]
+    safefollow bench scale     [--pairs 1,2,4,8,16,32] [--duration S] [--all]
+    safefollow bench soak      --minutes N [--sample S]  (not in CI)
     safefollow bench lockstep  [--scenarios forward,...] [--modes ...] [--repeat R]
     safefollow bench all       (qp, codec, hop, lockstep, e2e in turn; scale separately)
 
@@ -25,7 +26,7 @@ from typing import Any
 
 from services.bench.common import machine, table, write_json
 
-WHATS = ("qp", "codec", "hop", "e2e", "scale", "lockstep")
+WHATS = ("qp", "codec", "hop", "e2e", "scale", "soak", "lockstep")
 
 
 def _csv(kind: Callable[[str], Any]) -> Callable[[str], list[Any]]:
@@ -71,8 +72,14 @@ def _parser() -> argparse.ArgumentParser:
                          "every stage on its fixed-rate loop, the before)")
     sp = sub.add_parser("scale", help="N follower/target pairs at 50 Hz, CPU per process")
     sp.add_argument("--out", help="output directory (default out/bench-scale)")
-    sp.add_argument("--pairs", type=_csv(int), default=[1, 2, 4, 8])
+    sp.add_argument("--pairs", type=_csv(int), default=[1, 2, 4, 8, 16, 32])
     sp.add_argument("--duration", type=float, default=20.0, help="measured seconds per N")
+    sp.add_argument("--all", dest="stop_when_doubled", action="store_false",
+                    help="run every N (default: stop after the N where e2e p99 doubles)")
+    sp = sub.add_parser("soak", help="one pair flown for N minutes: RSS, missed deadlines, e2e")
+    sp.add_argument("--out", help="output directory (default out/bench-soak)")
+    sp.add_argument("--minutes", type=float, required=True)
+    sp.add_argument("--sample", type=float, default=60.0, help="seconds between samples")
     sp = sub.add_parser("lockstep", help="simulated s per wall s of the lock-step evaluation")
     common(sp, 1, 3, 1)
     sp.add_argument("--scenarios", type=_csv(str), default=["forward", "erratic"])
@@ -122,7 +129,13 @@ def run_one(what: str, args: argparse.Namespace) -> int:
     elif what == "scale":
         from services.bench import scale as mod  # type: ignore[no-redef]
 
-        doc = mod.run(pairs=args.pairs, duration_s=args.duration, out_dir=out_dir)
+        doc = mod.run(pairs=args.pairs, duration_s=args.duration, out_dir=out_dir,
+                      stop_when_doubled=args.stop_when_doubled)
+        extra = mod.summary(doc)
+    elif what == "soak":
+        from services.bench import soak as mod  # type: ignore[no-redef]
+
+        doc = mod.run(minutes=args.minutes, sample_s=args.sample, out_dir=out_dir)
         extra = mod.summary(doc)
     elif what == "lockstep":
         from services.bench import lockstep as mod  # type: ignore[no-redef]

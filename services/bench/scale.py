@@ -50,89 +50,114 @@ def _names(i: int) -> tuple[str, str]:
     return ("follower", "target") if i == 0 else (f"follower-{i + 1}", f"target-{i + 1}")
 
 
-def run_pairs(n: int, duration_s: float, log_dir: Path) -> dict[str, Any]:
-    zport = _free_port()
-    base_bridge = _free_port(socket.SOCK_DGRAM)
-    sim_port = _free_port(socket.SOCK_DGRAM)
-    endpoint = f"tcp/127.0.0.1:{zport}"
-    connect = ["--connect", endpoint]
-    vehicles = ",".join(v for i in range(n) for v in _names(i))
-    specs: list[tuple[str, list[str]]] = [
-        ("router", ["service", "router", "--listen", endpoint]),
-        ("sim", ["service", "sim", "--scenario", "erratic", "--pairs", str(n),
-                 "--mavlink-local-port", str(sim_port),
-                 "--mavlink-remote", f"127.0.0.1:{base_bridge}", *connect]),
-        ("localisation", ["service", "localisation", "--source", "mocap", "--vehicles",
-                          vehicles, *connect]),
-    ]
-    for i in range(n):
-        f, t = _names(i)
-        specs += [
-            (f"tracker-{i}", ["service", "tracker", "--source", "mocap", "--follower", f,
-                              "--target", t, *connect]),
-            (f"filter-{i}", ["service", "safety-filter", "--mode", "robust", "--follower", f,
-                             "--target", t, *connect]),
-            (f"bridge-{i}", ["service", "mavlink-bridge", "--follower", f, "--autopilot",
-                             f"udpin:127.0.0.1:{base_bridge + i}", *connect]),
-        ]
-    log_dir.mkdir(parents=True, exist_ok=True)
-    procs: dict[str, subprocess.Popen[bytes]] = {}
-    statuses: dict[tuple[str, str], ServiceStatus] = {}
-    lock = threading.Lock()
+class PairStack:
+    """N follower/target pairs as processes (see the module docstring), with the newest
+    ServiceStatus of every service. A context manager: every process is stopped on exit."""
 
-    def on_status(sample: zenoh.Sample) -> None:
+    def __init__(self, n: int, log_dir: Path) -> None:
+        self.n = n
+        self.log_dir = log_dir
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self._statuses: dict[tuple[str, str], ServiceStatus] = {}
+        self._lock = threading.Lock()
+        self._session: Any = None
+        self._sub: Any = None
+
+    def __enter__(self) -> PairStack:
+        n = self.n
+        zport = _free_port()
+        base_bridge = _free_port(socket.SOCK_DGRAM)
+        sim_port = _free_port(socket.SOCK_DGRAM)
+        endpoint = f"tcp/127.0.0.1:{zport}"
+        connect = ["--connect", endpoint]
+        vehicles = ",".join(v for i in range(n) for v in _names(i))
+        specs: list[tuple[str, list[str]]] = [
+            ("router", ["service", "router", "--listen", endpoint]),
+            ("sim", ["service", "sim", "--scenario", "erratic", "--pairs", str(n),
+                     "--mavlink-local-port", str(sim_port),
+                     "--mavlink-remote", f"127.0.0.1:{base_bridge}", *connect]),
+            ("localisation", ["service", "localisation", "--source", "mocap", "--vehicles",
+                              vehicles, *connect]),
+        ]
+        for i in range(n):
+            f, t = _names(i)
+            specs += [
+                (f"tracker-{i}", ["service", "tracker", "--source", "mocap", "--follower", f,
+                                  "--target", t, *connect]),
+                (f"filter-{i}", ["service", "safety-filter", "--mode", "robust", "--follower",
+                                 f, "--target", t, *connect]),
+                (f"bridge-{i}", ["service", "mavlink-bridge", "--follower", f, "--autopilot",
+                                 f"udpin:127.0.0.1:{base_bridge + i}", *connect]),
+            ]
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            for name, args in specs:
+                log = (self.log_dir / f"{name}.log").open("wb")
+                self.procs[name] = subprocess.Popen(
+                    [sys.executable, "-m", "services.cli", *args], stdout=log,
+                    stderr=subprocess.STDOUT, cwd=REPO, start_new_session=True)
+                if name == "router":
+                    time.sleep(0.5)
+            self._session = zenoh.open(build_zenoh_config(ZenohSettings(connect=(endpoint,))))
+            self._sub = self._session.declare_subscriber(Keys().status("*", "*"),
+                                                         self._on_status)
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
         try:
             st = decode(sample.payload.to_bytes(), ServiceStatus)
         except Exception:
             return
-        with lock:
-            statuses[(st.service, str(sample.key_expr).split("/")[1])] = st
+        with self._lock:
+            self._statuses[(st.service, str(sample.key_expr).split("/")[1])] = st
 
-    keys = Keys()
-    session = None
-    try:
-        for name, args in specs:
-            log = (log_dir / f"{name}.log").open("wb")
-            procs[name] = subprocess.Popen([sys.executable, "-m", "services.cli", *args],
-                                           stdout=log, stderr=subprocess.STDOUT, cwd=REPO,
-                                           start_new_session=True)
-            if name == "router":
-                time.sleep(0.5)
-        session = zenoh.open(build_zenoh_config(ZenohSettings(connect=(endpoint,))))
-        sub = session.declare_subscriber(keys.status("*", "*"), on_status)
-        deadline = time.monotonic() + FOLLOW_DEADLINE_S
+    def statuses(self) -> dict[tuple[str, str], ServiceStatus]:
+        with self._lock:
+            return dict(self._statuses)
+
+    def wait_following(self, timeout_s: float = FOLLOW_DEADLINE_S) -> int:
+        """Wait until every bridge follows (or the timeout); how many do."""
+        deadline = time.monotonic() + timeout_s
         following = 0
         while time.monotonic() < deadline:
-            with lock:
-                following = sum(1 for (svc, _), st in statuses.items()
-                                if svc == "mavlink-bridge"
-                                and st.bridge_phase is BridgePhase.FOLLOW)
-            if following == n:
+            following = sum(1 for (svc, _), st in self.statuses().items()
+                            if svc == "mavlink-bridge" and st.bridge_phase is BridgePhase.FOLLOW)
+            if following == self.n:
                 break
             time.sleep(0.5)
+        return following
+
+    def __exit__(self, *_exc: object) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in self.procs.values():
+            try:
+                p.wait(5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        if self._sub is not None:
+            self._sub.undeclare()
+        if self._session is not None:
+            self._session.close()
+
+
+def run_pairs(n: int, duration_s: float, log_dir: Path) -> dict[str, Any]:
+    with PairStack(n, log_dir) as stack:
+        following = stack.wait_following()
+        procs = stack.procs
         cpu0 = {name: _cpu_s(p.pid) for name, p in procs.items()}
-        with lock:
-            missed0 = {scope: st.counters.get("ticks.missed", 0)
-                       for (svc, scope), st in statuses.items() if svc == "safety-filter"}
+        missed0 = {scope: st.counters.get("ticks.missed", 0)
+                   for (svc, scope), st in stack.statuses().items() if svc == "safety-filter"}
         t0 = time.monotonic()
         time.sleep(duration_s)
         wall = time.monotonic() - t0
         cpu = {name: (_cpu_s(p.pid) - cpu0[name]) / wall for name, p in procs.items()}
         time.sleep(1.2)  # one more status period
-        with lock:
-            snap = dict(statuses)
-        sub.undeclare()
-    finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in procs.values():
-            try:
-                p.wait(5)
-            except subprocess.TimeoutExpired:
-                p.kill()
-        if session is not None:
-            session.close()
+        snap = stack.statuses()
     bridges = [st for (svc, _), st in snap.items() if svc == "mavlink-bridge"]
     p99 = [st.counters.get("e2e_latency_p99_us", 0) / 1000 for st in bridges]
     p50 = [st.counters.get("e2e_latency_p50_us", 0) / 1000 for st in bridges]
@@ -150,14 +175,25 @@ def run_pairs(n: int, duration_s: float, log_dir: Path) -> dict[str, Any]:
     }
 
 
-def run(*, pairs: list[int], duration_s: float, out_dir: Path) -> dict[str, Any]:
-    results = [run_pairs(n, duration_s, out_dir / f"logs-{n}") for n in pairs]
-    base = results[0]["e2e_p99_ms_max"] or float("nan")
-    for r in results:
+def run(*, pairs: list[int], duration_s: float, out_dir: Path,
+        stop_when_doubled: bool = True) -> dict[str, Any]:
+    """Each N in turn; with ``stop_when_doubled``, none after the first N whose e2e p99 is
+    twice the first N's (the issue's "up to 32, or where p99 doubles")."""
+    results: list[dict[str, Any]] = []
+    for n in pairs:
+        r = run_pairs(n, duration_s, out_dir / f"logs-{n}")
+        base = results[0]["e2e_p99_ms_max"] if results else r["e2e_p99_ms_max"]
         r["p99_ratio_to_first"] = r["e2e_p99_ms_max"] / base if base else float("nan")
+        results.append(r)
+        print(f"bench scale: N={n}: e2e p99 {r['e2e_p99_ms_max']:.1f} ms "
+              f"(x{r['p99_ratio_to_first']:.2f}), {r['cpu_per_pair_cores']:.2f} cores/pair",
+              file=sys.stderr, flush=True)
+        if stop_when_doubled and r["p99_ratio_to_first"] >= 2.0:
+            break
     doubled = next((r["pairs"] for r in results if r["p99_ratio_to_first"] >= 2.0), None)
     _plot(results, out_dir)
     return {"baseline": f"N = {pairs[0]} in the same run", "results": results,
+            "pairs_asked": pairs, "stop_when_doubled": stop_when_doubled,
             "p99_doubles_at_n": doubled, "duration_s": duration_s}
 
 
