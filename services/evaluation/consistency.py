@@ -226,7 +226,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         t_cfg = (
             None
             if args.accel_psd is None
-            else TrackerConfig(initial_source=src, accel_psd_m2ps3=args.accel_psd)
+            else TrackerConfig(initial_source=src, accel_psd_m2ps3=args.accel_psd,
+                               accel_psd_by_source_m2ps3={})
         )
         try:
             r = track_consistency(src, cfg, tracker_config=t_cfg)

@@ -71,7 +71,6 @@ class VehicleTracker:
         self.config = config or TrackerConfig()
         self.vehicle = vehicle
         self.stats = TrackerStats()
-        self._q = self.config.accel_psd_m2ps3
         self._base = _empty_state()  # state before the first history entry
         self._cur = _empty_state()
         self._entries: list[_Entry] = []
@@ -239,10 +238,14 @@ class VehicleTracker:
             del self._segments[:j]
 
     # -- filter math ---------------------------------------------------------------------------
+    def _q(self, t_s: float) -> float:
+        """Process noise while predicting to ``t_s``: the tuning of the source active then."""
+        return self.config.accel_psd_for(self._source_at(t_s))
+
     def _predict_inplace(self, st: _State, t_s: float) -> None:
         dt = t_s - st.t_s
         if dt != 0.0:
-            x, P = _predict(st.x, st.P, dt, self._q)
+            x, P = _predict(st.x, st.P, dt, self._q(t_s))
             st.x, st.P = x, P
         st.t_s = t_s
 
@@ -291,7 +294,9 @@ class VehicleTracker:
         self, st: _State, t_s: float, *, use_blend: bool
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         dt = t_s - st.t_s
-        x, P = _predict(st.x, st.P, dt, self._q) if dt != 0.0 else (st.x.copy(), st.P.copy())
+        x, P = (
+            _predict(st.x, st.P, dt, self._q(t_s)) if dt != 0.0 else (st.x.copy(), st.P.copy())
+        )
         offset = np.zeros(3)
         b = self._blend
         # the offset belongs to states on the new source, i.e. at or after the switch

@@ -10,7 +10,7 @@ from enum import Enum
 from typing import Any, Protocol
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 _I3 = np.eye(3)
 _I6 = np.eye(6)
@@ -24,7 +24,17 @@ class TrackerConfig(BaseModel):
     accel_psd_m2ps3: float = Field(
         default=4.0,
         gt=0.0,
-        description="white-noise acceleration PSD per axis (m²/s³); see for_accel_bound",
+        description="white-noise acceleration PSD per axis (m²/s³) for a source not in "
+        "accel_psd_by_source_m2ps3; see for_accel_bound",
+    )
+    accel_psd_by_source_m2ps3: dict[str, float] = Field(
+        # Tuned by `safefollow consistency` (docs/robust-cbf.md, "Is the track's covariance
+        # true?"): at 4.0 the velocity covariance of mocap and uips was 8x and 5x too large
+        # (NEES/dof 0.12 and 0.18 over 50 seeds of 3-D erratic targets); at 0.1 / 0.5 it is
+        # 0.75 / 0.73. GPS keeps 4.0: its position is over-confident already (its slowly
+        # varying bias is fused as white noise) and a smaller q would make that worse.
+        default_factory=lambda: {"mocap": 0.1, "uips": 0.5},
+        description="accel_psd_m2ps3 for these sources (the rest use accel_psd_m2ps3)",
     )
     history_s: float = Field(
         default=2.0, gt=0.0, le=60.0, description="how far back late samples are replayed (s)"
@@ -51,6 +61,18 @@ class TrackerConfig(BaseModel):
         default=0.5, gt=0.0, description="fastest the switch offset may move the output (m/s)"
     )
 
+    @field_validator("accel_psd_by_source_m2ps3")
+    @classmethod
+    def _positive_psd(cls, v: dict[str, float]) -> dict[str, float]:
+        for source, q in v.items():
+            if not (math.isfinite(q) and q > 0.0):
+                raise ValueError(f"accel_psd_by_source_m2ps3[{source!r}] must be > 0, got {q}")
+        return v
+
+    def accel_psd_for(self, source: str) -> float:
+        """The process noise the tracker uses while ``source`` is the active one (m²/s³)."""
+        return self.accel_psd_by_source_m2ps3.get(source, self.accel_psd_m2ps3)
+
     @classmethod
     def for_accel_bound(
         cls, accel_max_mps2: float, manoeuvre_s: float = 1.0, **kwargs: Any
@@ -64,6 +86,7 @@ class TrackerConfig(BaseModel):
             raise ValueError(
                 f"accel_max_mps2 ({accel_max_mps2}) and manoeuvre_s ({manoeuvre_s}) must be > 0"
             )
+        kwargs.setdefault("accel_psd_by_source_m2ps3", {})  # this q for every source
         return cls(accel_psd_m2ps3=accel_max_mps2**2 * manoeuvre_s, **kwargs)
 
 

@@ -42,7 +42,8 @@ def test_that_a_tracker_told_the_target_barely_accelerates_is_found_over_confide
     r = track_consistency(
         LocalisationSource.MOCAP,
         ConsistencyConfig(seeds=10, duration_s=8.0),
-        tracker_config=TrackerConfig(initial_source="mocap", accel_psd_m2ps3=0.01),
+        tracker_config=TrackerConfig(initial_source="mocap", accel_psd_m2ps3=0.01,
+                                     accel_psd_by_source_m2ps3={}),
     )
     vel = r.blocks["velocity"]
     assert vel.mean_nees_per_dof > 3.0 * vel.band_per_dof[1], vel
@@ -90,3 +91,28 @@ def test_that_the_cli_prints_the_table_and_writes_json(
     assert main(["--scenario", "nope"]) == 2
     with pytest.raises(SystemExit):  # a duration inside the settling time scores nothing
         main(["--duration", "2"])
+
+
+def test_that_each_source_has_its_own_process_noise() -> None:
+    cfg = TrackerConfig()
+    assert cfg.accel_psd_for("mocap") == 0.1 and cfg.accel_psd_for("uips") == 0.5
+    assert cfg.accel_psd_for("gps") == cfg.accel_psd_for("mavlink") == cfg.accel_psd_m2ps3
+    # for_accel_bound sizes one q for every source
+    assert TrackerConfig.for_accel_bound(2.0).accel_psd_for("mocap") == 4.0
+    with pytest.raises(ValueError, match="must be > 0"):
+        TrackerConfig(accel_psd_by_source_m2ps3={"mocap": 0.0})
+
+
+@pytest.mark.parametrize("source, q", [("mocap", 0.1), ("gps", 4.0)])
+def test_that_the_tracker_predicts_with_the_active_sources_noise(source: str, q: float) -> None:
+    import numpy as np
+
+    from services.tracker.kalman import VehicleTracker
+
+    trk = VehicleTracker(TrackerConfig(initial_source=source))
+    cov = np.eye(3) * 1e-4
+    for k in range(50):  # a hovering target, 10 Hz, 5 s: the velocity variance settles
+        trk.update(0.1 * k, np.zeros(3), cov, source)
+    before = trk.predict_to(4.9).covariance[3, 3]
+    after = trk.predict_to(5.9).covariance[3, 3]
+    assert after - before == pytest.approx(q * 1.0, rel=1e-6)  # white-noise accel: q·dt
