@@ -11,15 +11,17 @@ from services.safety_filter.cbf import FilterConfig, FilterInputs, FilterResult,
 ROBUST = FilterConfig(mode="robust")
 
 
-def _inputs(k: int) -> FilterInputs:
+def _inputs(k: int, stamp_s: float | None = None) -> FilterInputs:
     """Tick k of an approach: target 6 m north, drifting south; the follower asks to charge it
-    at 8 m/s but is still reported at hover, so what the core remembers having sent matters."""
+    at 8 m/s but is still reported at hover, so what the core remembers having sent matters.
+    ``stamp_s``: the tick's time (None: the fixed-rate clock)."""
     return FilterInputs(
         np.array([0.0, 0.0, -10.0]),
         np.array([6.0 - 0.05 * k, 0.5, -10.0]),
         np.array([-1.0, 0.0, 0.0]),
         np.array([8.0, 0.0, 0.0]),
         follower_velocity_ned_mps=np.zeros(3),
+        stamp_s=stamp_s,
     )
 
 

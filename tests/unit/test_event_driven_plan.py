@@ -12,7 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from services.safety_filter import flight_plan
-from services.safety_filter.cbf import FilterConfig, FilterInputs, SafetyFilter
+from services.safety_filter.cbf import FilterConfig, SafetyFilter
+from tests.unit.test_cbf_memory import _inputs
 
 pytestmark = pytest.mark.fast
 
@@ -92,17 +93,6 @@ def test_that_segments_tile_the_dead_time_in_issue_order(gaps: list[float], seed
     assert np.sum(lengths) == pytest.approx(ROBUST.dead_time_s)
     late = [u for t, u in zip(issued, hist, strict=True) if t > now_s - ROBUST.dead_time_s + 1e-9]
     np.testing.assert_array_equal(cmds[1:], np.array(late).reshape(-1, 3))
-
-
-def _inputs(k: int, stamp_s: float | None) -> FilterInputs:
-    return FilterInputs(
-        np.array([0.0, 0.0, -10.0]),
-        np.array([6.0 - 0.05 * k, 0.5, -10.0]),
-        np.array([-1.0, 0.0, 0.0]),
-        np.array([8.0, 0.0, 0.0]),
-        follower_velocity_ned_mps=np.zeros(3),
-        stamp_s=stamp_s,
-    )
 
 
 def test_that_stamps_on_the_clock_decide_as_the_fixed_rate_core() -> None:
