@@ -27,13 +27,13 @@ def _rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def _sample(stack: PairStack, t_s: float, cpu0: dict[str, float], t0: float) -> dict[str, Any]:
+def _sample(stack: PairStack, cpu0: dict[str, float], t0: float) -> dict[str, Any]:
     st = stack.statuses()
     bridge = next((s for (svc, _), s in st.items() if svc == "mavlink-bridge"), None)
     flt = next((s for (svc, _), s in st.items() if svc == "safety-filter"), None)
     wall = max(time.monotonic() - t0, 1e-9)
     return {
-        "t_s": t_s,
+        "t_s": wall,
         "rss_mb": {name: _rss_mb(p.pid) for name, p in stack.procs.items()},
         "cpu_cores_mean": {name: (_cpu_s(p.pid) - cpu0[name]) / wall
                            for name, p in stack.procs.items()},
@@ -53,21 +53,19 @@ def run(*, minutes: float, sample_s: float, out_dir: Path) -> dict[str, Any]:
         following = stack.wait_following()
         t0 = time.monotonic()
         cpu0 = {name: _cpu_s(p.pid) for name, p in stack.procs.items()}
-        end = t0 + 60.0 * minutes
-        next_t = t0
-        while True:
-            now = time.monotonic()
-            if now >= next_t:
-                s = _sample(stack, now - t0, cpu0, t0)
-                samples.append(s)
-                print(f"bench soak: {s['t_s'] / 60:5.1f} min  rss "
-                      f"{sum(s['rss_mb'].values()):.0f} MB  e2e p99 {s['e2e_p99_ms']} ms  "
-                      f"missed filter {s['filter_missed']}  alive {len(s['alive'])}",
-                      file=sys.stderr, flush=True)
-                next_t += sample_s
-            if now >= end:
-                break
-            time.sleep(min(1.0, max(0.0, min(next_t, end) - time.monotonic())))
+        # a sample every sample_s on a fixed schedule from t0, and one at the end
+        end_s = 60.0 * minutes
+        times = [k * sample_s for k in range(int(end_s // sample_s) + 1)]
+        if times[-1] < end_s:
+            times.append(end_s)
+        for t_s in times:
+            time.sleep(max(0.0, t0 + t_s - time.monotonic()))
+            s = _sample(stack, cpu0, t0)
+            samples.append(s)
+            print(f"bench soak: {s['t_s'] / 60:5.1f} min  rss "
+                  f"{sum(s['rss_mb'].values()):.0f} MB  e2e p99 {s['e2e_p99_ms']} ms  "
+                  f"missed filter {s['filter_missed']}  alive {len(s['alive'])}",
+                  file=sys.stderr, flush=True)
     _plot(samples, out_dir)
     first, last = samples[0], samples[-1]
     growth = {name: last["rss_mb"][name] - first["rss_mb"][name] for name in first["rss_mb"]}

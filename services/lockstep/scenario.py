@@ -365,10 +365,11 @@ def run_scenario(
     clocks = [
         (tm.telemetry_rate_hz, tm.telemetry_phase_s, 0, "telemetry"),
         (tm.tracker_rate_hz, tm.tracker_phase_s, 1, "tracker"),
-        (tm.filter_rate_hz, tm.filter_phase_s, 2, "filter"),
         (tm.bridge_rate_hz, tm.bridge_phase_s, 3, "bridge"),
         (tm.record_rate_hz, 0.0, 4, "record"),
     ]
+    if node_cfg.trigger is FilterTrigger.CLOCK:  # track-triggered: its deadline event below
+        clocks.insert(2, (tm.filter_rate_hz, tm.filter_phase_s, 2, "filter"))
     ticks = [0] * len(clocks)
 
     def tick_time(i: int) -> float:
@@ -433,11 +434,8 @@ def run_scenario(
                     desired = tracked.desired
                 if tracked.track is not None and node_cfg.trigger is FilterTrigger.TRACK:
                     filter_step(now)  # a new track runs the filter at once, as the service
-        elif kind in ("filter", "filter_deadline"):
-            # the filter's clock runs it only as the fixed-rate loop; track-triggered, its
-            # deadline event does (one period after its last command)
-            if (kind == "filter") == (node_cfg.trigger is FilterTrigger.CLOCK):
-                filter_step(now)
+        elif kind in ("filter", "filter_deadline"):  # its clock, or one period after its last
+            filter_step(now)
         elif kind == "bridge":
             keep_alive_due = now - last_bridge_s >= 1.0 / tm.bridge_rate_hz - 1e-9
             if tm.bridge_trigger is BridgeTrigger.CLOCK or keep_alive_due:

@@ -45,5 +45,7 @@ def test_that_a_missing_nominal_does_not_hold_the_step() -> None:
     t0 = time.monotonic()
     wait_for_nominal(_track(4), box, wait_s=0.01)  # the tracker had no follower state
     assert time.monotonic() - t0 < 2.0  # returns at its deadline, with the older nominal
+    t0 = time.monotonic()
     wait_for_nominal(None, box, wait_s=60.0)  # no track: nothing to wait for
     wait_for_nominal(_track(3), box, wait_s=60.0)  # already there: no wait
+    assert time.monotonic() - t0 < 2.0  # neither waited for its 60 s
