@@ -116,10 +116,13 @@ def _cert_kernel(
                 ts = min(t, t_sat)
                 tl = max(t - t_sat, 0.0)
                 for ax in range(3):
-                    v_inf = (dem[ax] * (a_s / dn) if dn > 1e-12 else 0.0) / cdp
+                    # as flight_plan._flow: no terminal speed thrust/c_d, which cancels as
+                    # the drag goes to 0
+                    thrust = dem[ax] * (a_s / dn) if dn > 1e-12 else 0.0
                     ed = math.exp(-cdp * ts)
-                    x1 = xb[ax] + v_inf * ts + (vb[ax] - v_inf) * (1.0 - ed) / cdp
-                    v1 = v_inf + (vb[ax] - v_inf) * ed
+                    dec = -math.expm1(-cdp * ts) / cdp
+                    x1 = xb[ax] + vb[ax] * dec + thrust * ((ts - dec) / cdp)
+                    v1 = vb[ax] * ed + thrust * dec
                     zv = v1 - ub[ax]
                     zi = ib[ax] - cd * ub[ax]
                     d = s2[ax] - s1[ax]

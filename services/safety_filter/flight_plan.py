@@ -136,10 +136,13 @@ def _flow(
     # |demand| shrinks at about K·a_s while saturated; the slowest axis bounds the phase.
     t_sat = np.maximum(dn - a_s, 0.0) / (float(np.min(K)) * a_s)
     ts = np.minimum(t, t_sat)
-    v_inf = demand * (a_s / np.maximum(dn, 1e-12)) / max(cd, 1e-9)  # v̇ = thrust − c_d v
-    dec = (1.0 - np.exp(-max(cd, 1e-9) * ts)) / max(cd, 1e-9)
-    x1 = x0 + v_inf * ts + (v0 - v_inf) * dec
-    v1 = v_inf + (v0 - v_inf) * np.exp(-max(cd, 1e-9) * ts)
+    thrust = demand * (a_s / np.maximum(dn, 1e-12))  # v̇ = thrust − c_d v
+    cdp = max(cd, 1e-9)
+    # Written without thrust/c_d (the terminal speed): that form cancels catastrophically as
+    # the drag goes to 0 (with c_d 1e-7 it was off by metres).
+    dec = -np.expm1(-cdp * ts) / cdp  # ∫₀ᵗˢ e^{−c_d s} ds
+    x1 = x0 + v0 * dec + thrust * ((ts - dec) / cdp)
+    v1 = v0 * np.exp(-cdp * ts) + thrust * dec
     # Then the linear loop from where the saturated phase left it.
     return _flow_linear(config, x1, v1, i0, u, np.maximum(t - t_sat, 0.0)[..., 0])
 
