@@ -83,8 +83,11 @@ class FilterConfig(BaseModel):
         le=10.0,
         description="k-sigma of the track velocity covariance along n",
     )
+    # 1.0: PX4 v1.15.4 SITL's velocity estimate was off its truth by up to 0.89 and 0.96 m/s
+    # (rms 0.42, 0.40) in escape-like flight; the emulation's by 0.63 (docs/px4.md, "The
+    # velocity response")
     v_follower_err_mps: NonNegative = Field(
-        0.6, le=5.0, description="bound on the autopilot's velocity-estimate error"
+        1.0, le=5.0, description="bound on the autopilot's velocity-estimate error"
     )
     follower_gain_per_s: Positive = Field(
         1.8, le=20.0, description="velocity-loop gain K: a ≈ K(u − v_f) (MPC_XY_VEL_P_ACC)"
@@ -95,8 +98,11 @@ class FilterConfig(BaseModel):
     a_brake_mps2: Positive = Field(
         3.0, le=20.0, description="relative braking deceleration the barrier plans with"
     )
+    # 0.2: the dead time that fits PX4 SITL's and the emulation's response best (0.15–0.2 s);
+    # with the error ball below, every recorded flight stays inside it for a true delay
+    # anywhere in 0.15–0.3 s (docs/px4.md, "The velocity response")
     dead_time_s: Positive = Field(
-        0.3, le=2.0, description="tick + bridge hold + PX4 loop latency + attitude lag"
+        0.2, le=2.0, description="command to response: transport + PX4's loops + attitude lag"
     )
     robust_alpha_per_s: Positive = Field(
         8.0, le=100.0, description="class-K gain of the robust barrier (1/s)"
@@ -120,8 +126,10 @@ class FilterConfig(BaseModel):
     follower_accel_max_mps2: Positive = Field(
         8.0, le=50.0, description="|acceleration| the backup plan may count on (tilt, thrust)"
     )
+    # 3.2: with e_f 1.0, a ball growing 1.0 + 3.2/2.8 = 2.14 m/s; PX4 SITL needed up to 2.12,
+    # the emulation 2.10, flying escape-like steps (docs/px4.md, "The velocity response")
     backup_accel_err_mps2: NonNegative = Field(
-        3.0, le=50.0, description="unmodelled acceleration the backup plan's error ball covers"
+        3.2, le=50.0, description="unmodelled acceleration the backup plan's error ball covers"
     )
     hold_s: Positive = Field(
         0.07,

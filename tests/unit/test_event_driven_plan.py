@@ -17,7 +17,8 @@ from tests.unit.test_cbf_memory import _inputs
 
 pytestmark = pytest.mark.fast
 
-ROBUST = FilterConfig(mode="robust")
+# the segment times below are worked out by hand for a 0.3 s dead time
+ROBUST = FilterConfig(mode="robust", dead_time_s=0.3)
 P_F = np.array([0.0, 0.0, -10.0])
 V_F = np.array([1.0, 0.5, -0.2])
 

@@ -64,7 +64,9 @@ def test_that_a_vehicle_that_is_the_model_needs_a_small_ball() -> None:
     # only the integrator's assumed steady start and the 30 Hz interpolation differ
     assert env.needed_slope_truth_mps < 0.1
     assert env.needed_slope_estimate_mps < 0.1
-    assert env.ball_slope_mps == pytest.approx(0.6 + 3.0 / 1.8)
+    # without drag the loop's fast pole is K
+    assert env.ball_slope_mps == pytest.approx(
+        CFG.v_follower_err_mps + CFG.backup_accel_err_mps2 / CFG.follower_gain_per_s)
 
 
 def test_that_an_unmodelled_acceleration_shows_as_the_ball_it_needs() -> None:
@@ -94,7 +96,7 @@ def test_that_a_record_out_of_order_is_refused() -> None:
 def test_that_the_plans_steady_integrator_is_a_model_error_of_its_own() -> None:
     """With PX4's integrator (k_i 0.4/s², a 7 s mode) the vehicle's integrator is rarely at the
     steady state c_d·v the plan starts from: that alone needs ~0.4 m/s of ball on these
-    commands, a quarter of the default's 1.67."""
+    commands, a fifth of the default's 2.14."""
     full = FilterConfig(mode="robust")
     rec, window = _fly(full.dead_time_s, cfg=full)
     env = flight_model.envelope(full, rec, window, start_step_s=0.5)

@@ -179,10 +179,11 @@ def test_that_the_robust_cores_period_is_the_filters_rate_and_is_reported() -> N
     # set apart from the rate would replay 15 commands as 0.3 s when at 100 Hz they are 0.15 s.
     argv = ["--rate", "100"]
     cfg = build_config(argv, env={}).filter
-    assert cfg.tick_s == pytest.approx(0.01) and cfg.dead_time_ticks == 30
+    assert cfg.tick_s == pytest.approx(0.01)
+    assert cfg.dead_time_ticks == round(cfg.dead_time_s / 0.01)
     params = FilterNode(cfg).parameters()
     assert params.rate_hz == 100.0 and params.dead_time_s == cfg.dead_time_s
-    assert FilterConfig().dead_time_ticks == 15  # 50 Hz, 0.3 s
+    assert FilterConfig().dead_time_ticks == round(FilterConfig().dead_time_s / 0.02)  # 50 Hz
     with pytest.raises(ValueError, match="shorter than the filter period"):
         FilterConfig(rate_hz=10.0)  # a 0.07 s hold cannot cover a 0.1 s period
     assert FilterConfig(rate_hz=10.0, hold_s=0.15).tick_s == pytest.approx(0.1)
