@@ -48,6 +48,11 @@ _PACKERS = threading.local()
 _ENVELOPE_PREFIX: dict[type[Message], bytes] = {
     m: _envelope_prefix(s) for m, s in _SCHEMA_ID_OF.items()
 }
+# decode's fast path: (envelope prefix, its length, validator) in one lookup.
+_FAST: dict[type[Message], tuple[bytes, int, Callable[[Any], Message]]] = {
+    m: (p, len(p), _VALIDATE[m]) for m, p in _ENVELOPE_PREFIX.items()
+}
+_unpackb = msgpack.unpackb  # a global, not a module attribute, on the hot path
 
 
 class PayloadErrorKind(StrEnum):
@@ -92,10 +97,11 @@ def encode(message: Message) -> bytes:
     prefix = _ENVELOPE_PREFIX.get(type(message))
     if prefix is None:  # a subclass or a model outside ALL_MESSAGES
         prefix = _envelope_prefix(message.schema_id())
-    packer = getattr(_PACKERS, "packer", None)
-    if packer is None:  # one Packer per thread: a Packer is not thread-safe
-        packer = _PACKERS.packer = msgpack.Packer(use_bin_type=True, default=_pack_default)
-    return prefix + packer.pack(message.__dict__)  # type: ignore[no-any-return]
+    try:  # a plain attribute load: cheaper than getattr(..., None)
+        pack = _PACKERS.pack
+    except AttributeError:  # one Packer per thread: a Packer is not thread-safe
+        pack = _PACKERS.pack = msgpack.Packer(use_bin_type=True, default=_pack_default).pack
+    return prefix + pack(message.__dict__)  # type: ignore[no-any-return]
 
 
 _MAX_ARRAY_LEN = 4096
@@ -196,39 +202,35 @@ def decode(
             raise PayloadError(PayloadErrorKind.WRONG_SCHEMA, f"encoding {str(encoding)[:80]!r}")
         if schema and schema != (_SCHEMA_ID_OF.get(expected) or expected.schema_id()):
             raise _schema_error(expected, schema)
-    prefix = _ENVELOPE_PREFIX.get(expected)
-    if (
-        prefix is not None
-        and type(payload) is bytes
-        and len(payload) <= MAX_PAYLOAD_BYTES
-        and payload.startswith(prefix)
-    ):
+    fast = _FAST.get(expected)
+    if fast is not None and type(payload) is bytes:
+        prefix, n, validate = fast
         # The envelope is exactly {"schema": <expected id>, "data": ...}: unpack only the data
         # (same limits, same errors); any other envelope takes the general path below.
-        try:
-            data = msgpack.unpackb(  # _unpackb_limited, inlined (a frame is ~5 % of a decode)
-                payload[len(prefix) :],
-                raw=False,
-                strict_map_key=True,
-                use_list=False,
-                max_str_len=MAX_PAYLOAD_BYTES,
-                max_bin_len=MAX_PAYLOAD_BYTES,
-                max_array_len=_MAX_ARRAY_LEN,
-                max_map_len=_MAX_MAP_LEN,
-                max_ext_len=0,
-            )
-        except Exception as exc:
-            raise _not_msgpack(exc) from None
-        if type(data) is not dict:
-            raise PayloadError(
-                PayloadErrorKind.NOT_ENVELOPE, "expected a map {'schema': str, 'data': map}"
-            )
-        try:
-            return _VALIDATE[expected](data)  # type: ignore[return-value]
-        except ValidationError as exc:
-            raise _invalid(expected, exc) from None
-        except Exception as exc:  # a validator bug must still surface as the typed error
-            raise PayloadError(PayloadErrorKind.INVALID, f"{type(exc).__name__}: {exc}") from None
+        size = len(payload)
+        if size <= MAX_PAYLOAD_BYTES and payload[:n] == prefix:
+            try:
+                if size <= _MAX_ARRAY_LEN:
+                    # msgpack's default limits are the buffer's length (maps: half), here
+                    # tighter than ours and only cutting what could not fit anyway: the same
+                    # verdicts as _unpackb_limited without its keyword-argument cost.
+                    data = _unpackb(payload[n:], use_list=False, max_ext_len=0)
+                else:
+                    data = _unpackb_limited(payload[n:])
+            except Exception as exc:
+                raise _not_msgpack(exc) from None
+            if type(data) is not dict:
+                raise PayloadError(
+                    PayloadErrorKind.NOT_ENVELOPE, "expected a map {'schema': str, 'data': map}"
+                )
+            try:
+                return validate(data)  # type: ignore[return-value]
+            except ValidationError as exc:
+                raise _invalid(expected, exc) from None
+            except Exception as exc:  # a validator bug must still surface as the typed error
+                raise PayloadError(
+                    PayloadErrorKind.INVALID, f"{type(exc).__name__}: {exc}"
+                ) from None
     obj = _unpack(payload)
     schema_id = _SCHEMA_ID_OF.get(expected) or expected.schema_id()
     if obj["schema"] != schema_id:
