@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.evaluation.metrics import interpolate_positions as _interp
 from services.safety_filter import flight_plan
 from services.safety_filter.config import FilterConfig
 
@@ -53,10 +54,6 @@ class FlightRecord:
             t = getattr(self, name)
             if t.ndim != 1 or t.size < 2 or np.any(np.diff(t) < 0) or not np.all(np.isfinite(t)):
                 raise ValueError(f"{name} must be finite, increasing, at least 2 samples")
-
-
-def _interp(t: np.ndarray, ts: np.ndarray, xs: np.ndarray) -> np.ndarray:
-    return np.stack([np.interp(t, ts, xs[:, k]) for k in range(xs.shape[1])], axis=-1)
 
 
 def plan_positions(
@@ -137,7 +134,8 @@ def envelope(
     drift = 0.0
     outside = 0
     counted = 0
-    rho = ball_slope_mps(config) * taus
+    slope_mps = ball_slope_mps(config)
+    rho = slope_mps * taus
     st = record.setpoint_t_s
     for t0 in t0s:
         # The certificate's plans are: the commands in flight, the one sent now, then one
@@ -171,7 +169,7 @@ def envelope(
         starts_at_tau=seen,
         needed_slope_estimate_mps=float(np.max(env_e[m] / taus[m])),
         needed_slope_truth_mps=float(np.max(env_t[m] / taus[m])),
-        ball_slope_mps=ball_slope_mps(config),
+        ball_slope_mps=slope_mps,
         estimate_offset_drift_m=drift,
         truth_outside_ball=outside / max(counted, 1),
     )

@@ -8,8 +8,8 @@ segments like the ones the robust filter sends (escapes at 11 m/s level, 3 m/s u
 follow-like commands ≤ 4 m/s, stops, reversals), 0.1–2.5 s each; then it lands and waits until
 PX4 reports disarmed. It records every setpoint change (wall time of the first datagram),
 PX4's estimate (LOCAL_POSITION_NED) and SIH's truth (HIL_STATE_QUATERNION on UDP 19410), each
-with its arrival wall time. ``python -m tools.px4_response`` compares the record with the robust
-filter's flight model (docs/px4.md, "The velocity response").
+with its arrival wall time. ``--analyse`` compares the record with the robust filter's flight
+model (services.evaluation.flight_model; docs/px4.md, "The velocity response").
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from enum import StrEnum
 from pathlib import Path
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -33,35 +34,53 @@ _PX4_OFFBOARD_MAIN_MODE = 6
 _ALT_LOW_M, _ALT_HIGH_M = 15.0, 45.0
 
 
-def _segments(seed: int, duration_s: float) -> list[tuple[str, float, float]]:
+class Segment(StrEnum):
+    """What a setpoint is, as recorded; the first three are not part of the scripted flight."""
+
+    GROUND = "ground"
+    CLIMB = "climb"
+    HOVER = "hover"
+    LEVEL_ESCAPE = "level_escape"
+    FOLLOW = "follow"
+    UP_ESCAPE = "up_escape"
+    DOWN_ESCAPE = "down_escape"
+    STOP = "stop"
+    REVERSE = "reverse"
+
+
+_UNSCRIPTED = (Segment.GROUND, Segment.CLIMB, Segment.HOVER)
+
+
+def _segments(seed: int, duration_s: float) -> list[tuple[Segment, float, float]]:
     """(kind, heading rad, hold s): the altitude decides up or down when it runs out."""
     import numpy as np
 
     rng = np.random.default_rng(seed)
-    kinds = ["level_escape", "follow", "up_escape", "down_escape", "stop", "reverse"]
+    kinds = [Segment.LEVEL_ESCAPE, Segment.FOLLOW, Segment.UP_ESCAPE, Segment.DOWN_ESCAPE,
+             Segment.STOP, Segment.REVERSE]
     weights = np.array([0.3, 0.25, 0.1, 0.1, 0.1, 0.15])
-    out: list[tuple[str, float, float]] = []
+    out: list[tuple[Segment, float, float]] = []
     total = 0.0
     while total < duration_s:
-        kind = str(rng.choice(kinds, p=weights / weights.sum()))
+        kind = kinds[int(rng.choice(len(kinds), p=weights / weights.sum()))]
         hold = float(rng.uniform(0.1, 2.5))
         out.append((kind, float(rng.uniform(-math.pi, math.pi)), hold))
         total += hold
     return out
 
 
-def _command(kind: str, heading: float, last: tuple[float, float, float], alt_m: float,
+def _command(kind: Segment, heading: float, last: tuple[float, float, float], alt_m: float,
              rng_val: float) -> tuple[float, float, float]:
     c, s = math.cos(heading), math.sin(heading)
-    if kind == "level_escape":
+    if kind is Segment.LEVEL_ESCAPE:
         u = (11.0 * c, 11.0 * s, 0.0)
-    elif kind == "up_escape":
+    elif kind is Segment.UP_ESCAPE:
         u = (6.0 * c, 6.0 * s, -3.0)
-    elif kind == "down_escape":
+    elif kind is Segment.DOWN_ESCAPE:
         u = (6.0 * c, 6.0 * s, 1.5)
-    elif kind == "follow":
+    elif kind is Segment.FOLLOW:
         u = (4.0 * rng_val * c, 4.0 * rng_val * s, 1.5 * (rng_val - 0.5))
-    elif kind == "reverse":
+    elif kind is Segment.REVERSE:
         u = (-last[0], -last[1], -last[2])
     else:
         u = (0.0, 0.0, 0.0)
@@ -122,14 +141,14 @@ def fly(out_path: Path, seed: int, duration_s: float, arm_timeout_s: float) -> i
                 return
             time.sleep(0.002)
 
-    def set_u(new: tuple[float, float, float], kind: str) -> None:
+    def set_u(new: tuple[float, float, float], kind: Segment) -> None:
         nonlocal u, next_send
         u = new
         next_send = time.time()  # the new command goes out now, not at the next period
-        rec["setpoints"].append([time.time(), *u, kind])
+        rec["setpoints"].append([time.time(), *u, kind.value])
 
     # arm and switch to offboard once PX4 accepts (it refuses until its estimator is ready)
-    set_u((0.0, 0.0, 0.0), "ground")
+    set_u((0.0, 0.0, 0.0), Segment.GROUND)
     armed = False
     deadline = time.time() + arm_timeout_s
     while time.time() < deadline and not armed:
@@ -144,15 +163,15 @@ def fly(out_path: Path, seed: int, duration_s: float, arm_timeout_s: float) -> i
         return 1
     rec["armed_after_s"] = time.time() - t_boot
     conn.mav.command_long_send(sysid, 1, 176, 0, 1, _PX4_OFFBOARD_MAIN_MODE, 0, 0, 0, 0, 0)
-    set_u((0.0, 0.0, -3.0), "climb")
+    set_u((0.0, 0.0, -3.0), Segment.CLIMB)
     pump(time.time() + 8.0)
-    set_u((0.0, 0.0, 0.0), "hover")
+    set_u((0.0, 0.0, 0.0), Segment.HOVER)
     pump(time.time() + 3.0)
     rng = np.random.default_rng(seed + 1)
     for kind, heading, hold in _segments(seed, duration_s):
         set_u(_command(kind, heading, u, alt_m, float(rng.uniform())), kind)
         pump(time.time() + hold)
-    set_u((0.0, 0.0, 0.0), "hover")
+    set_u((0.0, 0.0, 0.0), Segment.HOVER)
     pump(time.time() + 3.0)
     conn.mav.command_long_send(sysid, 1, 21, 0, 0, 0, 0, 0, math.nan, math.nan, math.nan)
     land_deadline = time.time() + 90.0
@@ -179,7 +198,7 @@ def load_record(rec: dict):
     tru = np.array(rec["truth"], float)
     n, e, d = pymap3d.geodetic2ned(tru[:, 2], tru[:, 3], tru[:, 4], tru[0, 2], tru[0, 3],
                                    tru[0, 4])
-    scripted = [k for k, s in enumerate(sp) if s[4] not in ("ground", "climb", "hover")]
+    scripted = [k for k, s in enumerate(sp) if Segment(s[4]) not in _UNSCRIPTED]
     window = (float(sp[scripted[0]][0]), float(sp[scripted[-1] + 1][0]))
     record = FlightRecord(
         setpoint_t_s=np.array([s[0] for s in sp]),
