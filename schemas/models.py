@@ -345,6 +345,10 @@ class FilterParameters(BaseModel):
     dead_time_s: PositiveFloat | None = Field(
         default=None, description="command-to-vehicle dead time the robust core plans with"
     )
+    correction_carry: NonNegFloat | None = Field(
+        default=None, le=1.0,
+        description="share of its last correction the robust core carries into the next tick",
+    )
 
 
 class SafeCommand(Message):

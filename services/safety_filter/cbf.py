@@ -165,6 +165,10 @@ class SafetyFilter:
         # acts), and the one in force before them. Bounded whatever the trigger's rate.
         self._history: deque[tuple[float, np.ndarray]] = deque(maxlen=_HISTORY_MAX)
         self._last_escape: np.ndarray | None = None
+        # robust: the last command's correction u_safe − u_des and its issue time
+        # (config.correction_carry)
+        self._last_correction = np.zeros(3)
+        self._last_correction_s = -math.inf
 
     @property
     def config(self) -> FilterConfig:
@@ -185,6 +189,8 @@ class SafetyFilter:
         last tick's escape): it is about the vehicle, not the bound or the limits."""
         self._history = deque(other._history, maxlen=_HISTORY_MAX)
         self._last_escape = None if other._last_escape is None else other._last_escape.copy()
+        self._last_correction = other._last_correction.copy()
+        self._last_correction_s = other._last_correction_s
 
     def record_flown(self, u_ned_mps: np.ndarray | Sequence[float]) -> None:
         """Replace the last recorded command by the one that actually flew (a replay: what
@@ -336,6 +342,8 @@ class SafetyFilter:
         ub = dirs * _max_speed_along(c, dirs)[:, None]
         fixed = planes + self._limit_rows
         iters = 0
+        u_ref = self._reference(now_s, u_des)
+        kept = FilterStatus.UNCHANGED if u_ref is u_des else FilterStatus.FILTERED
 
         def cert_all(u: np.ndarray) -> np.ndarray:
             cert, _ = backup_certificate(
@@ -352,6 +360,8 @@ class SafetyFilter:
         ) -> FilterResult:
             ok = math.isfinite(value) and value >= 0.0
             self._remember(now_s, u)
+            self._last_correction = u - u_des
+            self._last_correction_s = now_s
             self._last_escape = dirs[j].copy() if ok else None
             us = (time.perf_counter() - t0) * 1e6
             if coincident and status in (FilterStatus.UNCHANGED, FilterStatus.FILTERED):
@@ -376,11 +386,11 @@ class SafetyFilter:
             )
 
         def try_qp(j: int) -> FilterResult | None:
-            """QP on the rows of escape j linearised at u_des; kept if its certificate holds."""
+            """QP on the rows of escape j linearised at u_ref; kept if its certificate holds."""
             nonlocal iters
-            _, rows_lin = certificate_and_rows(c, plan, others, u_des, ub[j], floor_z)
+            _, rows_lin = certificate_and_rows(c, plan, others, u_ref, ub[j], floor_z)
             G, h = _stack(rows_lin + fixed)
-            status, x, it = self._qp.solve(G, h, u_des)
+            status, x, it = self._qp.solve(G, h, u_ref)
             iters += it
             if status != piqp.PIQP_SOLVED or x is None:
                 return None
@@ -389,16 +399,16 @@ class SafetyFilter:
                 return done(x, j, FilterStatus.FILTERED, v_x, rows_x)
             return None
 
-        fixed_ok = _max_violation(fixed, u_des) <= _UNCHANGED_TOL
+        fixed_ok = _max_violation(fixed, u_ref) <= _UNCHANGED_TOL
         if self._last_escape is not None:
-            v0, rows0 = certificate_and_rows(c, plan, others, u_des, ub[0], floor_z)
+            v0, rows0 = certificate_and_rows(c, plan, others, u_ref, ub[0], floor_z)
             if v0 >= 0.0 and fixed_ok:
-                return done(u_des, 0, FilterStatus.UNCHANGED, v0, rows0)
-        v_des = cert_all(u_des)
+                return done(u_ref, 0, kept, v0, rows0)
+        v_des = cert_all(u_ref)
         j_des = int(np.argmax(v_des))
         if v_des[j_des] >= 0.0 and fixed_ok:
-            v, rows_j = certificate_and_rows(c, plan, others, u_des, ub[j_des], floor_z)
-            return done(u_des, j_des, FilterStatus.UNCHANGED, v, rows_j)
+            v, rows_j = certificate_and_rows(c, plan, others, u_ref, ub[j_des], floor_z)
+            return done(u_ref, j_des, kept, v, rows_j)
         if math.isfinite(v_des[j_des]):
             res = try_qp(j_des)
             if res is not None:
@@ -417,7 +427,7 @@ class SafetyFilter:
             return done(ub[jb], jb, FilterStatus.RETREAT_INFEASIBLE, v, rows_b)
         # Largest step from the certified escape toward u_des (bounded into the limits) that
         # keeps it certified: the closed-form interpolation of backup CBFs, by bisection.
-        target_u = self._bounded(u_des)
+        target_u = self._bounded(u_ref)
         lo, hi = 0.0, 1.0
         for _ in range(6):
             mid = 0.5 * (lo + hi)
@@ -431,6 +441,20 @@ class SafetyFilter:
         v, rows_u = certificate_and_rows(c, plan, others, u, ub[jb], floor_z)
         st = FilterStatus.FILTERED if lo > 0.0 else FilterStatus.RETREAT_INFEASIBLE
         return done(u, jb, st, v, rows_u)
+
+    def _reference(self, now_s: float, u_des: np.ndarray) -> np.ndarray:
+        """The command the QP stays nearest to: u_des plus the carried share of the last
+        correction, decaying as β per filter period since it was issued (so irregular
+        track-triggered ticks carry the same per second). u_des itself (the same object)
+        when nothing is carried."""
+        beta = self._config.correction_carry
+        if beta <= 0.0 or not self._last_correction_s <= now_s:  # none yet, or a clock step
+            return u_des
+        periods = max(0.0, now_s - self._last_correction_s) / self._config.tick_s
+        carried = beta**periods * self._last_correction
+        if float(np.max(np.abs(carried))) < 1e-6:
+            return u_des
+        return u_des + carried
 
     def _bounded(self, d: np.ndarray) -> np.ndarray:
         """Scale d down (keeping its direction) until it satisfies the input limits."""

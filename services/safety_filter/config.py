@@ -137,6 +137,22 @@ class FilterConfig(BaseModel):
         description="longest one command acts: a filter period plus the next one's lateness "
         "(0.02 + 0.05 s: one period of the bridge's 20 Hz keep-alive); at least the period (s)",
     )
+    # The certificate holds a command for one tick and then escapes, so the largest certified
+    # approach now falls about one-for-one with the last command's approach: the nearest safe
+    # command alternates tick to tick (approach, retreat, ...). Carrying part of the last
+    # correction into this tick's reference is the cost (1+w)||u − u_ref||², i.e. the QP also
+    # penalises changing the correction; it damps the alternation to about its 1/(1+2w)
+    # (docs/robust-cbf.md, "Smoothness"). Every command is still certified exactly.
+    # 0.9 (time constant 0.2 s at 50 Hz): the smallest that brought mocap's command jump p99
+    # under 1 m/s in all four lock-step scenarios, at +0.01–0.12 m of mean distance.
+    correction_carry: float = Field(
+        0.9,
+        ge=0.0,
+        lt=1.0,
+        allow_inf_nan=False,
+        description="share β = w/(1+w) of last tick's correction (u_safe − u_des) carried into "
+        "this tick's reference; 0 keeps u_des itself",
+    )
     backup_horizon_s: Positive = Field(
         6.0, le=60.0, description="backup rollout length; beyond it the gap must be opening"
     )

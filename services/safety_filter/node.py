@@ -192,6 +192,7 @@ class FilterNode:
             rate_hz=c.rate_hz,
             trigger=c.trigger,
             dead_time_s=c.dead_time_s,
+            correction_carry=c.correction_carry,
         )
 
     def follow_autopilot(self, values: Mapping[str, float]) -> dict[str, str]:
@@ -476,7 +477,9 @@ class CommandReplay:
 
     def __init__(self, config: FilterConfig) -> None:
         self.config = config
-        self.filter = SafetyFilter(config)
+        # the replay asks whether a command is certified, so it keeps the command itself as
+        # its reference: no correction carried (a moved command would bias the next check)
+        self.filter = SafetyFilter(config.model_copy(update={"correction_carry": 0.0}))
 
     def check(
         self,

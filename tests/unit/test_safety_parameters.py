@@ -183,6 +183,7 @@ def test_that_the_robust_cores_period_is_the_filters_rate_and_is_reported() -> N
     assert cfg.dead_time_ticks == round(cfg.dead_time_s / 0.01)
     params = FilterNode(cfg).parameters()
     assert params.rate_hz == 100.0 and params.dead_time_s == cfg.dead_time_s
+    assert params.correction_carry == cfg.correction_carry
     assert FilterConfig().dead_time_ticks == round(FilterConfig().dead_time_s / 0.02)  # 50 Hz
     with pytest.raises(ValueError, match="shorter than the filter period"):
         FilterConfig(rate_hz=10.0)  # a 0.07 s hold cannot cover a 0.1 s period
