@@ -101,7 +101,7 @@ def pytest_terminal_summary(terminalreporter: Any) -> None:
     tr = terminalreporter
     tr.section("PX4 tier figures (real PX4 v1.15.4 SITL)")
     cols = ("case", "hb_s", "arm_s", "age_s", "flying_s", "min_m", "mean_m", "e2e_p50_ms",
-            "skew_ppm", "stale", "landed", "wall_s", "extra")
+            "vz_std", "jump_p99", "skew_ppm", "stale", "landed", "wall_s", "extra")
     tr.write_line(" ".join(f"{c:>10}" if i else f"{c:<24}" for i, c in enumerate(cols)))
     for r in PX4_ROWS:
         cells = []
