@@ -346,8 +346,8 @@ class FilterParameters(BaseModel):
         default=None, description="command-to-vehicle dead time the robust core plans with"
     )
     correction_carry: NonNegFloat | None = Field(
-        default=None, le=1.0,
-        description="share of its last correction the robust core carries into the next tick",
+        default=None, lt=1.0,
+        description="share of its last correction the robust core carries per filter period",
     )
 
 

@@ -36,12 +36,15 @@ from the track with its covariance and age) by d_min for ever:
 
     C(u) = max_e min_τ [ dist(x_f(τ; u, e) ± ρ(τ), target set(τ)) − d_min ]  ≥ 0
 
-x_f is a closed-form model of PX4's velocity loop (P, I, drag, acceleration saturation). If
-C(u_des) < 0 the QP is solved on C's rows linearised at u_des (one ``cbf:<name>`` per vehicle,
-kept only if C of the solution is ≥ 0), else the largest step from the best certified escape
-toward u_des is taken; with no certified escape the best one is flown and the result says
-``barrier_satisfied=False``. The altitude floor and the geofence faces are rows of the braking
-form for a static plane (A = 0, no covariance); in paper/aware mode they are ``a·u ≤ α·gap``.
+x_f is a closed-form model of PX4's velocity loop (P, I, drag, acceleration saturation). The
+core works from u_ref = u_des + the carried part of its last correction (``correction_carry``,
+docs/robust-cbf.md "Smoothness"; u_ref = u_des when nothing is carried). If C(u_ref) < 0 the
+QP is solved on C's rows linearised at u_ref (one ``cbf:<name>`` per vehicle, kept only if C of
+the solution is ≥ 0), else u_des itself if C(u_des) ≥ 0, else the largest step from the best
+certified escape toward u_ref is taken; with no certified escape the best one is flown and
+the result says ``barrier_satisfied=False``. The altitude floor and the geofence faces are
+rows of the braking form for a static plane (A = 0, no covariance); in paper/aware mode they
+are ``a·u ≤ α·gap``.
 All of them are kind "barrier" (safety).
 
 Every constraint is a row ``a·u ≤ b`` with a name:
@@ -153,6 +156,10 @@ __all__ = [  # the core's public API (its parts' modules hold the rest)
 ]
 
 
+# A carried correction smaller than this is none: the command is u_des itself (UNCHANGED).
+_CARRY_NEGLIGIBLE_MPS = 1e-3
+
+
 class SafetyFilter:
     """Stateful wrapper: one piqp solver, re-used via ``update`` while the row count is fixed."""
 
@@ -166,9 +173,9 @@ class SafetyFilter:
         self._history: deque[tuple[float, np.ndarray]] = deque(maxlen=_HISTORY_MAX)
         self._last_escape: np.ndarray | None = None
         # robust: the last command's correction u_safe − u_des and its issue time
-        # (config.correction_carry)
-        self._last_correction = np.zeros(3)
-        self._last_correction_s = -math.inf
+        # (config.correction_carry); the stamp −inf carries nothing
+        self._last_correction_ned_mps = np.zeros(3)
+        self._last_correction_stamp_s = -math.inf
 
     @property
     def config(self) -> FilterConfig:
@@ -189,8 +196,8 @@ class SafetyFilter:
         last tick's escape): it is about the vehicle, not the bound or the limits."""
         self._history = deque(other._history, maxlen=_HISTORY_MAX)
         self._last_escape = None if other._last_escape is None else other._last_escape.copy()
-        self._last_correction = other._last_correction.copy()
-        self._last_correction_s = other._last_correction_s
+        self._last_correction_ned_mps = other._last_correction_ned_mps.copy()
+        self._last_correction_stamp_s = other._last_correction_stamp_s
 
     def record_flown(self, u_ned_mps: np.ndarray | Sequence[float]) -> None:
         """Replace the last recorded command by the one that actually flew (a replay: what
@@ -314,11 +321,12 @@ class SafetyFilter:
 
     # -- robust mode: the backup certificate ------------------------------------------------
     def _filter_backup(self, inputs: FilterInputs, u_des: np.ndarray) -> FilterResult:
-        """Robust mode (docs/robust-cbf.md, "Backup certificate"). Keep u_des if, after it,
-        a flight along some escape direction stays clear of every vehicle's reachable set for
-        ever; else the QP on the certificate's rows linearised at u_des; else the largest step
-        from the best certified escape toward u_des; else that escape (uncertified: reported).
-        Every returned command's certificate is evaluated exactly, never assumed."""
+        """Robust mode (docs/robust-cbf.md, "Backup certificate"). Keep u_ref (u_des plus the
+        carried correction) if, after it, a flight along some escape direction stays clear of
+        every vehicle's reachable set for ever; else the QP on the certificate's rows
+        linearised at u_ref; else u_des if it is certified; else the largest step from the
+        best certified escape toward u_ref; else that escape (uncertified: reported). Every
+        returned command's certificate is evaluated exactly, never assumed."""
         c = self._config
         t0 = time.perf_counter()
         pf = _vec3(inputs.follower_position_ned_m)
@@ -342,8 +350,8 @@ class SafetyFilter:
         ub = dirs * _max_speed_along(c, dirs)[:, None]
         fixed = planes + self._limit_rows
         iters = 0
-        u_ref = self._reference(now_s, u_des)
-        kept = FilterStatus.UNCHANGED if u_ref is u_des else FilterStatus.FILTERED
+        u_ref, carrying = self._reference(now_s, u_des, [o.position_ned_m - pf for o in others])
+        kept = FilterStatus.FILTERED if carrying else FilterStatus.UNCHANGED
 
         def cert_all(u: np.ndarray) -> np.ndarray:
             cert, _ = backup_certificate(
@@ -360,8 +368,8 @@ class SafetyFilter:
         ) -> FilterResult:
             ok = math.isfinite(value) and value >= 0.0
             self._remember(now_s, u)
-            self._last_correction = u - u_des
-            self._last_correction_s = now_s
+            self._last_correction_ned_mps = u - u_des
+            self._last_correction_stamp_s = now_s
             self._last_escape = dirs[j].copy() if ok else None
             us = (time.perf_counter() - t0) * 1e6
             if coincident and status in (FilterStatus.UNCHANGED, FilterStatus.FILTERED):
@@ -420,12 +428,20 @@ class SafetyFilter:
             res = try_qp(jb)
             if res is not None:
                 return res
+        if carrying and _max_violation(fixed, u_des) <= _UNCHANGED_TOL:
+            # the carried correction pushed u_ref out of what can be certified near it, but
+            # u_des itself may be certified: never fall back further than u_des needs
+            v_own = cert_all(u_des)
+            j_own = int(np.argmax(v_own))
+            if v_own[j_own] >= 0.0:
+                v, rows_o = certificate_and_rows(c, plan, others, u_des, ub[j_own], floor_z)
+                return done(u_des, j_own, FilterStatus.UNCHANGED, v, rows_o)
         if not (math.isfinite(vb[jb]) and vb[jb] >= 0.0):
             # No escape is certified from here (outside the certified set): flee along the
             # best one anyway; the result says the barrier is not satisfied.
             v, rows_b = certificate_and_rows(c, plan, others, ub[jb], ub[jb], floor_z)
             return done(ub[jb], jb, FilterStatus.RETREAT_INFEASIBLE, v, rows_b)
-        # Largest step from the certified escape toward u_des (bounded into the limits) that
+        # Largest step from the certified escape toward u_ref (bounded into the limits) that
         # keeps it certified: the closed-form interpolation of backup CBFs, by bisection.
         target_u = self._bounded(u_ref)
         lo, hi = 0.0, 1.0
@@ -442,19 +458,30 @@ class SafetyFilter:
         st = FilterStatus.FILTERED if lo > 0.0 else FilterStatus.RETREAT_INFEASIBLE
         return done(u, jb, st, v, rows_u)
 
-    def _reference(self, now_s: float, u_des: np.ndarray) -> np.ndarray:
-        """The command the QP stays nearest to: u_des plus the carried share of the last
+    def _reference(
+        self, now_s: float, u_des: np.ndarray, gaps_ned_m: Sequence[np.ndarray]
+    ) -> tuple[np.ndarray, bool]:
+        """(u_ref, whether anything is carried): u_des plus the carried share of the last
         correction, decaying as β per filter period since it was issued (so irregular
-        track-triggered ticks carry the same per second). u_des itself (the same object)
-        when nothing is carried."""
+        track-triggered ticks carry the same per second). Only the part of it that points
+        away from every vehicle (``gaps_ned_m``: follower → vehicle) is carried: the
+        alternation it damps is along −n, and a correction made for another geometry (a
+        track that jumped, a target that passed overhead) must not steer toward one."""
         beta = self._config.correction_carry
-        if beta <= 0.0 or not self._last_correction_s <= now_s:  # none yet, or a clock step
-            return u_des
-        periods = max(0.0, now_s - self._last_correction_s) / self._config.tick_s
-        carried = beta**periods * self._last_correction
-        if float(np.max(np.abs(carried))) < 1e-6:
-            return u_des
-        return u_des + carried
+        if beta <= 0.0 or now_s < self._last_correction_stamp_s:  # off, or a clock step back
+            return u_des, False
+        periods = (now_s - self._last_correction_stamp_s) / self._config.tick_s  # inf: none yet
+        carried_ned_mps = beta**periods * self._last_correction_ned_mps
+        for gap in gaps_ned_m:
+            norm = float(np.linalg.norm(gap))
+            if norm > self._config.coincident_tol_m:
+                n = gap / norm
+                toward_mps = float(n @ carried_ned_mps)
+                if toward_mps > 0.0:
+                    carried_ned_mps = carried_ned_mps - toward_mps * n
+        if float(np.max(np.abs(carried_ned_mps))) < _CARRY_NEGLIGIBLE_MPS:
+            return u_des, False
+        return u_des + carried_ned_mps, True
 
     def _bounded(self, d: np.ndarray) -> np.ndarray:
         """Scale d down (keeping its direction) until it satisfies the input limits."""
@@ -492,6 +519,7 @@ class SafetyFilter:
 
     def _retreat_from_inputs(self, inputs: FilterInputs, status: FilterStatus) -> FilterResult:
         """Retreat using whatever vehicles have finite positions (velocity taken as 0 if bad)."""
+        self._last_correction_stamp_s = -math.inf  # a retreat flew: carry nothing from before
         pf = _vec3(inputs.follower_position_ned_m)
         if pf is None:  # own position unknown: no direction is defined
             return self._result(np.zeros(3), math.nan, status, [], 0.0, 0, False)

@@ -150,8 +150,9 @@ class FilterConfig(BaseModel):
         ge=0.0,
         lt=1.0,
         allow_inf_nan=False,
-        description="share β = w/(1+w) of last tick's correction (u_safe − u_des) carried into "
-        "this tick's reference; 0 keeps u_des itself",
+        description="share β = w/(1+w) of the last correction (u_safe − u_des) carried into "
+        "the next reference, per filter period of elapsed time (only its part pointing away "
+        "from every vehicle); 0 keeps u_des itself",
     )
     backup_horizon_s: Positive = Field(
         6.0, le=60.0, description="backup rollout length; beyond it the gap must be opening"

@@ -477,8 +477,9 @@ class CommandReplay:
 
     def __init__(self, config: FilterConfig) -> None:
         self.config = config
-        # the replay asks whether a command is certified, so it keeps the command itself as
-        # its reference: no correction carried (a moved command would bias the next check)
+        # the replay asks whether a command is certified, so the command itself must be its
+        # reference: with a carry, a certified command would come back moved by the last
+        # tick's correction and count as a violation
         self.filter = SafetyFilter(config.model_copy(update={"correction_carry": 0.0}))
 
     def check(

@@ -5,11 +5,13 @@ without ever returning an uncertified one (docs/robust-cbf.md, "Smoothness")."""
 from __future__ import annotations
 
 import numpy as np
+import piqp
 import pytest
 
 from services.lockstep.scenario import run_scenario
 from services.safety_filter.cbf import FilterConfig, FilterInputs, FilterResult, SafetyFilter
 from services.safety_filter.filter_types import FilterStatus
+from services.safety_filter.node import CommandReplay
 
 pytestmark = pytest.mark.fast
 
@@ -46,7 +48,7 @@ def _after_a_correction(beta: float, next_stamp_s: float) -> tuple[FilterResult,
     return first, flt.filter(_far(next_stamp_s))
 
 
-@pytest.mark.parametrize("periods", [1, 2, 5])
+@pytest.mark.parametrize("periods", [1, 1.5, 2, 5])
 def test_that_the_last_correction_is_carried_and_decays_per_filter_period(periods: int) -> None:
     beta = 0.9
     tick_s = FilterConfig().tick_s
@@ -76,10 +78,74 @@ def test_that_a_clock_step_back_carries_nothing() -> None:
     assert res.status is FilterStatus.UNCHANGED
 
 
+def test_that_no_part_of_a_correction_is_carried_toward_a_vehicle() -> None:
+    """The track jumps: the target is now behind (south of) the follower, so last tick's
+    correction (mostly a brake pointing south) would steer at it. Only the part pointing away
+    from every vehicle is carried: the southward part is dropped, the sideways part stays."""
+    flt = SafetyFilter(FilterConfig(mode="robust", correction_carry=0.9))
+    first = flt.filter(_approach(0.0))
+    assert first.u_safe_ned_mps[0] < U_DES_NED_MPS[0] - 1.0  # braked: a correction to the south
+    behind = FilterInputs(
+        np.array([0.0, 0.0, -10.0]),
+        np.array([-30.0, 0.0, -10.0]),
+        np.zeros(3),
+        np.zeros(3),
+        follower_velocity_ned_mps=np.zeros(3),
+        stamp_s=FilterConfig().tick_s,
+    )
+    res = flt.filter(behind)
+    correction = first.u_safe_ned_mps - U_DES_NED_MPS
+    assert res.barrier_satisfied
+    assert res.u_safe_ned_mps[0] == pytest.approx(0.0, abs=1e-12)  # nothing toward the target
+    np.testing.assert_allclose(res.u_safe_ned_mps[1:], 0.9 * correction[1:], atol=1e-9)
+
+
+def test_that_a_certified_u_des_is_kept_when_the_carry_alone_breaks_a_limit() -> None:
+    """A retreat's correction carried onto a u_des flying away pushes u_ref past the speed
+    limit; when nothing near u_ref can be certified (the QP made to fail here), the core
+    returns u_des itself, certified, rather than falling back toward an escape."""
+    flt = SafetyFilter(FilterConfig(mode="robust", correction_carry=0.9))
+    first = flt.filter(FilterInputs(
+        np.array([0.0, 0.0, -10.0]),
+        np.array([6.0, 0.5, -10.0]),  # closer than the certified set: a full retreat south
+        np.array([-1.0, 0.0, 0.0]),
+        U_DES_NED_MPS,
+        follower_velocity_ned_mps=np.zeros(3),
+        stamp_s=0.0,
+    ))
+    assert first.u_safe_ned_mps[0] < -10.0
+    flt._qp.solve = lambda G, h, u: (piqp.PIQP_MAX_ITER_REACHED, None, 0)  # type: ignore[method-assign]
+    away_ned_mps = np.array([-5.0, 0.0, 0.0])  # u_ref: −5 − 0.9·19 ≈ −22 m/s, past 12
+    res = flt.filter(FilterInputs(
+        np.array([0.0, 0.0, -10.0]),
+        np.array([200.0, 0.5, -10.0]),
+        np.zeros(3),
+        away_ned_mps,
+        follower_velocity_ned_mps=np.zeros(3),
+        stamp_s=FilterConfig().tick_s,
+    ))
+    assert res.status is FilterStatus.UNCHANGED and res.barrier_satisfied
+    np.testing.assert_array_equal(res.u_safe_ned_mps, away_ned_mps)
+
+
+def test_that_the_replay_and_a_carried_memory_handle_the_carry() -> None:
+    cfg = FilterConfig(mode="robust", correction_carry=0.9)
+    assert CommandReplay(cfg).filter.config.correction_carry == 0.0  # judges the command itself
+    old = SafetyFilter(cfg)
+    old.filter(_approach(0.0))
+    new = SafetyFilter(cfg)
+    new.carry_memory_from(old)
+    twin = SafetyFilter(cfg)
+    twin.filter(_approach(0.0))
+    a, b = new.filter(_far(cfg.tick_s)), twin.filter(_far(cfg.tick_s))
+    np.testing.assert_array_equal(a.u_safe_ned_mps, b.u_safe_ned_mps)
+    assert a.status is FilterStatus.FILTERED  # the correction came along
+
+
 def test_that_carrying_the_correction_stops_the_alternation_in_lock_step() -> None:
     """backward / uips: without the carry the nearest certified command alternates approach /
-    retreat tick to tick (jump p99 ~4.5 m/s); with it the jumps shrink, every command still
-    passes the independent replay and the follower is no farther off on average."""
+    retreat tick to tick (jump p99 ~4.5 m/s); with it the jumps shrink to under half, every
+    command still passes the independent replay and the mean distance grows by < 0.5 m."""
     runs = {
         beta: run_scenario(
             "backward", source="uips", mode="robust", law="follow", duration_s=12.0,
