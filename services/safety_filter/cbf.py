@@ -104,6 +104,7 @@ import piqp
 # follower's planned motion), backup (the robust certificate and its numba kernel), qp (piqp).
 from services.safety_filter.backup import (
     BackupCertificate,
+    _Other,
     _others_for_backup,
     backup_certificate,
     backup_certificate_reference,
@@ -350,7 +351,7 @@ class SafetyFilter:
         ub = dirs * _max_speed_along(c, dirs)[:, None]
         fixed = planes + self._limit_rows
         iters = 0
-        u_ref, carrying = self._reference(now_s, u_des, [o.position_ned_m - pf for o in others])
+        u_ref, carrying = self._reference(now_s, u_des, pf, others)
         kept = FilterStatus.FILTERED if carrying else FilterStatus.UNCHANGED
 
         def cert_all(u: np.ndarray) -> np.ndarray:
@@ -459,12 +460,12 @@ class SafetyFilter:
         return done(u, jb, st, v, rows_u)
 
     def _reference(
-        self, now_s: float, u_des: np.ndarray, gaps_ned_m: Sequence[np.ndarray]
+        self, now_s: float, u_des: np.ndarray, pf: np.ndarray, others: Sequence[_Other],
     ) -> tuple[np.ndarray, bool]:
         """(u_ref, whether anything is carried): u_des plus the carried share of the last
         correction, decaying as β per filter period since it was issued (so irregular
         track-triggered ticks carry the same per second). Only the part of it that points
-        away from every vehicle (``gaps_ned_m``: follower → vehicle) is carried: the
+        away from every vehicle in ``others`` (seen from the follower at ``pf``) is carried: the
         alternation it damps is along −n, and a correction made for another geometry (a
         track that jumped, a target that passed overhead) must not steer toward one."""
         beta = self._config.correction_carry
@@ -472,7 +473,8 @@ class SafetyFilter:
             return u_des, False
         periods = (now_s - self._last_correction_stamp_s) / self._config.tick_s  # inf: none yet
         carried_ned_mps = beta**periods * self._last_correction_ned_mps
-        for gap in gaps_ned_m:
+        for other in others:
+            gap = other.position_ned_m - pf
             norm = float(np.linalg.norm(gap))
             if norm > self._config.coincident_tol_m:
                 n = gap / norm

@@ -142,7 +142,8 @@ class FilterConfig(BaseModel):
     # command alternates tick to tick (approach, retreat, ...). Carrying part of the last
     # correction into this tick's reference is the cost (1+w)||u − u_ref||², i.e. the QP also
     # penalises changing the correction; it damps the alternation to about its 1/(1+2w)
-    # (docs/robust-cbf.md, "Smoothness"). Every command is still certified exactly.
+    # (docs/robust-cbf.md, "Smoothness"). No constraint changes: every command is still
+    # judged by its exact certificate.
     # 0.9 (time constant 0.2 s at 50 Hz): the smallest that brought mocap's command jump p99
     # under 1 m/s in all four lock-step scenarios, at +0.01–0.12 m of mean distance.
     correction_carry: float = Field(

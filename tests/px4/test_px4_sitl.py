@@ -88,6 +88,7 @@ def check_flight(px4: Px4Sitl, run: StackRun, case: str, rows: list[dict[str, An
     landed = px4_says_landed(px4)
     t0, sources, armed_unix, bridge = recording_facts(run.out_dir)
     m["first_flying_unix"] = t0
+    smooth = m.get("smoothness") or {}
     rows.append({
         "case": case, "hb_s": px4.heartbeat_after_s,
         # from PX4's start to its accepting the arming; age: how long it ran before the test
@@ -97,8 +98,8 @@ def check_flight(px4: Px4Sitl, run: StackRun, case: str, rows: list[dict[str, An
         "flying_s": run.flying_after_s, "min_m": m["min_distance"], "mean_m": m["mean_distance"],
         "e2e_p50_ms": (m.get("e2e_latency_ms") or {}).get("p50"),
         # issue 14's smoothness on real PX4: the follower's vertical speed, the command's jumps
-        "vz_std": (m.get("smoothness") or {}).get("vertical_speed_std_mps"),
-        "jump_p99": ((m.get("smoothness") or {}).get("safe_cmd_jump_mps") or {}).get("p99"),
+        "vz_std": smooth.get("vertical_speed_std_mps"),
+        "jump_p99": (smooth.get("safe_cmd_jump_mps") or {}).get("p99"),
         "stale": m["commands"]["forwarded_with_stale_inputs"],
         "landed": bool(r.get("landed")) and bool(landed.get("landed_disarmed")),
         "wall_s": run.wall_s, "extra": extra,
