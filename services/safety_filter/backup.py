@@ -9,6 +9,7 @@ set and the error bounds are closed forms, evaluated on a τ grid for every e at
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -34,14 +35,73 @@ class BackupCertificate:
 
 @dataclass(frozen=True)
 class _Other:
-    """Another vehicle's estimate as the certificate needs it (all at the tick)."""
+    """Another vehicle's estimate as the certificate needs it (all at the tick).
+
+    Its reachable set at τ is convex: the k-sigma ellipsoids of the position and velocity
+    estimates (the latter scaled by τ) plus balls for the track's age and the acceleration
+    bound. The certificate measures the follower's distance to it with the set's support
+    function along the line of sight, ``k_p·√(nᵀΣ_p n) + τ·k_v·√(nᵀΣ_v n) + ...``: a lower
+    bound of the true distance for any unit n (docs/robust-cbf.md, "The margins")."""
 
     name: str
     position_ned_m: np.ndarray
     velocity_ned_mps: np.ndarray
-    margin_m: float  # m = k_p σ_p + ½ A age² (the largest σ over all directions)
-    vel_err_mps: float  # e_v = k_v σ_v + A age
+    pos_cov_k2_m2: np.ndarray  # (3, 3) k_p²·Σ_p: the position ellipsoid's shape
+    vel_cov_k2_m2ps2: np.ndarray  # (3, 3) k_v²·Σ_v
+    pos_sigma_max_m: float  # k_p σ_p in the worst direction (no line of sight)
+    vel_sigma_max_mps: float  # k_v σ_v in the worst direction
+    isotropic: bool  # both ellipsoids are balls: σ along n is the largest σ
+    age_pos_m: float  # ½ A age²: how far the target may have moved off its prediction
+    age_vel_mps: float  # A age
     d_min_m: float
+
+    @property
+    def margin_m(self) -> float:
+        """The position margin in the worst direction: k_p σ_p,max + ½ A age²."""
+        return self.pos_sigma_max_m + self.age_pos_m
+
+    @property
+    def vel_err_mps(self) -> float:
+        """The velocity error in the worst direction: k_v σ_v,max + A age."""
+        return self.vel_sigma_max_mps + self.age_vel_mps
+
+    def margin_along_m(self, n_ned: np.ndarray) -> float:
+        """The position margin along the unit vector n: k_p √(nᵀΣ_p n) + ½ A age²."""
+        return _sigma_along(self.pos_cov_k2_m2, n_ned) + self.age_pos_m
+
+
+def _largest_sigma(cov: np.ndarray) -> float:
+    return math.sqrt(max(0.0, float(np.linalg.eigvalsh(cov)[-1])))
+
+
+class _Others(list):  # type: ignore[type-arg]
+    """The vehicles of one tick (target first), with their arrays packed once for the kernel
+    (the certificate is evaluated about ten times a tick on the same estimates)."""
+
+    @functools.cached_property
+    def packed(self) -> tuple[np.ndarray, ...]:
+        return _pack(self)
+
+
+def _pack(others: Sequence[_Other]) -> tuple[np.ndarray, ...]:
+    V = len(others)
+    return (
+        np.array([o.position_ned_m for o in others], dtype=float).reshape(V, 3),
+        np.array([o.velocity_ned_mps for o in others], dtype=float).reshape(V, 3),
+        np.array([o.pos_cov_k2_m2 for o in others], dtype=float).reshape(V, 3, 3),
+        np.array([o.vel_cov_k2_m2ps2 for o in others], dtype=float).reshape(V, 3, 3),
+        np.array([o.pos_sigma_max_m for o in others], dtype=float),
+        np.array([o.vel_sigma_max_mps for o in others], dtype=float),
+        np.array([o.isotropic for o in others], dtype=np.bool_),
+        np.array([o.age_pos_m for o in others], dtype=float),
+        np.array([o.age_vel_mps for o in others], dtype=float),
+        np.array([o.d_min_m for o in others], dtype=float),
+    )
+
+
+def _sigma_along(cov: np.ndarray, n_ned: np.ndarray) -> float:
+    n = np.asarray(n_ned, dtype=float)
+    return math.sqrt(max(0.0, float(n @ cov @ n) / max(float(n @ n), 1e-18)))
 
 
 # The certificate's arithmetic compiled (numba, as the vehicle model): the same closed forms
@@ -51,11 +111,20 @@ _JIT = njit(cache=True, nogil=True)
 
 
 @_JIT
+def _quad(m, o, x):  # pragma: no cover - compiled
+    """xᵀ M[o] x for a symmetric 3x3 M[o]."""
+    return (
+        x[0] * x[0] * m[o, 0, 0] + x[1] * x[1] * m[o, 1, 1] + x[2] * x[2] * m[o, 2, 2]
+        + 2.0 * (x[0] * x[1] * m[o, 0, 1] + x[0] * x[2] * m[o, 0, 2] + x[1] * x[2] * m[o, 1, 2])
+    )
+
+
+@_JIT
 def _cert_kernel(
     taus, n_h, x_hist, x_c0, v_c0, state_c0, phi_h, gam_h,
     cands, backs,
     K, a, s1, s2, cd, a_s, a_min, vxy, vup, vdn, t_c, t_b,
-    op, ov, om, oe, od,
+    op, ov, opc, ovc, osp, osv, oiso, oap, oav, od,
     acc_t, speed_t, rho, vel_err, grid_tol, floor_z, has_floor,
     want, x_out, l_out, c_out, value, ti_out, veh_out,
 ):  # pragma: no cover - compiled
@@ -103,6 +172,8 @@ def _cert_kernel(
         zmax = -math.inf
         x = np.empty(3)
         v_end = np.empty(3)
+        cv = np.empty(3)
+        ev = np.empty(3)
         for k in range(T):
             tau = taus[k]
             if k < n_h:
@@ -137,15 +208,24 @@ def _cert_kernel(
                     x_out[p, k, ax] = x[ax]
             zmax = max(zmax, x[2])
             for o in range(V):
-                d1 = 0.0
-                d2 = 0.0
+                # the sets' support functions along the line of sight (σ along n), the
+                # largest σ where there is no line of sight
                 for ax in range(3):
-                    c = op[o, ax] + ov[o, ax] * tau - x[ax]
-                    d1 += c * c
-                    e = op[o, ax] - x[ax]
-                    d2 += e * e
-                l1 = math.sqrt(d1) - (om[o] + oe[o] * tau + 0.5 * acc_t * tau * tau)
-                l2 = math.sqrt(d2) - (om[o] + speed_t * tau)
+                    cv[ax] = op[o, ax] + ov[o, ax] * tau - x[ax]
+                    ev[ax] = op[o, ax] - x[ax]
+                d1 = math.sqrt(cv[0] * cv[0] + cv[1] * cv[1] + cv[2] * cv[2])
+                d2 = math.sqrt(ev[0] * ev[0] + ev[1] * ev[1] + ev[2] * ev[2])
+                sp1 = osp[o]
+                sv1 = osv[o]
+                sp2 = osp[o]
+                if not oiso[o]:
+                    if d1 > 1e-9:
+                        sp1 = math.sqrt(max(_quad(opc, o, cv), 0.0)) / d1
+                        sv1 = math.sqrt(max(_quad(ovc, o, cv), 0.0)) / d1
+                    if d2 > 1e-9:
+                        sp2 = math.sqrt(max(_quad(opc, o, ev), 0.0)) / d2
+                l1 = d1 - (sp1 + oap[o] + (sv1 + oav[o]) * tau + 0.5 * acc_t * tau * tau)
+                l2 = d2 - (sp2 + oap[o] + speed_t * tau)
                 use2 = l2 > l1
                 gap = (l2 if use2 else l1) - rho[k] - od[o] - grid_tol
                 if want:
@@ -174,8 +254,26 @@ def _cert_kernel(
         veh_out[p] = bv
 
 
-def _others_for_backup(config: FilterConfig, inputs: FilterInputs) -> list[_Other]:
-    """Target first, then obstacles, with their margins (the covariance's largest σ)."""
+def _psd(cov: np.ndarray) -> tuple[np.ndarray, float, bool]:
+    """The symmetric part with negative eigenvalues (round-off) clipped to 0, so √(nᵀΣn) is
+    defined for every n; its largest σ; whether it is a ball (all σ equal)."""
+    sym = 0.5 * (cov + cov.T)
+    if sym[0, 1] == 0.0 and sym[0, 2] == 0.0 and sym[1, 2] == 0.0:
+        # axis-aligned (the tracker's per-axis model): the eigenvalues are the diagonal
+        d = np.maximum(np.diag(sym), 0.0)
+        lo, hi = float(d.min()), float(d.max())
+        out = np.diag(d)
+    else:
+        w, q = np.linalg.eigh(sym)
+        w = np.maximum(w, 0.0)
+        lo, hi = float(w[0]), float(w[-1])
+        out = (q * w) @ q.T
+    iso = hi - lo <= 1e-12 * hi
+    return np.ascontiguousarray(out), math.sqrt(hi), iso
+
+
+def _others_for_backup(config: FilterConfig, inputs: FilterInputs) -> _Others:
+    """Target first, then obstacles, with their estimates' k-sigma ellipsoids and age terms."""
     a_t = config.a_target_max_mps2
 
     def one(name: str, p: object, v: object, cov: object, age: object, d: float) -> _Other:
@@ -184,19 +282,24 @@ def _others_for_backup(config: FilterConfig, inputs: FilterInputs) -> list[_Othe
             raise ValueError(f"{name} position/velocity must be finite 3-vectors")
         c6 = _cov6(cov)
         a = _age(age)
-        # The worst direction is not known in advance: the largest eigenvalue bounds every n.
-        sp = math.sqrt(max(0.0, float(np.linalg.eigvalsh(c6[:3, :3])[-1])))
-        sv = math.sqrt(max(0.0, float(np.linalg.eigvalsh(c6[3:, 3:])[-1])))
+        kp, kv = config.k_sigma_pos, config.k_sigma_vel
+        sp, sp_max, iso_p = _psd(c6[:3, :3])
+        sv, sv_max, iso_v = _psd(c6[3:, 3:])
         return _Other(
             name,
             pp,
             vv,
-            config.k_sigma_pos * sp + 0.5 * a_t * a * a,
-            config.k_sigma_vel * sv + a_t * a,
+            kp * kp * sp,
+            kv * kv * sv,
+            kp * sp_max,
+            kv * sv_max,
+            iso_p and iso_v,
+            0.5 * a_t * a * a,
+            a_t * a,
             d,
         )
 
-    others = [
+    others = _Others([
         one(
             "target",
             inputs.target_position_ned_m,
@@ -205,7 +308,7 @@ def _others_for_backup(config: FilterConfig, inputs: FilterInputs) -> list[_Othe
             getattr(inputs, "target_age_s", 0.0),
             config.d_min_m,
         )
-    ]
+    ])
     for obs in inputs.obstacles:
         d = config.d_min_m if obs.d_min_m is None else obs.d_min_m
         others.append(
@@ -221,6 +324,13 @@ def _others_for_backup(config: FilterConfig, inputs: FilterInputs) -> list[_Othe
     return others
 
 
+def _support(cov: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """√(nᵀΣn) for n = d/|d| along the last axis (the largest σ where d = 0)."""
+    norm = np.linalg.norm(d, axis=-1)
+    q = np.sqrt(np.maximum(np.einsum("...i,ij,...j->...", d, cov, d), 0.0))
+    return np.where(norm > 1e-9, q / np.maximum(norm, 1e-9), _largest_sigma(cov))
+
+
 def _gap_to_sets(
     config: FilterConfig, plan: _Plan, others: Sequence[_Other], x_f: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -232,10 +342,16 @@ def _gap_to_sets(
     Ls, which, centres = [], [], []
     for o in others:
         c1 = o.position_ned_m + o.velocity_ned_mps * t[:, None]  # (T, 3)
-        r1 = o.margin_m + o.vel_err_mps * t + 0.5 * A * t * t
-        r2 = o.margin_m + S * t
-        l1 = np.linalg.norm(c1 - x_f, axis=-1) - r1
-        l2 = np.linalg.norm(o.position_ned_m - x_f, axis=-1) - r2
+        d1 = c1 - x_f  # (P, T, 3)
+        d2 = o.position_ned_m - x_f
+        r1 = (
+            _support(o.pos_cov_k2_m2, d1) + o.age_pos_m
+            + (_support(o.vel_cov_k2_m2ps2, d1) + o.age_vel_mps) * t
+            + 0.5 * A * t * t
+        )
+        r2 = _support(o.pos_cov_k2_m2, d2) + o.age_pos_m + S * t
+        l1 = np.linalg.norm(d1, axis=-1) - r1
+        l2 = np.linalg.norm(d2, axis=-1) - r2
         use2 = l2 > l1
         Ls.append(np.maximum(l1, l2) - plan.rho - o.d_min_m - _GRID_TOL_M)
         which.append(use2)
@@ -261,11 +377,9 @@ def backup_certificate(
     T = plan.taus.shape[0]
     V = len(others)
     K, a, s1, s2 = _loop_modes(c)
-    op = np.array([o.position_ned_m for o in others], dtype=float)
-    ov = np.array([o.velocity_ned_mps for o in others], dtype=float)
-    om = np.array([o.margin_m for o in others], dtype=float)
-    oe = np.array([o.vel_err_mps for o in others], dtype=float)
-    od = np.array([o.d_min_m for o in others], dtype=float)
+    op, ov, opc, ovc, osp, osv, oiso, oap, oav, od = (
+        others.packed if isinstance(others, _Others) else _pack(others)
+    )
     x_out = np.empty((P, T, 3) if detail else (1, 1, 3))
     l_out = np.empty((P, V, T) if detail else (1, 1, 1))
     c_out = np.empty((P, V, T, 3) if detail else (1, 1, 1, 3))
@@ -279,7 +393,7 @@ def backup_certificate(
         K, a, s1, s2, float(c.follower_drag_per_s), float(c.follower_accel_max_mps2),
         float(np.min(K)), float(c.v_xy_max_mps), float(c.v_z_up_max_mps),
         float(c.v_z_dn_max_mps), float(plan.t_c), float(plan.t_b),
-        op, ov, om, oe, od,
+        op, ov, opc, ovc, osp, osv, oiso, oap, oav, od,
         float(c.a_target_max_mps2), float(c.v_target_max_mps), plan.rho, float(plan.vel_err),
         _GRID_TOL_M, 0.0 if floor_z_ned_m is None else float(floor_z_ned_m),
         floor_z_ned_m is not None,

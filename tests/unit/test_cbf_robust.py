@@ -250,7 +250,8 @@ def test_that_robust_rows_are_finite_and_a_state_inside_the_margin_is_never_cert
     assert np.all(np.isfinite(res.u_safe_ned_mps))
     other = backup._others_for_backup(cfg, inputs)[0]
     lam = float(np.linalg.norm(pt - pf))
-    if lam - other.margin_m - backup._GRID_TOL_M < cfg.d_min_m:
+    margin = other.margin_along_m(pt - pf) if lam > 1e-9 else other.margin_m
+    if lam - margin - backup._GRID_TOL_M < cfg.d_min_m:
         assert not res.barrier_satisfied and not res.certificate_m >= 0.0
 
 
