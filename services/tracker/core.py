@@ -219,6 +219,7 @@ class TrackerCore:
             np.asarray(follower.velocity_ned_mps),
             est.position_ned_m,
             est.velocity_ned_mps,
+            est.covariance,
         )
         if not nominal.valid:
             return TrackerOutput(track, None, ("nominal.invalid",), est.age_s)

@@ -13,6 +13,14 @@
   if the follower is exactly ahead of the target on its path the term vanishes (the law does
   not try to circle round; the safety filter keeps the distance either way).
 
+  Vertically (``altitude_gain_1ps`` set, the default) the follower matches the target's
+  altitude instead: ``u_z = k_ff·dz(v̂_z, k σ_vz) + k_alt·dz(z_t − z_f, k σ_z)``, dz the soft
+  dead zone ``sign(x)·max(|x| − b, 0)`` and σ the track's own standard deviations. Along n the
+  track's altitude noise times the distance error became vertical speed (the safety filter
+  holds a GPS follower metres beyond the stand-off: 0.9 m of noise over 9 m at a 5 m error is
+  0.5 m/s); the dead zone keeps the follower from chasing noise the track itself declares. At
+  the target's altitude λ is horizontal, so the stand-off is kept as before.
+
 Limits (both laws unless ``apply_limits`` is false): horizontal speed ``≤ v_xy_max_mps``
 (scaled, direction kept), vertical clipped to PX4's ``MPC_Z_VEL_MAX_UP``/``_DN`` defaults (NED z
 down: ``−v_up_max ≤ u_z ≤ v_down_max``).
@@ -72,6 +80,20 @@ class NominalConfig(BaseModel):
     )
     path_gain_1ps: float = Field(
         default=0.3, ge=0.0, description="P gain across n toward the target's path (1/s); 0: off"
+    )
+    altitude_gain_1ps: float | None = Field(
+        default=0.5,
+        gt=0.0,
+        le=10.0,
+        description="follow: P gain on the altitude error to the target (1/s), in place of the "
+        "vertical part of the distance and path terms; None: the 3-D law along n",
+    )
+    dead_zone_sigma: float = Field(
+        default=1.0,
+        ge=0.0,
+        le=10.0,
+        description="follow, vertical: the altitude error and the target's vertical velocity "
+        "count only beyond this many of the track's own σ (soft dead zone)",
     )
     path_speed_full_mps: float = Field(
         default=1.0,
@@ -145,11 +167,14 @@ def nominal_command(
     follower_velocity_ned_mps: np.ndarray,
     target_position_ned_m: np.ndarray,
     target_velocity_ned_mps: np.ndarray,
+    target_covariance: np.ndarray | None = None,
 ) -> NominalCommand:
     """The nominal velocity command (pure). Never raises on bad numbers: see module docstring.
 
     ``follower_velocity_ned_mps`` is checked but not used by these laws (kept in the signature
-    so a lag-aware law can drop in without changing callers).
+    so a lag-aware law can drop in without changing callers). ``target_covariance``: the
+    track's 6x6 covariance of [position, velocity] (NED), for the vertical dead zone; None or
+    not a finite 6x6: no dead zone.
     """
     try:
         p_f = np.asarray(follower_position_ned_m, dtype=float).reshape(3)
@@ -181,6 +206,11 @@ def nominal_command(
                 u = u + config.path_gain_1ps * _path_term(config, r, n, v_t)
         # at λ = 0 there is no direction to keep distance along: feed-forward only; the
         # safety filter owns the retreat.
+        if config.altitude_gain_1ps is not None:
+            sigma_z_m, sigma_vz_mps = _vertical_sigmas(target_covariance)
+            k = config.dead_zone_sigma
+            u[2] = config.feedforward_gain * _dead_zone(float(v_t[2]), k * sigma_vz_mps)
+            u[2] += config.altitude_gain_1ps * _dead_zone(float(r[2]), k * sigma_z_m)
 
     saturated = False
     if config.apply_limits:
@@ -188,6 +218,25 @@ def nominal_command(
     if not np.all(np.isfinite(u)):  # overflow on huge but finite inputs
         return _invalid("non-finite command")
     return NominalCommand(u, True, saturated, lam, err)
+
+
+def _dead_zone(x: float, band: float) -> float:
+    """sign(x)·max(|x| − band, 0): continuous, zero inside the band."""
+    return math.copysign(max(abs(x) - band, 0.0), x)
+
+
+def _vertical_sigmas(cov: np.ndarray | None) -> tuple[float, float]:
+    """The track's vertical position and velocity σ (0 when unknown or not a covariance)."""
+    if cov is None:
+        return 0.0, 0.0
+    try:
+        c = np.asarray(cov, dtype=float).reshape(6, 6)
+    except (TypeError, ValueError):
+        return 0.0, 0.0
+    var_z, var_vz = float(c[2, 2]), float(c[5, 5])
+    if not (math.isfinite(var_z) and math.isfinite(var_vz)):
+        return 0.0, 0.0
+    return math.sqrt(max(var_z, 0.0)), math.sqrt(max(var_vz, 0.0))
 
 
 def _path_term(config: NominalConfig, r: np.ndarray, n: np.ndarray, v_t: np.ndarray) -> np.ndarray:

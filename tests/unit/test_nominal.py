@@ -165,3 +165,50 @@ def test_config_validation_quotes_values() -> None:
     with pytest.raises(ValidationError, match="-1"):
         NominalConfig(v_xy_max_mps=-1)
     assert NominalConfig().law == "follow" and NominalConfig().d_follow_m == 4.0
+
+
+def _cov(sigma_z_m: float, sigma_vz_mps: float) -> np.ndarray:
+    return np.diag([0.5**2, 0.5**2, sigma_z_m**2, 1.0, 1.0, sigma_vz_mps**2])
+
+
+def test_follow_law_matches_altitude_without_the_distance_error_in_it() -> None:
+    # Target 2 m below and 9 m ahead, 5 m beyond the stand-off: the 3-D law drove 5·n_z =
+    # 1.1 m/s down from the distance error alone; the altitude channel asks k_alt·2 m.
+    cfg = NominalConfig(law="follow", path_gain_1ps=0.0)
+    p_t = np.array([math.sqrt(81.0 - 4.0), 0.0, 2.0])
+    cmd = nominal_command(cfg, Z3, Z3, p_t, Z3)
+    assert cmd.velocity_ned_mps[2] == pytest.approx(cfg.altitude_gain_1ps * 2.0)
+    old = nominal_command(cfg.model_copy(update={"altitude_gain_1ps": None}), Z3, Z3, p_t, Z3)
+    assert old.velocity_ned_mps[2] == pytest.approx(5.0 * 2.0 / 9.0)
+    np.testing.assert_allclose(cmd.velocity_ned_mps[:2], old.velocity_ned_mps[:2])
+
+
+@pytest.mark.parametrize(
+    ("dz_m", "vz_mps", "want_mps"),
+    [
+        (0.8, 0.0, 0.0),  # inside the track's 1 σ_z: no vertical command
+        (2.5, 0.0, 0.5 * 1.5),  # beyond it: only the part outside the band
+        (-2.5, 0.0, -0.5 * 1.5),
+        (0.0, 1.5, 0.0),  # a vertical speed inside the track's σ_vz is not fed forward
+        (0.0, 3.0, 1.0),
+    ],
+)
+def test_the_vertical_dead_zone_is_the_tracks_own_sigma(
+    dz_m: float, vz_mps: float, want_mps: float
+) -> None:
+    cfg = NominalConfig(law="follow", path_gain_1ps=0.0)
+    p_t = np.array([cfg.d_follow_m, 0.0, dz_m])
+    cmd = nominal_command(cfg, Z3, Z3, p_t, np.array([0.0, 0.0, vz_mps]), _cov(1.0, 2.0))
+    assert cmd.velocity_ned_mps[2] == pytest.approx(want_mps)
+    # without a covariance there is no dead zone
+    bare = nominal_command(cfg, Z3, Z3, p_t, np.array([0.0, 0.0, vz_mps]))
+    want_bare = np.clip(vz_mps + cfg.altitude_gain_1ps * dz_m, -cfg.v_up_max_mps, cfg.v_down_max_mps)
+    assert bare.velocity_ned_mps[2] == pytest.approx(want_bare)
+
+
+@pytest.mark.parametrize("bad", [np.full((6, 6), np.nan), np.zeros(5), "x"])
+def test_a_bad_covariance_only_drops_the_dead_zone(bad: object) -> None:
+    cfg = NominalConfig(law="follow")
+    cmd = nominal_command(cfg, Z3, Z3, np.array([5.0, 0.0, 1.0]), Z3, bad)  # type: ignore[arg-type]
+    assert cmd.valid and np.all(np.isfinite(cmd.velocity_ned_mps))
+    assert cmd.velocity_ned_mps[2] == pytest.approx(cfg.altitude_gain_1ps * 1.0)
