@@ -48,8 +48,8 @@ class _Other:
     velocity_ned_mps: np.ndarray
     pos_cov_k2_m2: np.ndarray  # (3, 3) k_p²·Σ_p: the position ellipsoid's shape
     vel_cov_k2_m2ps2: np.ndarray  # (3, 3) k_v²·Σ_v
-    pos_sigma_max_m: float  # k_p σ_p in the worst direction (no line of sight)
-    vel_sigma_max_mps: float  # k_v σ_v in the worst direction
+    pos_ksigma_max_m: float  # k_p σ_p in the worst direction (no line of sight)
+    vel_ksigma_max_mps: float  # k_v σ_v in the worst direction
     isotropic: bool  # both ellipsoids are balls: σ along n is the largest σ
     age_pos_m: float  # ½ A age²: how far the target may have moved off its prediction
     age_vel_mps: float  # A age
@@ -58,12 +58,12 @@ class _Other:
     @property
     def margin_m(self) -> float:
         """The position margin in the worst direction: k_p σ_p,max + ½ A age²."""
-        return self.pos_sigma_max_m + self.age_pos_m
+        return self.pos_ksigma_max_m + self.age_pos_m
 
     @property
     def vel_err_mps(self) -> float:
         """The velocity error in the worst direction: k_v σ_v,max + A age."""
-        return self.vel_sigma_max_mps + self.age_vel_mps
+        return self.vel_ksigma_max_mps + self.age_vel_mps
 
     def margin_along_m(self, n_ned: np.ndarray) -> float:
         """The position margin along the unit vector n: k_p √(nᵀΣ_p n) + ½ A age²."""
@@ -74,7 +74,7 @@ def _largest_sigma(cov: np.ndarray) -> float:
     return math.sqrt(max(0.0, float(np.linalg.eigvalsh(cov)[-1])))
 
 
-class _Others(list):  # type: ignore[type-arg]
+class _Others(tuple[_Other, ...]):
     """The vehicles of one tick (target first), with their arrays packed once for the kernel
     (the certificate is evaluated about ten times a tick on the same estimates)."""
 
@@ -90,8 +90,8 @@ def _pack(others: Sequence[_Other]) -> tuple[np.ndarray, ...]:
         np.array([o.velocity_ned_mps for o in others], dtype=float).reshape(V, 3),
         np.array([o.pos_cov_k2_m2 for o in others], dtype=float).reshape(V, 3, 3),
         np.array([o.vel_cov_k2_m2ps2 for o in others], dtype=float).reshape(V, 3, 3),
-        np.array([o.pos_sigma_max_m for o in others], dtype=float),
-        np.array([o.vel_sigma_max_mps for o in others], dtype=float),
+        np.array([o.pos_ksigma_max_m for o in others], dtype=float),
+        np.array([o.vel_ksigma_max_mps for o in others], dtype=float),
         np.array([o.isotropic for o in others], dtype=np.bool_),
         np.array([o.age_pos_m for o in others], dtype=float),
         np.array([o.age_vel_mps for o in others], dtype=float),
@@ -101,7 +101,10 @@ def _pack(others: Sequence[_Other]) -> tuple[np.ndarray, ...]:
 
 def _sigma_along(cov: np.ndarray, n_ned: np.ndarray) -> float:
     n = np.asarray(n_ned, dtype=float)
-    return math.sqrt(max(0.0, float(n @ cov @ n) / max(float(n @ n), 1e-18)))
+    nn = float(n @ n)
+    if nn < 1e-18:  # no direction: the worst one
+        return _largest_sigma(cov)
+    return math.sqrt(max(0.0, float(n @ cov @ n) / nn))
 
 
 # The certificate's arithmetic compiled (numba, as the vehicle model): the same closed forms
@@ -232,6 +235,8 @@ def _cert_kernel(
                     l_out[p, o, k] = gap
                     for ax in range(3):
                         c_out[p, o, k, ax] = op[o, ax] + (0.0 if use2 else ov[o, ax] * tau)
+                if gap != gap:  # NaN (an overflowing covariance): never a pass
+                    gap = -math.inf
                 if gap < best:
                     best = gap
                     bt = k
@@ -254,20 +259,24 @@ def _cert_kernel(
         veh_out[p] = bv
 
 
-def _psd(cov: np.ndarray) -> tuple[np.ndarray, float, bool]:
-    """The symmetric part with negative eigenvalues (round-off) clipped to 0, so √(nᵀΣn) is
-    defined for every n; its largest σ; whether it is a ball (all σ equal)."""
-    sym = 0.5 * (cov + cov.T)
+def _psd(cov: np.ndarray, what: str) -> tuple[np.ndarray, float, bool]:
+    """The block with round-off negative eigenvalues clipped to 0, so √(nᵀΣn) is defined for
+    every n; its largest σ; whether it is a ball (all σ equal). ValueError if it is not a
+    covariance: a clearly negative direction would get no margin at all."""
+    sym = 0.5 * cov + 0.5 * cov.T  # halves first: no overflow near the float limit
     if sym[0, 1] == 0.0 and sym[0, 2] == 0.0 and sym[1, 2] == 0.0:
         # axis-aligned (the tracker's per-axis model): the eigenvalues are the diagonal
-        d = np.maximum(np.diag(sym), 0.0)
-        lo, hi = float(d.min()), float(d.max())
-        out = np.diag(d)
+        w = np.sort(np.diag(sym))
+        q = None
     else:
         w, q = np.linalg.eigh(sym)
-        w = np.maximum(w, 0.0)
-        lo, hi = float(w[0]), float(w[-1])
-        out = (q * w) @ q.T
+    if not np.all(np.isfinite(w)):
+        raise ValueError(f"{what} covariance has non-finite eigenvalues {w}")
+    if w[0] < -1e-9 * max(1.0, abs(float(w[-1]))):
+        raise ValueError(f"{what} covariance is not positive semi-definite: eigenvalues {w}")
+    w = np.maximum(w, 0.0)
+    lo, hi = float(w[0]), float(w[-1])
+    out = np.diag(np.maximum(np.diag(sym), 0.0)) if q is None else (q * w) @ q.T
     iso = hi - lo <= 1e-12 * hi
     return np.ascontiguousarray(out), math.sqrt(hi), iso
 
@@ -283,8 +292,8 @@ def _others_for_backup(config: FilterConfig, inputs: FilterInputs) -> _Others:
         c6 = _cov6(cov)
         a = _age(age)
         kp, kv = config.k_sigma_pos, config.k_sigma_vel
-        sp, sp_max, iso_p = _psd(c6[:3, :3])
-        sv, sv_max, iso_v = _psd(c6[3:, 3:])
+        sp, sp_max, iso_p = _psd(c6[:3, :3], f"{name} position")
+        sv, sv_max, iso_v = _psd(c6[3:, 3:], f"{name} velocity")
         return _Other(
             name,
             pp,
@@ -299,7 +308,7 @@ def _others_for_backup(config: FilterConfig, inputs: FilterInputs) -> _Others:
             d,
         )
 
-    others = _Others([
+    others = [
         one(
             "target",
             inputs.target_position_ned_m,
@@ -308,7 +317,7 @@ def _others_for_backup(config: FilterConfig, inputs: FilterInputs) -> _Others:
             getattr(inputs, "target_age_s", 0.0),
             config.d_min_m,
         )
-    ])
+    ]
     for obs in inputs.obstacles:
         d = config.d_min_m if obs.d_min_m is None else obs.d_min_m
         others.append(
@@ -321,7 +330,7 @@ def _others_for_backup(config: FilterConfig, inputs: FilterInputs) -> _Others:
                 d,
             )
         )
-    return others
+    return _Others(others)
 
 
 def _support(cov: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -414,6 +423,7 @@ def backup_certificate_reference(
     """The same certificate in plain numpy (slow; the kernel's cross-check in the tests)."""
     x_f, v_end = plan.positions(u_cand, u_backup)
     L, _, _ = _gap_to_sets(config, plan, others, x_f)
+    L = np.where(np.isnan(L), -np.inf, L)  # as the kernel: NaN is never a pass
     value = L.reshape(u_cand.shape[0], -1).min(axis=1)
     ok = np.ones(u_cand.shape[0], dtype=bool)
     for o in others:

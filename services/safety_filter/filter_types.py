@@ -109,7 +109,7 @@ def _cov6(x: object) -> np.ndarray:
         raise ValueError("covariance must be 6x6") from None
     if not np.all(np.isfinite(c)):
         raise ValueError("covariance must be finite")
-    return 0.5 * (c + c.T)
+    return 0.5 * c + 0.5 * c.T  # halves first: c + cᵀ overflows near the float limit
 
 
 def _age(x: object) -> float:

@@ -19,7 +19,10 @@
   track's altitude noise times the distance error became vertical speed (the safety filter
   holds a GPS follower metres beyond the stand-off: 0.9 m of noise over 9 m at a 5 m error is
   0.5 m/s); the dead zone keeps the follower from chasing noise the track itself declares. At
-  the target's altitude λ is horizontal, so the stand-off is kept as before.
+  the target's altitude λ is horizontal, so the stand-off is kept as before. Inside the
+  stand-off sphere the vertical part of the distance term stays (the law backs away along n),
+  and the altitude error only counts beyond the sphere's height at the follower's horizontal
+  distance, so a target overhead is never approached vertically.
 
 Limits (both laws unless ``apply_limits`` is false): horizontal speed ``≤ v_xy_max_mps``
 (scaled, direction kept), vertical clipped to PX4's ``MPC_Z_VEL_MAX_UP``/``_DN`` defaults (NED z
@@ -88,7 +91,7 @@ class NominalConfig(BaseModel):
         description="follow: P gain on the altitude error to the target (1/s), in place of the "
         "vertical part of the distance and path terms; None: the 3-D law along n",
     )
-    dead_zone_sigma: float = Field(
+    dead_zone_k_sigma: float = Field(
         default=1.0,
         ge=0.0,
         le=10.0,
@@ -207,10 +210,7 @@ def nominal_command(
         # at λ = 0 there is no direction to keep distance along: feed-forward only; the
         # safety filter owns the retreat.
         if config.altitude_gain_1ps is not None:
-            sigma_z_m, sigma_vz_mps = _vertical_sigmas(target_covariance)
-            k = config.dead_zone_sigma
-            u[2] = config.feedforward_gain * _dead_zone(float(v_t[2]), k * sigma_vz_mps)
-            u[2] += config.altitude_gain_1ps * _dead_zone(float(r[2]), k * sigma_z_m)
+            u[2] = _vertical_command(config, r, lam, err, v_t, target_covariance)
 
     saturated = False
     if config.apply_limits:
@@ -218,6 +218,34 @@ def nominal_command(
     if not np.all(np.isfinite(u)):  # overflow on huge but finite inputs
         return _invalid("non-finite command")
     return NominalCommand(u, True, saturated, lam, err)
+
+
+def _vertical_command(
+    config: NominalConfig,
+    r: np.ndarray,
+    lam: float,
+    err: float,
+    v_t: np.ndarray,
+    target_covariance: np.ndarray | None,
+) -> float:
+    """The follow law's vertical command with the altitude channel (module docstring).
+
+    The altitude error counts only beyond the larger of the track's own k·σ_z and the height
+    the stand-off sphere leaves at this horizontal distance, √(d_follow² − ρ_h²): a follower
+    on or outside the sphere is not pulled toward the target's altitude through it. Inside the
+    sphere (err < 0) the distance term's vertical part is kept, so the law backs away along n
+    as the 3-D law does, never toward the target.
+    """
+    assert config.altitude_gain_1ps is not None
+    sigma_z_m, sigma_vz_mps = _vertical_sigmas(target_covariance)
+    k = config.dead_zone_k_sigma
+    rho_h_m = math.hypot(float(r[0]), float(r[1]))
+    sphere_m = math.sqrt(max(config.d_follow_m**2 - rho_h_m**2, 0.0))
+    u_z = config.feedforward_gain * _dead_zone(float(v_t[2]), k * sigma_vz_mps)
+    u_z += config.altitude_gain_1ps * _dead_zone(float(r[2]), max(k * sigma_z_m, sphere_m))
+    if lam > _EPS_M:
+        u_z += config.distance_gain_1ps * min(err, 0.0) * float(r[2]) / lam
+    return u_z
 
 
 def _dead_zone(x: float, band: float) -> float:

@@ -111,3 +111,66 @@ def test_that_the_certificate_lies_between_the_balls_of_the_smallest_and_largest
     if pt[2] == -10.0:  # level: the line of sight sees the horizontal σ only
         gain = float(np.max(v_a[ok]) - np.max(v_l[ok]))
         assert gain >= cfg.k_sigma_pos * (sz - sh) - 1e-6
+
+
+def test_a_rotated_ball_takes_the_isotropic_path_and_agrees_with_the_reference() -> None:
+    # Σ = R diag(s²) Rᵀ with equal s: off-diagonal round-off, so the eigen path decides "ball"
+    cfg = FilterConfig(mode="robust")
+    rot = np.linalg.qr(np.random.default_rng(1).normal(size=(3, 3)))[0]
+    c6 = np.zeros((6, 6))
+    c6[:3, :3] = rot @ np.diag([0.4] * 3) @ rot.T
+    c6[3:, 3:] = rot @ np.diag([2.0] * 3) @ rot.T
+    pf, vf = np.array([0.0, 0.0, -10.0]), np.array([1.0, 0.0, 0.0])
+    inputs = FilterInputs(pf, np.array([8.0, 2.0, -11.0]), vf, vf, (), vf, c6, 0.1)
+    others = backup._others_for_backup(cfg, inputs)
+    assert others[0].isotropic
+    assert others[0].margin_along_m(np.array([0.0, 0.0, 1.0])) == pytest.approx(
+        others[0].margin_m
+    )
+    plan = flight_plan._Plan(cfg, pf, vf, [])
+    dirs = flight_plan._directions(np.array([1.0, 0.0, 0.0]))
+    ub = dirs * flight_plan._max_speed_along(cfg, dirs)[:, None]
+    cands = np.tile(vf, (len(dirs), 1))
+    fast, _ = backup.backup_certificate(cfg, plan, others, cands, ub, None)
+    ref = backup.backup_certificate_reference(cfg, plan, others, cands, ub, None)
+    ok = np.isfinite(ref)
+    np.testing.assert_allclose(fast.value_m[ok], ref[ok], atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "block",
+    [np.diag([1.0, -0.5, 1.0]), np.array([[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]])],
+)
+def test_a_covariance_with_a_negative_direction_is_refused_and_the_filter_retreats(
+    block: np.ndarray,
+) -> None:
+    # clipping it to 0 would give that direction no margin at all
+    from services.safety_filter.cbf import FilterStatus, SafetyFilter
+
+    c6 = np.eye(6) * 0.1
+    c6[:3, :3] = block
+    pf, vf = np.array([0.0, 0.0, -10.0]), np.zeros(3)
+    inputs = FilterInputs(pf, np.array([8.0, 0.0, -10.0]), vf, vf, (), vf, c6, 0.1)
+    with pytest.raises(ValueError, match="positive semi-definite"):
+        backup._others_for_backup(FilterConfig(mode="robust"), inputs)
+    res = SafetyFilter(FilterConfig(mode="robust")).filter(inputs)
+    assert res.status is FilterStatus.RETREAT_BAD_INPUT and res.u_safe_ned_mps[0] < 0.0  # away
+
+
+def test_a_covariance_near_the_float_limit_never_certifies() -> None:
+    # 1e308 is finite, but k²·σ² and the quadratic forms overflow: the gap must not pass as NaN
+    from services.safety_filter.cbf import SafetyFilter
+
+    c6 = np.diag([1e308, 1.0, 1.0, 1.0, 1.0, 1.0])
+    pf, vf = np.array([0.0, 0.0, -10.0]), np.zeros(3)
+    inputs = FilterInputs(pf, np.array([30.0, 0.0, -10.0]), vf, vf, (), vf, c6, 0.1)
+    cfg = FilterConfig(mode="robust")
+    others = backup._others_for_backup(cfg, inputs)
+    plan = flight_plan._Plan(cfg, pf, vf, [])
+    dirs = flight_plan._directions(np.array([1.0, 0.0, 0.0]))
+    ub = dirs * flight_plan._max_speed_along(cfg, dirs)[:, None]
+    cands = np.tile(vf, (len(dirs), 1))
+    fast, _ = backup.backup_certificate(cfg, plan, others, cands, ub, None)
+    ref = backup.backup_certificate_reference(cfg, plan, others, cands, ub, None)
+    assert not np.any(fast.value_m >= 0.0) and not np.any(ref >= 0.0)
+    assert not SafetyFilter(cfg).filter(inputs).barrier_satisfied

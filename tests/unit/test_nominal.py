@@ -212,3 +212,27 @@ def test_a_bad_covariance_only_drops_the_dead_zone(bad: object) -> None:
     cmd = nominal_command(cfg, Z3, Z3, np.array([5.0, 0.0, 1.0]), Z3, bad)  # type: ignore[arg-type]
     assert cmd.valid and np.all(np.isfinite(cmd.velocity_ned_mps))
     assert cmd.velocity_ned_mps[2] == pytest.approx(cfg.altitude_gain_1ps * 1.0)
+
+
+def test_a_target_overhead_inside_the_stand_off_is_backed_away_from() -> None:
+    # 3.5 m straight above (0.2 m off), stand-off 4 m: the altitude channel must not climb
+    # toward it (it asked 1.3 m/s up before the stand-off sphere was respected)
+    cfg = NominalConfig(law="follow")
+    cmd = nominal_command(cfg, Z3, Z3, np.array([0.2, 0.0, -3.5]), Z3, _cov(0.9, 1.7))
+    assert cmd.velocity_ned_mps[2] > 0.0  # down, away
+    assert float(cmd.velocity_ned_mps @ np.array([0.2, 0.0, -3.5])) < 0.0
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    r=st.tuples(*[st.floats(-6.0, 6.0, allow_nan=False)] * 3).map(np.array),
+    sigma=st.floats(0.0, 2.0),
+)
+def test_inside_the_stand_off_the_follow_law_never_closes_on_a_still_target(
+    r: np.ndarray, sigma: float
+) -> None:
+    cfg = NominalConfig(law="follow")
+    lam = float(np.linalg.norm(r))
+    assume(0.1 < lam < cfg.d_follow_m)
+    cmd = nominal_command(cfg, Z3, Z3, r, Z3, _cov(sigma, sigma))
+    assert float(cmd.velocity_ned_mps @ r) <= 1e-9
