@@ -206,7 +206,10 @@ def nominal_command(
             n = r / lam
             u = u + (config.distance_gain_1ps * err) * n
             if config.path_gain_1ps > 0.0:
-                u = u + config.path_gain_1ps * _path_term(config, r, n, v_t)
+                path = _path_term(config, r, n, v_t)
+                if config.altitude_gain_1ps is not None:
+                    path = _level_across(path, n)
+                u = u + config.path_gain_1ps * path
         # at λ = 0 there is no direction to keep distance along: feed-forward only; the
         # safety filter owns the retreat.
         if config.altitude_gain_1ps is not None:
@@ -246,6 +249,17 @@ def _vertical_command(
     if lam > _EPS_M:
         u_z += config.distance_gain_1ps * min(err, 0.0) * float(r[2]) / lam
     return u_z
+
+
+def _level_across(v: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """v's level part across the level line of sight: with the altitude channel the path term
+    must neither climb (the channel owns the vertical) nor move along n (the distance term's)."""
+    out = np.array([v[0], v[1], 0.0])
+    nh = math.hypot(float(n[0]), float(n[1]))
+    if nh > 1e-9:
+        e = np.array([n[0] / nh, n[1] / nh, 0.0])
+        out -= float(out @ e) * e
+    return out
 
 
 def _dead_zone(x: float, band: float) -> float:
