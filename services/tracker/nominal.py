@@ -22,7 +22,9 @@
   the target's altitude λ is horizontal, so the stand-off is kept as before. Inside the
   stand-off sphere the vertical part of the distance term stays (the law backs away along n),
   and the altitude error only counts beyond the sphere's height at the follower's horizontal
-  distance, so a target overhead is never approached vertically.
+  distance, so a target overhead is never approached vertically. The path term is then
+  level and across the level line of sight (the vertical is the channel's, along n the
+  distance term's).
 
 Limits (both laws unless ``apply_limits`` is false): horizontal speed ``≤ v_xy_max_mps``
 (scaled, direction kept), vertical clipped to PX4's ``MPC_Z_VEL_MAX_UP``/``_DN`` defaults (NED z
