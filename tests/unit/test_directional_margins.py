@@ -165,12 +165,13 @@ def test_a_covariance_near_the_float_limit_never_certifies() -> None:
     pf, vf = np.array([0.0, 0.0, -10.0]), np.zeros(3)
     inputs = FilterInputs(pf, np.array([30.0, 0.0, -10.0]), vf, vf, (), vf, c6, 0.1)
     cfg = FilterConfig(mode="robust")
-    others = backup._others_for_backup(cfg, inputs)
-    plan = flight_plan._Plan(cfg, pf, vf, [])
-    dirs = flight_plan._directions(np.array([1.0, 0.0, 0.0]))
-    ub = dirs * flight_plan._max_speed_along(cfg, dirs)[:, None]
-    cands = np.tile(vf, (len(dirs), 1))
-    fast, _ = backup.backup_certificate(cfg, plan, others, cands, ub, None)
-    ref = backup.backup_certificate_reference(cfg, plan, others, cands, ub, None)
-    assert not np.any(fast.value_m >= 0.0) and not np.any(ref >= 0.0)
-    assert not SafetyFilter(cfg).filter(inputs).barrier_satisfied
+    with np.errstate(over="ignore", invalid="ignore"):  # the overflow is the point
+        others = backup._others_for_backup(cfg, inputs)
+        plan = flight_plan._Plan(cfg, pf, vf, [])
+        dirs = flight_plan._directions(np.array([1.0, 0.0, 0.0]))
+        ub = dirs * flight_plan._max_speed_along(cfg, dirs)[:, None]
+        cands = np.tile(vf, (len(dirs), 1))
+        fast, _ = backup.backup_certificate(cfg, plan, others, cands, ub, None)
+        ref = backup.backup_certificate_reference(cfg, plan, others, cands, ub, None)
+        assert not np.any(fast.value_m >= 0.0) and not np.any(ref >= 0.0)
+        assert not SafetyFilter(cfg).filter(inputs).barrier_satisfied
