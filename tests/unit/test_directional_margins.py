@@ -36,6 +36,26 @@ def _cov6(lp: np.ndarray, lv: np.ndarray) -> np.ndarray:
     return c
 
 
+def _kernel_and_reference(
+    cfg: FilterConfig,
+    inputs: FilterInputs,
+    history: list[np.ndarray],
+    n_ned: np.ndarray,
+    floor_z_ned_m: float | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The compiled certificate and the numpy reference of u_des for every escape direction."""
+    pf = np.asarray(inputs.follower_position_ned_m, dtype=float)
+    vf = np.asarray(inputs.follower_velocity_ned_mps, dtype=float)
+    others = backup._others_for_backup(cfg, inputs)
+    plan = flight_plan._Plan(cfg, pf, vf, history)
+    dirs = flight_plan._directions(n_ned)
+    ub = dirs * flight_plan._max_speed_along(cfg, dirs)[:, None]
+    cands = np.tile(np.asarray(inputs.u_des_ned_mps, dtype=float), (len(dirs), 1))
+    fast, _ = backup.backup_certificate(cfg, plan, others, cands, ub, floor_z_ned_m)
+    ref = backup.backup_certificate_reference(cfg, plan, others, cands, ub, floor_z_ned_m)
+    return fast.value_m, ref
+
+
 @settings(max_examples=200, deadline=None)
 @given(vec, vec, factor, st.floats(0.5, 4.0))
 def test_that_the_support_function_bound_never_exceeds_the_distance_to_the_ellipsoid(
@@ -65,18 +85,13 @@ def test_that_the_compiled_certificate_equals_the_reference_on_anisotropic_covar
     lv: np.ndarray,
     age: float,
 ) -> None:
-    cfg = FilterConfig(mode="robust")
     inputs = FilterInputs(pf, pt, vt, u, (), vf, _cov6(lp, lv), age)
-    others = backup._others_for_backup(cfg, inputs)
-    plan = flight_plan._Plan(cfg, pf, vf, [hist] * 7)
-    dirs = flight_plan._directions(np.array([0.6, 0.0, -0.8]))
-    ub = dirs * flight_plan._max_speed_along(cfg, dirs)[:, None]
-    cands = np.tile(u, (len(dirs), 1))
-    fast, _ = backup.backup_certificate(cfg, plan, others, cands, ub, -2.0)
-    ref = backup.backup_certificate_reference(cfg, plan, others, cands, ub, -2.0)
-    assert np.array_equal(np.isinf(fast.value_m), np.isinf(ref))
+    fast, ref = _kernel_and_reference(
+        FilterConfig(mode="robust"), inputs, [hist] * 7, np.array([0.6, 0.0, -0.8]), -2.0
+    )
+    assert np.array_equal(np.isinf(fast), np.isinf(ref))
     ok = np.isfinite(ref)
-    np.testing.assert_allclose(fast.value_m[ok], ref[ok], atol=1e-9)
+    np.testing.assert_allclose(fast[ok], ref[ok], atol=1e-9)
 
 
 def _certificate(cfg: FilterConfig, cov6: np.ndarray, pt: np.ndarray) -> np.ndarray:
@@ -127,14 +142,9 @@ def test_a_rotated_ball_takes_the_isotropic_path_and_agrees_with_the_reference()
     assert others[0].margin_along_m(np.array([0.0, 0.0, 1.0])) == pytest.approx(
         others[0].margin_m
     )
-    plan = flight_plan._Plan(cfg, pf, vf, [])
-    dirs = flight_plan._directions(np.array([1.0, 0.0, 0.0]))
-    ub = dirs * flight_plan._max_speed_along(cfg, dirs)[:, None]
-    cands = np.tile(vf, (len(dirs), 1))
-    fast, _ = backup.backup_certificate(cfg, plan, others, cands, ub, None)
-    ref = backup.backup_certificate_reference(cfg, plan, others, cands, ub, None)
+    fast, ref = _kernel_and_reference(cfg, inputs, [], np.array([1.0, 0.0, 0.0]), None)
     ok = np.isfinite(ref)
-    np.testing.assert_allclose(fast.value_m[ok], ref[ok], atol=1e-9)
+    np.testing.assert_allclose(fast[ok], ref[ok], atol=1e-9)
 
 
 @pytest.mark.parametrize(
@@ -166,12 +176,6 @@ def test_a_covariance_near_the_float_limit_never_certifies() -> None:
     inputs = FilterInputs(pf, np.array([30.0, 0.0, -10.0]), vf, vf, (), vf, c6, 0.1)
     cfg = FilterConfig(mode="robust")
     with np.errstate(over="ignore", invalid="ignore"):  # the overflow is the point
-        others = backup._others_for_backup(cfg, inputs)
-        plan = flight_plan._Plan(cfg, pf, vf, [])
-        dirs = flight_plan._directions(np.array([1.0, 0.0, 0.0]))
-        ub = dirs * flight_plan._max_speed_along(cfg, dirs)[:, None]
-        cands = np.tile(vf, (len(dirs), 1))
-        fast, _ = backup.backup_certificate(cfg, plan, others, cands, ub, None)
-        ref = backup.backup_certificate_reference(cfg, plan, others, cands, ub, None)
-        assert not np.any(fast.value_m >= 0.0) and not np.any(ref >= 0.0)
+        fast, ref = _kernel_and_reference(cfg, inputs, [], np.array([1.0, 0.0, 0.0]), None)
+        assert not np.any(fast >= 0.0) and not np.any(ref >= 0.0)
         assert not SafetyFilter(cfg).filter(inputs).barrier_satisfied
