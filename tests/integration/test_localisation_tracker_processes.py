@@ -52,7 +52,7 @@ from schemas import (
     encoding_for,
 )
 from services.localisation.sensing import SensingConfig, default_config
-from services.localisation.service import MAX_SLEEP_S
+from services.localisation.service import MAX_SLEEP_S, TRUTH_MAX_GAP_S
 from services.tracker.kalman_model import TrackerConfig
 from tests.support import REPO, Collector, ServiceProcess, wait_for
 
@@ -131,6 +131,7 @@ class TruthPublisher:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="truth", daemon=True)
         self.published = 0
+        self.stamps: list[float] = []  # every truth stamp published (s, unix)
 
     def __enter__(self) -> TruthPublisher:
         self._thread.start()
@@ -167,6 +168,7 @@ class TruthPublisher:
                     )))
                 seq += 1
                 self.published = seq
+                self.stamps.append(now)
                 next_mono += period_s
                 delay = next_mono - time.monotonic()
                 if delay < -period_s:  # fell behind (loaded machine): do not burst
@@ -301,6 +303,17 @@ def sensing_figures(samples: list[Received], path: RoundedSquare, cfg: SensingCo
     )
 
 
+def truth_stall_s(stamps: list[float], t_from: float, t_to: float) -> float:
+    """How long within [t_from, t_to] the truth had gaps the adapter cannot interpolate over
+    (longer than TRUTH_MAX_GAP_S): its sample slots there are skipped, not counted."""
+    t = np.array([x for x in stamps if t_from - 1.0 <= x <= t_to + 1.0])
+    if t.size < 2:
+        return 0.0
+    lo, hi = np.maximum(t[:-1], t_from), np.minimum(t[1:], t_to)
+    gaps = t[1:] - t[:-1]
+    return float(np.sum(np.where((gaps > TRUTH_MAX_GAP_S) & (hi > lo), hi - lo, 0.0)))
+
+
 def loss_fraction_bounds(cfg: SensingConfig, window_s: float, n_taken: int) -> tuple[float, float]:
     """Where the lost fraction of ``n_taken`` samples over ``window_s`` falls (≈ ±3σ).
 
@@ -353,6 +366,15 @@ def report(title: str, **figures: object) -> None:
 SAMPLE_WINDOW_S = {"mocap": 3.0, "gps": 4.0, "uips": 3.5}  # enough samples for each rate
 
 
+def test_that_only_truth_gaps_the_adapter_cannot_bridge_count_as_stalled() -> None:
+    assert TRUTH_MAX_GAP_S < 0.3
+    stamps = [0.0, 0.01, 0.02, 0.32, 0.33, 0.33 + 0.5 * TRUTH_MAX_GAP_S, 2.0]
+    # 0.02 → 0.32 counts; the half-max gap does not; the last gap is cut at t_to = 1.0
+    last = 0.33 + 0.5 * TRUTH_MAX_GAP_S
+    assert truth_stall_s(stamps, 0.0, 1.0) == pytest.approx(0.3 + (1.0 - last))
+    assert truth_stall_s(stamps, 0.0, 0.02) == 0.0
+
+
 @pytest.mark.parametrize("source", ["gps", "mocap", "uips"])
 def test_that_each_localisation_process_matches_its_sensing_model(
     tmp_path: Path, zenoh_endpoint: str, zsession: zenoh.Session, truth: TruthPublisher,
@@ -389,7 +411,16 @@ def test_that_each_localisation_process_matches_its_sensing_model(
 
     # Rate. The sensor clock (seq counts lost samples too) runs at rate_hz: 1 % covers the
     # clipped sample jitter of uips (±0.45 period at the two ends over a few seconds: < 0.5 %).
-    assert f.sample_rate_hz == pytest.approx(cfg.rate_hz, rel=0.01)
+    # The one exception is a slot with no truth to sample: when this process's truth thread
+    # stalls for more than TRUTH_MAX_GAP_S (a loaded machine), the adapter skips those slots
+    # uncounted, as it should. CI once measured 114.3 Hz for 120 that way; the stall is
+    # measured here and taken out, so a real clock error still fails.
+    pose_stamps = [float(r.msg.stamp) for r in target]  # type: ignore[attr-defined]
+    stalled_s = truth_stall_s(truth.stamps, min(pose_stamps), max(pose_stamps))
+    expected_rate_hz = cfg.rate_hz * (1.0 - stalled_s / f.duration_s)
+    assert f.sample_rate_hz == pytest.approx(expected_rate_hz, rel=0.01), (
+        f"sample rate {f.sample_rate_hz:.2f} Hz; truth stalled {stalled_s:.3f} s of "
+        f"{f.duration_s:.2f} s, so {expected_rate_hz:.2f} Hz expected")
     # Delivered rate = rate x (1 - lost fraction); the lost fraction of this window lies in the
     # ~3σ band of the burst-loss model.
     assert loss_lo <= f.loss_fraction <= loss_hi, (f.loss_fraction, loss_lo, loss_hi)
