@@ -371,7 +371,7 @@ def _gap_to_sets(
 def backup_certificate(
     config: FilterConfig,
     plan: _Plan,
-    others: Sequence[_Other],
+    others: _Others,
     u_cand: np.ndarray,
     u_backup: np.ndarray,
     floor_z_ned_m: float | None,
@@ -386,9 +386,7 @@ def backup_certificate(
     T = plan.taus.shape[0]
     V = len(others)
     K, a, s1, s2 = _loop_modes(c)
-    op, ov, opc, ovc, osp, osv, oiso, oap, oav, od = (
-        others.packed if isinstance(others, _Others) else _pack(others)
-    )
+    op, ov, opc, ovc, osp, osv, oiso, oap, oav, od = others.packed
     x_out = np.empty((P, T, 3) if detail else (1, 1, 3))
     l_out = np.empty((P, V, T) if detail else (1, 1, 1))
     c_out = np.empty((P, V, T, 3) if detail else (1, 1, 1, 3))
@@ -442,7 +440,7 @@ _FD_STEP_MPS = 0.1  # finite-difference step for the rows' sensitivity to u
 def certificate_and_rows(
     config: FilterConfig,
     plan: _Plan,
-    others: Sequence[_Other],
+    others: _Others,
     u0: np.ndarray,
     u_backup: np.ndarray,
     floor_z_ned_m: float | None,

@@ -14,15 +14,16 @@
   not try to circle round; the safety filter keeps the distance either way).
 
   Vertically (``altitude_gain_1ps`` set, the default) the follower matches the target's
-  altitude instead: ``u_z = k_ff·dz(v̂_z, k σ_vz) + k_alt·dz(z_t − z_f, k σ_z)``, dz the soft
-  dead zone ``sign(x)·max(|x| − b, 0)`` and σ the track's own standard deviations. Along n the
-  track's altitude noise times the distance error became vertical speed (the safety filter
-  holds a GPS follower metres beyond the stand-off: 0.9 m of noise over 9 m at a 5 m error is
-  0.5 m/s); the dead zone keeps the follower from chasing noise the track itself declares. At
-  the target's altitude λ is horizontal, so the stand-off is kept as before. Inside the
-  stand-off sphere the vertical part of the distance term stays (the law backs away along n),
-  and the altitude error only counts beyond the sphere's height at the follower's horizontal
-  distance, so a target overhead is never approached vertically. The path term is then
+  altitude instead: ``u_z = k_ff·dz(v̂_z, k σ_vz) + k_alt·dz(z_t − z_f, max(k σ_z, h_s))``, dz
+  the soft dead zone ``sign(x)·max(|x| − b, 0)``, σ the track's own standard deviations and
+  ``h_s = √(d_follow² − ρ_h²)`` the stand-off sphere's height at horizontal distance ρ_h.
+  Along n the track's altitude noise times the distance error became vertical speed (the
+  safety filter holds a GPS follower metres beyond the stand-off: 0.9 m of noise over 9 m at a
+  5 m error is 0.5 m/s); the dead zone keeps the follower from chasing noise the track itself
+  declares. At the target's altitude λ is horizontal, so the stand-off is kept as before.
+  Inside the stand-off sphere the vertical part of the distance term stays (the law backs
+  away along n), and outside it the dead zone's h_s keeps a target overhead from being
+  approached vertically. The path term is then
   level and across the level line of sight (the vertical is the channel's, along n the
   distance term's).
 
