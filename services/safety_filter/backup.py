@@ -259,26 +259,42 @@ def _cert_kernel(
         veh_out[p] = bv
 
 
+@_JIT
+def _sym_block(cov):  # pragma: no cover - compiled
+    """(Σ+Σᵀ)/2 (halves first: no overflow near the float limit); whether it is diagonal; if
+    so its diagonal sorted and the block with negative diagonal entries clipped to 0."""
+    sym = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            sym[i, j] = 0.5 * cov[i, j] + 0.5 * cov[j, i]
+    diag = sym[0, 1] == 0.0 and sym[0, 2] == 0.0 and sym[1, 2] == 0.0
+    w = np.sort(np.array([sym[0, 0], sym[1, 1], sym[2, 2]]))
+    out = np.zeros((3, 3))
+    for i in range(3):
+        d = sym[i, i]
+        out[i, i] = d if d >= 0.0 else 0.0  # as np.maximum(d, 0.0)
+    return sym, diag, w, out
+
+
 def _psd(cov: np.ndarray, what: str) -> tuple[np.ndarray, float, bool]:
     """The block with round-off negative eigenvalues clipped to 0, so √(nᵀΣn) is defined for
     every n; its largest σ; whether it is a ball (all σ equal). ValueError if it is not a
     covariance: a clearly negative direction would get no margin at all."""
-    sym = 0.5 * cov + 0.5 * cov.T  # halves first: no overflow near the float limit
-    if sym[0, 1] == 0.0 and sym[0, 2] == 0.0 and sym[1, 2] == 0.0:
-        # axis-aligned (the tracker's per-axis model): the eigenvalues are the diagonal
-        w = np.sort(np.diag(sym))
-        q = None
-    else:
+    sym, diag, w, out = _sym_block(np.ascontiguousarray(cov, dtype=float))
+    if not diag:
         w, q = np.linalg.eigh(sym)
-    if not np.all(np.isfinite(w)):
-        raise ValueError(f"{what} covariance has non-finite eigenvalues {w}")
-    if w[0] < -1e-9 * max(1.0, abs(float(w[-1]))):
-        raise ValueError(f"{what} covariance is not positive semi-definite: eigenvalues {w}")
-    w = np.maximum(w, 0.0)
+    # (axis-aligned, the tracker's per-axis model: the eigenvalues are the diagonal)
     lo, hi = float(w[0]), float(w[-1])
-    out = np.diag(np.maximum(np.diag(sym), 0.0)) if q is None else (q * w) @ q.T
+    if not (math.isfinite(lo) and math.isfinite(float(w[1])) and math.isfinite(hi)):
+        raise ValueError(f"{what} covariance has non-finite eigenvalues {w}")
+    if lo < -1e-9 * max(1.0, abs(hi)):
+        raise ValueError(f"{what} covariance is not positive semi-definite: eigenvalues {w}")
+    lo, hi = max(lo, 0.0), max(hi, 0.0)
+    if not diag:
+        w = np.maximum(w, 0.0)
+        out = np.ascontiguousarray((q * w) @ q.T)
     iso = hi - lo <= 1e-12 * hi
-    return np.ascontiguousarray(out), math.sqrt(hi), iso
+    return out, math.sqrt(hi), iso
 
 
 def _others_for_backup(config: FilterConfig, inputs: FilterInputs) -> _Others:
@@ -368,6 +384,38 @@ def _gap_to_sets(
     return np.stack(Ls, 1), np.stack(which, 1), np.stack(centres, 1)
 
 
+def _kernel_args(
+    config: FilterConfig, plan: _Plan, others: _Others, floor_z_ned_m: float | None
+) -> tuple[tuple, tuple]:
+    """The kernel's arguments that do not change within a tick (before and after the
+    candidates), built once per (plan, vehicles, floor): the certificate is evaluated several
+    times a tick, and building these cost more than a small evaluation itself."""
+    cached = plan._kernel_args
+    if cached is not None and cached[0] is others and cached[1] == floor_z_ned_m:
+        return cached[2], cached[3]
+    c = config
+    K, a, s1, s2 = _loop_modes(c)
+    pre = (
+        plan.taus, plan.x_hist.shape[0], plan.x_hist,
+        np.ascontiguousarray(plan.x_c0), np.ascontiguousarray(plan.v_c0), plan.state_c0,
+        plan._phi_h, plan._gam_h,
+    )
+    post = (
+        K, a, s1, s2, float(c.follower_drag_per_s), float(c.follower_accel_max_mps2),
+        float(np.min(K)), float(c.v_xy_max_mps), float(c.v_z_up_max_mps),
+        float(c.v_z_dn_max_mps), float(plan.t_c), float(plan.t_b),
+        *others.packed,
+        float(c.a_target_max_mps2), float(c.v_target_max_mps), plan.rho, float(plan.vel_err),
+        _GRID_TOL_M, 0.0 if floor_z_ned_m is None else float(floor_z_ned_m),
+        floor_z_ned_m is not None,
+    )
+    plan._kernel_args = (others, floor_z_ned_m, pre, post)
+    return pre, post
+
+
+_NO_DETAIL = (np.empty((1, 1, 3)), np.empty((1, 1, 1)), np.empty((1, 1, 1, 3)))
+
+
 def backup_certificate(
     config: FilterConfig,
     plan: _Plan,
@@ -381,33 +429,25 @@ def backup_certificate(
     """Certificate value per (candidate, backup) pair; −inf where the backup is not safe for
     ever (too slow to outrun the target, or descending into the altitude floor). ``detail``:
     also the plan's positions (P, T, 3), the gaps L (P, V, T) and the sets' centres."""
-    c = config
+    pre, post = _kernel_args(config, plan, others, floor_z_ned_m)
     P = u_cand.shape[0]
-    T = plan.taus.shape[0]
-    V = len(others)
-    K, a, s1, s2 = _loop_modes(c)
-    op, ov, opc, ovc, osp, osv, oiso, oap, oav, od = others.packed
-    x_out = np.empty((P, T, 3) if detail else (1, 1, 3))
-    l_out = np.empty((P, V, T) if detail else (1, 1, 1))
-    c_out = np.empty((P, V, T, 3) if detail else (1, 1, 1, 3))
+    if detail:
+        T = plan.taus.shape[0]
+        V = len(others)
+        outs = (np.empty((P, T, 3)), np.empty((P, V, T)), np.empty((P, V, T, 3)))
+    else:
+        outs = _NO_DETAIL  # not written without detail
     value = np.empty(P)
     ti = np.empty(P, dtype=np.int64)
     veh = np.empty(P, dtype=np.int64)
     _cert_kernel(
-        plan.taus, plan.x_hist.shape[0], plan.x_hist, plan.x_c0, plan.v_c0, plan.state_c0,
-        plan._phi_h, plan._gam_h,
+        *pre,
         np.ascontiguousarray(u_cand, dtype=float), np.ascontiguousarray(u_backup, dtype=float),
-        K, a, s1, s2, float(c.follower_drag_per_s), float(c.follower_accel_max_mps2),
-        float(np.min(K)), float(c.v_xy_max_mps), float(c.v_z_up_max_mps),
-        float(c.v_z_dn_max_mps), float(plan.t_c), float(plan.t_b),
-        op, ov, opc, ovc, osp, osv, oiso, oap, oav, od,
-        float(c.a_target_max_mps2), float(c.v_target_max_mps), plan.rho, float(plan.vel_err),
-        _GRID_TOL_M, 0.0 if floor_z_ned_m is None else float(floor_z_ned_m),
-        floor_z_ned_m is not None,
-        detail, x_out, l_out, c_out, value, ti, veh,
+        *post,
+        detail, *outs, value, ti, veh,
     )
     cert = BackupCertificate(value, plan.taus[ti], veh)
-    return cert, ((x_out, l_out, c_out) if detail else None)
+    return cert, (outs if detail else None)
 
 
 def backup_certificate_reference(
@@ -435,6 +475,7 @@ def backup_certificate_reference(
 
 
 _FD_STEP_MPS = 0.1  # finite-difference step for the rows' sensitivity to u
+_FD_STEP_EYE = _FD_STEP_MPS * np.eye(3)
 
 
 def certificate_and_rows(
@@ -450,24 +491,29 @@ def certificate_and_rows(
     command). n̂·(c − x_f(u)) is a lower bound of |c − x_f(u)| for any unit n̂, so a command on
     the rows' side keeps the bound up to the plan's curvature in u; the filter re-checks the
     certificate itself on what it returns. Sensitivity: one finite difference per axis."""
-    cands = np.vstack([u0[None, :], u0[None, :] + _FD_STEP_MPS * np.eye(3)])
+    cands = np.empty((4, 3))
+    cands[:] = u0
+    cands[1:] += _FD_STEP_EYE
+    backs = np.empty((4, 3))
+    backs[:] = u_backup
     cert, detail = backup_certificate(
-        config, plan, others, cands, np.tile(u_backup, (4, 1)), floor_z_ned_m, detail=True
+        config, plan, others, cands, backs, floor_z_ned_m, detail=True
     )
     assert detail is not None
     x_f, L, centres = detail
     rows: list[ConstraintRow] = []
     for k, o in enumerate(others):
         ti = int(np.argmin(L[0, k]))
-        gap = centres[0, k, ti] - x_f[0, ti]
-        n_hat = gap / max(float(np.linalg.norm(gap)), 1e-9)
-        J = (x_f[1:, ti] - x_f[0, ti]) / _FD_STEP_MPS  # row i: ∂x_f/∂u_i
+        x0 = x_f[0, ti]
+        gap = centres[0, k, ti] - x0
+        n_hat = gap / max(math.sqrt(float(gap @ gap)), 1e-9)
+        J = (x_f[1:, ti] - x0) / _FD_STEP_MPS  # row i: ∂x_f/∂u_i
         a = J @ n_hat  # ∂(n̂·x_f)/∂u
-        na = float(np.linalg.norm(a))
+        na = math.sqrt(float(a @ a))
         lk = float(L[0, k, ti])
         if na < 1e-3:  # the critical τ is inside the dead time: no command changes it
             d = o.position_ned_m - plan.x_c0
-            a, na = d / max(float(np.linalg.norm(d)), 1e-9), 1e-3
+            a, na = d / max(math.sqrt(float(d @ d)), 1e-9), 1e-3
         else:
             a = a / na
         rows.append(ConstraintRow(f"cbf:{o.name}", a, float(a @ u0) + lk / na, "barrier"))

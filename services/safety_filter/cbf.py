@@ -121,7 +121,7 @@ from services.safety_filter.filter_types import (
     RowKind,
     _vec3,
 )
-from services.safety_filter.flight_plan import _directions, _max_speed_along, _Plan
+from services.safety_filter.flight_plan import _escapes, _Plan
 from services.safety_filter.qp import (
     QpSolver,
     _max_violation,
@@ -345,19 +345,17 @@ class SafetyFilter:
         now_s = self._issue_time(inputs.stamp_s)
         plan = _Plan(c, pf, vf, [u for _, u in self._history], [t for t, _ in self._history],
                      now_s)
-        dirs = _directions(n)
-        if self._last_escape is not None:  # last tick's escape first: usually still good
-            dirs = np.vstack([self._last_escape[None], dirs])
-        ub = dirs * _max_speed_along(c, dirs)[:, None]
+        # last tick's escape first: usually still good
+        dirs, ub = _escapes(c, n, self._last_escape)
         fixed = planes + self._limit_rows
         iters = 0
         u_ref, carrying = self._reference(now_s, u_des, pf, others)
         kept = FilterStatus.FILTERED if carrying else FilterStatus.UNCHANGED
 
         def cert_all(u: np.ndarray) -> np.ndarray:
-            cert, _ = backup_certificate(
-                c, plan, others, np.tile(u, (ub.shape[0], 1)), ub, floor_z
-            )
+            cands = np.empty_like(ub)
+            cands[:] = u
+            cert, _ = backup_certificate(c, plan, others, cands, ub, floor_z)
             return cert.value_m
 
         def done(

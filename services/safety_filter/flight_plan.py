@@ -43,35 +43,83 @@ def _fixed_directions() -> np.ndarray:
     return np.array(dirs)
 
 
-def _directions(n_ned: np.ndarray) -> np.ndarray:
-    """Fixed directions plus the ones the geometry suggests: −n, level −n, level ⊥ n."""
+def _geometry_directions(n_ned: np.ndarray) -> np.ndarray:
+    """The directions the geometry suggests: −n, level −n, level ⊥ n."""
     extra = [-n_ned]
     nxy = np.array([n_ned[0], n_ned[1], 0.0])
     if float(np.linalg.norm(nxy)) > 1e-3:
         nxy /= np.linalg.norm(nxy)
         extra += [-nxy, np.array([-nxy[1], nxy[0], 0.0]), np.array([nxy[1], -nxy[0], 0.0])]
-    return np.vstack([_fixed_directions(), np.array(extra)])
+    return np.array(extra)
+
+
+def _directions(n_ned: np.ndarray) -> np.ndarray:
+    """Fixed directions plus the ones the geometry suggests: −n, level −n, level ⊥ n."""
+    return np.vstack([_fixed_directions(), _geometry_directions(n_ned)])
+
+
+@functools.lru_cache(maxsize=8)
+def _fixed_escapes(config: FilterConfig) -> np.ndarray:
+    """The fixed directions' backup commands (w·e at the largest w inside the limits)."""
+    dirs = _fixed_directions()
+    return dirs * _max_speed_along(config, dirs)[:, None]
+
+
+def _escapes(
+    config: FilterConfig, n_ned: np.ndarray, first: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """The escape directions tried this tick (``first``, if given, then :func:`_directions`)
+    and their backup commands; the fixed ones' commands computed once per configuration."""
+    geo = _geometry_directions(n_ned)
+    head = geo if first is None else np.vstack([first[None], geo])
+    u_head = head * _max_speed_along(config, head)[:, None]
+    fixed = _fixed_directions()
+    if first is None:
+        return np.vstack([fixed, geo]), np.vstack([_fixed_escapes(config), u_head])
+    dirs = np.vstack([first[None], fixed, geo])
+    ub = np.vstack([u_head[:1], _fixed_escapes(config), u_head[1:]])
+    return dirs, ub
+
+
+_SHAPE_NORM, _SHAPE_BOX, _SHAPE_ROUND = 0, 1, 2
 
 
 def _max_speed_along(config: FilterConfig, e: np.ndarray) -> np.ndarray:
     """Largest w with w·e inside the input limits (the backup command is w·e), shape (E,)."""
-    exy = np.hypot(e[:, 0], e[:, 1])
     if config.limit_shape == "norm":
-        vxy = config.v_xy_max_mps * math.cos(math.pi / config.polygon_sides)
-        w_xy = np.where(exy > 1e-9, vxy / np.maximum(exy, 1e-9), np.inf)
+        shape, vxy = _SHAPE_NORM, config.v_xy_max_mps * math.cos(math.pi / config.polygon_sides)
     elif config.limit_shape == "box":
-        m = np.maximum(np.abs(e[:, 0]), np.abs(e[:, 1]))
-        w_xy = np.where(m > 1e-9, config.v_xy_max_mps / np.maximum(m, 1e-9), np.inf)
+        shape, vxy = _SHAPE_BOX, config.v_xy_max_mps
     else:
-        w_xy = np.where(exy > 1e-9, config.v_xy_max_mps / np.maximum(exy, 1e-9), np.inf)
-    ez = e[:, 2]
-    w_z = np.where(
-        ez > 1e-9,
-        config.v_z_dn_max_mps / np.maximum(ez, 1e-9),
-        np.where(ez < -1e-9, config.v_z_up_max_mps / np.maximum(-ez, 1e-9), np.inf),
+        shape, vxy = _SHAPE_ROUND, config.v_xy_max_mps
+    return _max_speed_kernel(
+        np.ascontiguousarray(e, dtype=float), shape, float(vxy), float(config.v_z_dn_max_mps),
+        float(config.v_z_up_max_mps), float(config.backup_speed_xy_mps),
     )
-    w_cap = np.where(exy > 1e-9, config.backup_speed_xy_mps / np.maximum(exy, 1e-9), np.inf)
-    return np.minimum(np.minimum(w_xy, w_cap), w_z)
+
+
+@njit(cache=True, nogil=True)
+def _max_speed_kernel(e, shape, vxy, vdn, vup, cap):  # pragma: no cover - compiled
+    """Per direction: the xy limit (polygon, box or circle), the z limits and the backup's
+    level speed cap, whichever binds first (inf where a limit does not apply)."""
+    out = np.empty(e.shape[0])
+    for i in range(e.shape[0]):
+        exy = np.hypot(e[i, 0], e[i, 1])
+        if shape == 1:
+            m = max(abs(e[i, 0]), abs(e[i, 1]))
+            w_xy = vxy / m if m > 1e-9 else math.inf
+        else:
+            w_xy = vxy / exy if exy > 1e-9 else math.inf
+        ez = e[i, 2]
+        if ez > 1e-9:
+            w_z = vdn / ez
+        elif ez < -1e-9:
+            w_z = vup / -ez
+        else:
+            w_z = math.inf
+        w_cap = cap / exy if exy > 1e-9 else math.inf
+        out[i] = min(min(w_xy, w_cap), w_z)
+    return out
 
 
 def _clamp_setpoint(config: FilterConfig, u: np.ndarray) -> np.ndarray:
@@ -347,6 +395,8 @@ class _Plan:
         k_fast = float(np.min(_loop_modes(c)[1]))
         self.vel_err = c.v_follower_err_mps + c.backup_accel_err_mps2 / k_fast
         self.rho = self.vel_err * self.taus
+        # the certificate kernel's per-tick arguments (backup._kernel_args), built on first use
+        self._kernel_args: tuple | None = None
 
     def positions(self, u_cand: np.ndarray, u_backup: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Follower positions (P, T, 3) on the grid and its velocity at the horizon (P, 3)."""
