@@ -134,9 +134,11 @@ def _cert_kernel(
     P = cands.shape[0]
     T = taus.shape[0]
     V = op.shape[0]
+    # scratch vectors, allocated once per call (not per pair)
+    uc, ub, xb, vb, ib = np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+    dem, x, v_end, cv, ev = np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+    thrust, x1s, c1s, c2s = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     for p in range(P):
-        uc = np.empty(3)
-        ub = np.empty(3)
         for src, dst in ((cands, uc), (backs, ub)):
             dst[0] = src[p, 0]
             dst[1] = src[p, 1]
@@ -146,9 +148,6 @@ def _cert_kernel(
                 dst[0] *= vxy / sxy
                 dst[1] *= vxy / sxy
             dst[2] = min(max(dst[2], -vup), vdn)
-        xb = np.empty(3)
-        vb = np.empty(3)
-        ib = np.empty(3)
         for ax in range(3):
             for r in range(3):
                 s = gam_h[ax, r] * uc[ax]
@@ -161,7 +160,6 @@ def _cert_kernel(
                 else:
                     ib[ax] = s
         # saturated phase of the backup's first step
-        dem = np.empty(3)
         dn = 0.0
         for ax in range(3):
             dem[ax] = K[ax] * (ub[ax] - vb[ax]) + ib[ax]
@@ -173,10 +171,23 @@ def _cert_kernel(
         bt = 0
         bv = 0
         zmax = -math.inf
-        x = np.empty(3)
-        v_end = np.empty(3)
-        cv = np.empty(3)
-        ev = np.empty(3)
+        # The backup in closed form (as flight_plan._flow: no terminal speed thrust/c_d, which
+        # cancels as the drag goes to 0): the saturated phase for ts = min(t, t_sat), then the
+        # linear loop for tl = t − ts. Past t_sat everything but exp(s·tl) is the same at every
+        # τ, so it is computed once (the same expressions: the values are bit-for-bit those of
+        # evaluating them at every τ), and exp(s·tl) once for x and y when their loops agree.
+        for ax in range(3):
+            thrust[ax] = dem[ax] * (a_s / dn) if dn > 1e-12 else 0.0
+            ed = math.exp(-cdp * t_sat)
+            dec = -math.expm1(-cdp * t_sat) / cdp
+            x1s[ax] = xb[ax] + vb[ax] * dec + thrust[ax] * ((t_sat - dec) / cdp)
+            v1 = vb[ax] * ed + thrust[ax] * dec
+            zv = v1 - ub[ax]
+            zi = ib[ax] - cd * ub[ax]
+            d = s2[ax] - s1[ax]
+            c1s[ax] = ((a[ax] + s2[ax]) * zv - zi) / d
+            c2s[ax] = (zi - (a[ax] + s1[ax]) * zv) / d
+        xy_same = s1[0] == s1[1] and s2[0] == s2[1]
         for k in range(T):
             tau = taus[k]
             if k < n_h:
@@ -187,25 +198,36 @@ def _cert_kernel(
                     x[ax] = x_c0[ax] + v_c0[ax] * (tau - t_c)
             else:
                 t = tau - t_b
-                ts = min(t, t_sat)
-                tl = max(t - t_sat, 0.0)
-                for ax in range(3):
-                    # as flight_plan._flow: no terminal speed thrust/c_d, which cancels as
-                    # the drag goes to 0
-                    thrust = dem[ax] * (a_s / dn) if dn > 1e-12 else 0.0
+                if t >= t_sat:  # ts = t_sat, tl = t − t_sat ≥ 0
+                    tl = max(t - t_sat, 0.0)
+                    e1x = math.exp(s1[0] * tl)
+                    e2x = math.exp(s2[0] * tl)
+                    for ax in range(3):
+                        if ax == 0 or (ax == 1 and xy_same):
+                            e1, e2 = e1x, e2x
+                        else:
+                            e1 = math.exp(s1[ax] * tl)
+                            e2 = math.exp(s2[ax] * tl)
+                        x[ax] = (x1s[ax] + ub[ax] * tl + c1s[ax] * (e1 - 1.0) / s1[ax]
+                                 + c2s[ax] * (e2 - 1.0) / s2[ax])
+                        v_end[ax] = ub[ax] + c1s[ax] * e1 + c2s[ax] * e2
+                else:  # still saturated: ts = t, tl = 0, exp(s·0) = 1
+                    ts = t
+                    tl = 0.0
+                    em1 = 0.0  # exp(s·0) − 1
                     ed = math.exp(-cdp * ts)
                     dec = -math.expm1(-cdp * ts) / cdp
-                    x1 = xb[ax] + vb[ax] * dec + thrust * ((ts - dec) / cdp)
-                    v1 = vb[ax] * ed + thrust * dec
-                    zv = v1 - ub[ax]
-                    zi = ib[ax] - cd * ub[ax]
-                    d = s2[ax] - s1[ax]
-                    c1 = ((a[ax] + s2[ax]) * zv - zi) / d
-                    c2 = (zi - (a[ax] + s1[ax]) * zv) / d
-                    e1 = math.exp(s1[ax] * tl)
-                    e2 = math.exp(s2[ax] * tl)
-                    x[ax] = x1 + ub[ax] * tl + c1 * (e1 - 1.0) / s1[ax] + c2 * (e2 - 1.0) / s2[ax]
-                    v_end[ax] = ub[ax] + c1 * e1 + c2 * e2
+                    for ax in range(3):
+                        x1 = xb[ax] + vb[ax] * dec + thrust[ax] * ((ts - dec) / cdp)
+                        v1 = vb[ax] * ed + thrust[ax] * dec
+                        zv = v1 - ub[ax]
+                        zi = ib[ax] - cd * ub[ax]
+                        d = s2[ax] - s1[ax]
+                        c1 = ((a[ax] + s2[ax]) * zv - zi) / d
+                        c2 = (zi - (a[ax] + s1[ax]) * zv) / d
+                        x[ax] = (x1 + ub[ax] * tl + c1 * em1 / s1[ax]
+                                 + c2 * em1 / s2[ax])
+                        v_end[ax] = ub[ax] + c1 + c2
             if want:
                 for ax in range(3):
                     x_out[p, k, ax] = x[ax]

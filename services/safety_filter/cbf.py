@@ -406,7 +406,17 @@ class SafetyFilter:
                 return done(x, j, FilterStatus.FILTERED, v_x, rows_x)
             return None
 
-        fixed_ok = _max_violation(fixed, u_ref) <= _UNCHANGED_TOL
+        # the fixed rows stacked once (the same G, h as _max_violation(fixed, u) stacks)
+        G_fixed, h_fixed = _stack(fixed)
+        G_planes, h_planes = _stack(planes) if planes else (None, None)
+
+        def fixed_violation(u: np.ndarray) -> float:
+            return float(np.max(G_fixed @ u - h_fixed)) if fixed else 0.0
+
+        def planes_violation(u: np.ndarray) -> float:
+            return float(np.max(G_planes @ u - h_planes)) if planes else 0.0
+
+        fixed_ok = fixed_violation(u_ref) <= _UNCHANGED_TOL
         if self._last_escape is not None:
             v0, rows0 = certificate_and_rows(c, plan, others, u_ref, ub[0], floor_z)
             if v0 >= 0.0 and fixed_ok:
@@ -427,7 +437,7 @@ class SafetyFilter:
             res = try_qp(jb)
             if res is not None:
                 return res
-        if carrying and _max_violation(fixed, u_des) <= _UNCHANGED_TOL:
+        if carrying and fixed_violation(u_des) <= _UNCHANGED_TOL:
             # the carried correction pushed u_ref out of what can be certified near it, but
             # u_des itself may be certified: never fall back further than u_des needs
             v_own = cert_all(u_des)
@@ -448,7 +458,7 @@ class SafetyFilter:
             mid = 0.5 * (lo + hi)
             cand = ub[jb] + mid * (target_u - ub[jb])
             cert_m, _ = backup_certificate(c, plan, others, cand[None], ub[jb][None], floor_z)
-            if cert_m.value_m[0] >= 0.0 and _max_violation(planes, cand) <= c.barrier_tol:
+            if cert_m.value_m[0] >= 0.0 and planes_violation(cand) <= c.barrier_tol:
                 lo = mid
             else:
                 hi = mid

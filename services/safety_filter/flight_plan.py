@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
@@ -338,6 +339,44 @@ def dead_time_segments(
     return np.array([in_force, *cmds], dtype=float).reshape(-1, 3), np.diff(bounds_s)
 
 
+@dataclass(frozen=True)
+class _PlanConstants:
+    """What a plan needs that depends only on the configuration (read-only arrays)."""
+
+    taus: np.ndarray
+    inside: np.ndarray  # the grid points inside the dead time
+    mask_c: np.ndarray  # the grid points in the candidate's hold
+    mask_b: np.ndarray  # the grid points in the backup
+    phi_h: np.ndarray  # the hold's linear map (see _segment_map)
+    gam_h: np.ndarray
+    vel_err: float  # the error ball's growth rate (m/s)
+    rho: np.ndarray  # the error ball's radius on the grid
+
+
+@functools.lru_cache(maxsize=8)
+def _plan_constants(config: FilterConfig) -> _PlanConstants:
+    c = config
+    taus = _tau_grid(c)
+    t_c, t_b = c.dead_time_s, c.dead_time_s + c.hold_s
+    phi_h, gam_h = _segment_map(c, c.hold_s)
+    # Error ball: the velocity estimate's error e_f and the loop's unmodelled acceleration
+    # δ (a velocity error of δ/a through the loop), not assumed to decay.
+    k_fast = float(np.min(_loop_modes(c)[1]))
+    vel_err = c.v_follower_err_mps + c.backup_accel_err_mps2 / k_fast
+    arrays = dict(
+        taus=taus,
+        inside=taus[taus < c.dead_time_s - 1e-12],
+        mask_c=(taus >= t_c - 1e-12) & (taus < t_b - 1e-12),
+        mask_b=taus >= t_b - 1e-12,
+        phi_h=phi_h,
+        gam_h=gam_h,
+        rho=vel_err * taus,
+    )
+    for a in arrays.values():
+        a.flags.writeable = False  # shared by every plan of this configuration
+    return _PlanConstants(vel_err=vel_err, **arrays)
+
+
 class _Plan:
     """The follower's planned motion: history (dead time), candidate (one hold), backup.
 
@@ -356,7 +395,8 @@ class _Plan:
     ) -> None:
         self.config = config
         c = config
-        self.taus = _tau_grid(c)
+        k = _plan_constants(c)
+        self.taus = k.taus
         self.t_c = c.dead_time_s  # the candidate starts acting here
         self.t_b = c.dead_time_s + c.hold_s  # the backup starts acting here
         cmds, lengths_s = dead_time_segments(c, v_f, history_ned_mps, issued_s, now_s)
@@ -366,7 +406,7 @@ class _Plan:
         s0 = np.stack([p_f, v_f, c.follower_drag_per_s * v_f], axis=1).astype(float)  # (3, 3)
         U = _clamp_setpoint(c, cmds)  # (n, axis)
         n_hist = c.dead_time_ticks
-        inside = self.taus[self.taus < c.dead_time_s - 1e-12]
+        inside = k.inside
         if lengths_s.shape[0] == n_hist and np.all(
             np.abs(lengths_s - c.dead_time_s / n_hist) < 1e-9
         ):
@@ -387,14 +427,9 @@ class _Plan:
             )
         self.state_c0 = st  # (axis, [x, v, I]) when the candidate starts acting
         self.x_c0, self.v_c0, self.i_c0 = st[:, 0], st[:, 1], st[:, 2]
-        self._phi_h, self._gam_h = _segment_map(c, c.hold_s)
-        self.mask_c = (self.taus >= self.t_c - 1e-12) & (self.taus < self.t_b - 1e-12)
-        self.mask_b = self.taus >= self.t_b - 1e-12
-        # Error ball: the velocity estimate's error e_f and the loop's unmodelled acceleration
-        # δ (a velocity error of δ/a through the loop), not assumed to decay.
-        k_fast = float(np.min(_loop_modes(c)[1]))
-        self.vel_err = c.v_follower_err_mps + c.backup_accel_err_mps2 / k_fast
-        self.rho = self.vel_err * self.taus
+        self._phi_h, self._gam_h = k.phi_h, k.gam_h
+        self.mask_c, self.mask_b = k.mask_c, k.mask_b
+        self.vel_err, self.rho = k.vel_err, k.rho
         # the certificate kernel's per-tick arguments (backup._kernel_args), built on first use
         self._kernel_args: tuple | None = None
 
