@@ -55,6 +55,13 @@ def _parser() -> argparse.ArgumentParser:
     sp.add_argument("--modes", type=_csv(str), default=["paper", "aware", "robust"])
     sp.add_argument("--rows", type=_csv(int), default=[1, 4, 16, 64],
                     help="barrier row counts for the piqp scaling cases")
+    sp = sub.add_parser("tick", help="the robust filter's tick on inputs recorded in lock-step")
+    sp.add_argument("--out", help="output directory (default out/bench-tick)")
+    sp.add_argument("--repeat", type=int, default=3, help="repetitions")
+    sp.add_argument("--scenarios", type=_csv(str), default=["forward", "backward", "turns",
+                                                            "erratic"])
+    sp.add_argument("--sources", type=_csv(str), default=["mocap", "gps", "uips"])
+    sp.add_argument("--seed", type=int, default=0)
     sp = sub.add_parser("codec", help="encode+validate+decode per message type vs raw msgpack")
     common(sp, 200, 5, 200)
     sp.add_argument("--batch", type=int, default=20, help="calls per timed sample")
@@ -111,6 +118,12 @@ def run_one(what: str, args: argparse.Namespace) -> int:
 
         doc = mod.run(n=args.n, repeat=args.repeat, warmup=args.warmup,
                       modes=tuple(args.modes), row_counts=tuple(args.rows))
+    elif what == "tick":
+        from services.bench import tick as mod  # type: ignore[no-redef]
+
+        doc = mod.run(scenarios=args.scenarios, sources=args.sources, repeat=args.repeat,
+                      seed=args.seed)
+        extra = mod.summary(doc)
     elif what == "codec":
         from services.bench import codec as mod  # type: ignore[no-redef]
 
@@ -153,7 +166,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(list(sys.argv[1:] if argv is None else argv))
     if args.what == "all":
         rc = 0
-        for what in ("qp", "codec", "hop", "lockstep", "e2e"):
+        for what in ("qp", "tick", "codec", "hop", "lockstep", "e2e"):
             sub_args = _parser().parse_args([what, "--out", str(Path(args.out) / f"bench-{what}")])
             rc |= run_one(what, sub_args)
         return rc

@@ -89,3 +89,23 @@ def test_bad_argument_is_a_usage_error() -> None:
     with pytest.raises(SystemExit) as exc:
         main(["nope"])
     assert exc.value.code == 2
+
+
+def test_tick_smoke(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """One recorded lock-step flight replayed twice: the same decisions both times."""
+    out = tmp_path / "tick"
+    rc = main(["tick", "--scenarios", "forward", "--sources", "mocap", "--repeat", "2",
+               "--out", str(out)])
+    assert rc == 0
+    assert "outputs_sha256" in capsys.readouterr().out
+    doc = json.loads((out / "tick.json").read_text())
+    assert doc["bench"] == "tick"
+    assert doc["deterministic"] and len(doc["outputs_sha256"]) == 1
+    cases = {c["name"]: c for c in doc["cases"]}
+    assert set(cases) == {"mocap", "all"}
+    for case in cases.values():
+        _check_stats(case)
+    ticks = cases["all"]["ticks_per_rep"]
+    assert ticks > 500  # a 120 Hz track over the forward flight
+    assert sum(doc["statuses"].values()) == 2 * ticks
+    assert len(doc["cpu_per_tick_us"]) == 2 and all(_positive(x) for x in doc["cpu_per_tick_us"])
