@@ -167,6 +167,8 @@ def _cert_kernel(
         dn = math.sqrt(dn)
         t_sat = max(dn - a_s, 0.0) / (a_min * a_s)
         cdp = max(cd, 1e-9)
+        for ax in range(3):
+            v_end[ax] = 0.0  # set by the escape's last point; 0 (not certified) if never
         best = math.inf
         bt = 0
         bv = 0

@@ -221,6 +221,18 @@ class FilterConfig(BaseModel):
             )
         return self
 
+    @model_validator(mode="after")
+    def _horizon_reaches_the_backup(self) -> FilterConfig:
+        # The certificate judges the escape by its last point (the gap must be opening there):
+        # a horizon that ends before the escape starts would judge nothing.
+        start_s = self.dead_time_s + self.hold_s
+        if self.backup_horizon_s < start_s + 2.5 * self.backup_step_s:
+            raise ValueError(
+                f"backup_horizon_s {self.backup_horizon_s} s must reach past the dead time and "
+                f"the hold ({start_s:.4g} s) by a grid step ({2.5 * self.backup_step_s:.4g} s)"
+            )
+        return self
+
     @property
     def tick_s(self) -> float:
         """The filter's period (its deadline when track-triggered): the longest a command goes

@@ -110,3 +110,11 @@ def test_covariance_blocks_match_the_numpy_code_bit_for_bit() -> None:
         out, sigma, iso = backup._psd(cov, "t")
         assert np.array_equal(out, want[0]), cov
         assert sigma == want[1] and iso == want[2]
+
+
+def test_a_horizon_that_ends_before_the_escape_is_refused() -> None:
+    """The certificate judges the escape by its velocity at the horizon: a horizon inside the
+    dead time and hold would leave that velocity unset."""
+    with pytest.raises(ValueError, match="backup_horizon_s"):
+        FilterConfig(mode="robust", dead_time_s=2.0, hold_s=1.0, backup_horizon_s=2.5)
+    FilterConfig(mode="robust", dead_time_s=2.0, hold_s=1.0, backup_horizon_s=3.5)
