@@ -125,7 +125,6 @@ def run(
     record_s = time.perf_counter() - t0
     for fl in flights:  # warm-up (and numba's first compile, if any) outside the timing
         replay(Flight(fl.scenario, fl.source, fl.config, fl.inputs[:50]))
-    by_source: dict[str, list[np.ndarray]] = {s: [] for s in sources}
     floor_reps: list[np.ndarray] = []
     case_reps: dict[str, list[np.ndarray]] = {s: [] for s in (*sources, "all")}
     statuses: Counter[str] = Counter()
@@ -147,7 +146,6 @@ def run(
         digests.add(h.hexdigest())
         for s in sources:
             case_reps[s].append(np.concatenate(rep[s]))
-            by_source[s].append(case_reps[s][-1])
         case_reps["all"].append(np.concatenate([case_reps[s][-1] for s in sources]))
     # one floor sample set per repetition: the flights' floors of that repetition pooled
     per_rep = len(flights)

@@ -304,10 +304,10 @@ def _psd(cov: np.ndarray, what: str) -> tuple[np.ndarray, float, bool]:
     """The block with round-off negative eigenvalues clipped to 0, so √(nᵀΣn) is defined for
     every n; its largest σ; whether it is a ball (all σ equal). ValueError if it is not a
     covariance: a clearly negative direction would get no margin at all."""
+    # axis-aligned (the tracker's per-axis model): the eigenvalues are the sorted diagonal
     sym, diag, w, out = _sym_block(np.ascontiguousarray(cov, dtype=float))
     if not diag:
         w, q = np.linalg.eigh(sym)
-    # (axis-aligned, the tracker's per-axis model: the eigenvalues are the diagonal)
     lo, hi = float(w[0]), float(w[-1])
     if not (math.isfinite(lo) and math.isfinite(float(w[1])) and math.isfinite(hi)):
         raise ValueError(f"{what} covariance has non-finite eigenvalues {w}")
@@ -409,15 +409,16 @@ def _gap_to_sets(
 
 
 def _kernel_args(
-    config: FilterConfig, plan: _Plan, others: _Others, floor_z_ned_m: float | None
+    plan: _Plan, others: _Others, floor_z_ned_m: float | None
 ) -> tuple[tuple, tuple]:
     """The kernel's arguments that do not change within a tick (before and after the
-    candidates), built once per (plan, vehicles, floor): the certificate is evaluated several
-    times a tick, and building these cost more than a small evaluation itself."""
+    candidates), built once per (plan, vehicles, floor) from the plan's configuration: the
+    certificate is evaluated several times a tick, and building these cost more than a small
+    evaluation itself."""
     cached = plan._kernel_args
     if cached is not None and cached[0] is others and cached[1] == floor_z_ned_m:
         return cached[2], cached[3]
-    c = config
+    c = plan.config
     K, a, s1, s2 = _loop_modes(c)
     pre = (
         plan.taus, plan.x_hist.shape[0], plan.x_hist,
@@ -440,6 +441,13 @@ def _kernel_args(
 _NO_DETAIL = (np.empty((1, 1, 3)), np.empty((1, 1, 1)), np.empty((1, 1, 1, 3)))
 
 
+def _repeated(u: np.ndarray, n: int) -> np.ndarray:
+    """(n, 3): the command u in every row (as ``np.tile(u, (n, 1))``, without its overhead)."""
+    out = np.empty((n, 3))
+    out[:] = u
+    return out
+
+
 def backup_certificate(
     config: FilterConfig,
     plan: _Plan,
@@ -453,7 +461,7 @@ def backup_certificate(
     """Certificate value per (candidate, backup) pair; −inf where the backup is not safe for
     ever (too slow to outrun the target, or descending into the altitude floor). ``detail``:
     also the plan's positions (P, T, 3), the gaps L (P, V, T) and the sets' centres."""
-    pre, post = _kernel_args(config, plan, others, floor_z_ned_m)
+    pre, post = _kernel_args(plan, others, floor_z_ned_m)  # the plan's configuration
     P = u_cand.shape[0]
     if detail:
         T = plan.taus.shape[0]
@@ -518,10 +526,8 @@ def certificate_and_rows(
     cands = np.empty((4, 3))
     cands[:] = u0
     cands[1:] += _FD_STEP_EYE
-    backs = np.empty((4, 3))
-    backs[:] = u_backup
     cert, detail = backup_certificate(
-        config, plan, others, cands, backs, floor_z_ned_m, detail=True
+        config, plan, others, cands, _repeated(u_backup, 4), floor_z_ned_m, detail=True
     )
     assert detail is not None
     x_f, L, centres = detail

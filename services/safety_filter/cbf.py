@@ -106,6 +106,7 @@ from services.safety_filter.backup import (
     BackupCertificate,
     _Other,
     _others_for_backup,
+    _repeated,
     backup_certificate,
     backup_certificate_reference,
     certificate_and_rows,
@@ -126,6 +127,7 @@ from services.safety_filter.qp import (
     QpSolver,
     _max_violation,
     _stack,
+    _violation_of,
     closed_form_projection,
 )
 from services.safety_filter.rows import (
@@ -353,9 +355,7 @@ class SafetyFilter:
         kept = FilterStatus.FILTERED if carrying else FilterStatus.UNCHANGED
 
         def cert_all(u: np.ndarray) -> np.ndarray:
-            cands = np.empty_like(ub)
-            cands[:] = u
-            cert, _ = backup_certificate(c, plan, others, cands, ub, floor_z)
+            cert, _ = backup_certificate(c, plan, others, _repeated(u, ub.shape[0]), ub, floor_z)
             return cert.value_m
 
         def done(
@@ -406,16 +406,7 @@ class SafetyFilter:
                 return done(x, j, FilterStatus.FILTERED, v_x, rows_x)
             return None
 
-        # the fixed rows stacked once (the same G, h as _max_violation(fixed, u) stacks)
-        G_fixed, h_fixed = _stack(fixed)
-        G_planes, h_planes = _stack(planes) if planes else (None, None)
-
-        def fixed_violation(u: np.ndarray) -> float:
-            return float(np.max(G_fixed @ u - h_fixed)) if fixed else 0.0
-
-        def planes_violation(u: np.ndarray) -> float:
-            return float(np.max(G_planes @ u - h_planes)) if planes else 0.0
-
+        fixed_violation, planes_violation = _violation_of(fixed), _violation_of(planes)
         fixed_ok = fixed_violation(u_ref) <= _UNCHANGED_TOL
         if self._last_escape is not None:
             v0, rows0 = certificate_and_rows(c, plan, others, u_ref, ub[0], floor_z)

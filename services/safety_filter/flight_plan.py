@@ -74,11 +74,9 @@ def _escapes(
     geo = _geometry_directions(n_ned)
     head = geo if first is None else np.vstack([first[None], geo])
     u_head = head * _max_speed_along(config, head)[:, None]
-    fixed = _fixed_directions()
-    if first is None:
-        return np.vstack([fixed, geo]), np.vstack([_fixed_escapes(config), u_head])
-    dirs = np.vstack([first[None], fixed, geo])
-    ub = np.vstack([u_head[:1], _fixed_escapes(config), u_head[1:]])
+    k = 0 if first is None else 1  # `first` goes before the fixed directions, geo after
+    dirs = np.vstack([head[:k], _fixed_directions(), head[k:]])
+    ub = np.vstack([u_head[:k], _fixed_escapes(config), u_head[k:]])
     return dirs, ub
 
 
@@ -106,7 +104,7 @@ def _max_speed_kernel(e, shape, vxy, vdn, vup, cap):  # pragma: no cover - compi
     out = np.empty(e.shape[0])
     for i in range(e.shape[0]):
         exy = np.hypot(e[i, 0], e[i, 1])
-        if shape == 1:
+        if shape == _SHAPE_BOX:
             m = max(abs(e[i, 0]), abs(e[i, 1]))
             w_xy = vxy / m if m > 1e-9 else math.inf
         else:

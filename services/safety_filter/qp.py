@@ -4,7 +4,7 @@ fixed), the snap onto the active set, and the minimum-norm safe point (limits dr
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import piqp
@@ -33,11 +33,17 @@ def _stack(rows: Sequence[ConstraintRow]) -> tuple[np.ndarray, np.ndarray]:
     return G, h
 
 
-def _max_violation(rows: Sequence[ConstraintRow], u: np.ndarray) -> float:
+def _violation_of(rows: Sequence[ConstraintRow]) -> Callable[[np.ndarray], float]:
+    """u ↦ max(a·u − b) over ``rows`` (0 for none), with the rows stacked once: for rows
+    checked against several commands in a tick."""
     if not rows:
-        return 0.0
+        return lambda u: 0.0
     G, h = _stack(rows)
-    return float(np.max(G @ u - h))
+    return lambda u: float(np.max(G @ u - h))
+
+
+def _max_violation(rows: Sequence[ConstraintRow], u: np.ndarray) -> float:
+    return _violation_of(rows)(u)
 
 
 def _polish(G: np.ndarray, h: np.ndarray, u_des: np.ndarray, x: np.ndarray) -> np.ndarray:

@@ -12,6 +12,7 @@ import numpy as np
 
 from services.safety_filter.backup import (
     _others_for_backup,
+    _repeated,
     backup_certificate,
     certificate_and_rows,
 )
@@ -22,7 +23,7 @@ from services.safety_filter.filter_types import (
     FilterInputs,
     _vec3,
 )
-from services.safety_filter.flight_plan import _directions, _max_speed_along, _Plan
+from services.safety_filter.flight_plan import _escapes, _Plan
 
 
 def _barrier_row(
@@ -201,10 +202,9 @@ def _backup_rows_detail(
     n = _COINCIDENT_N_NED.copy() if coincident else r / lam
     floor_z = floor_z_ned_m(config, pf)
     plan = _Plan(config, pf, vf, history)
-    dirs = _directions(n)
-    ub = dirs * _max_speed_along(config, dirs)[:, None]
+    _, ub = _escapes(config, n)
     cert, _ = backup_certificate(
-        config, plan, others, np.tile(u_des, (ub.shape[0], 1)), ub, floor_z
+        config, plan, others, _repeated(u_des, ub.shape[0]), ub, floor_z
     )
     v = cert.value_m
     if not np.any(np.isfinite(v)):
