@@ -46,6 +46,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "services.evaluation.consistency:main",
         "NEES of the tracker's covariance against the truth, per source",
     ),
+    "standoff": (
+        "services.evaluation.standoff_floor:main",
+        "the robust filter's stand-off floor at rest, and what each assumption costs",
+    ),
     "keys": ("services.tools_cli:keys_main", "make a command-signing key for a deployment"),
     "fault": ("services.run.faults:fault_main", "inject a fault into a running stack"),
     "bench": ("services.bench.cli:main", "benchmarks: qp, codec, hop, e2e, scale, lockstep"),

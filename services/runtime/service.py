@@ -10,6 +10,8 @@ Rules this module enforces (docs/architecture.md "Zenoh in practice"):
 - Each service sets a short transport lease so a frozen (SIGSTOPped) service is dropped, and
   its liveliness token with it, within about 2 s; as the router's client it redials afterwards.
 - SIGTERM and SIGINT set one stop event; loops wait on it, so shutdown takes well under 1 s.
+  A shutdown still running after ``STOP_STACK_DUMP_S`` prints every thread's stack to stderr
+  (the service's log) before the launcher's SIGKILL, so a hang names itself.
 
 The mailboxes, inboxes and typed publishers are in ``channels.py``, the zenoh config in
 ``zenoh_config.py`` (both re-exported here).
@@ -18,6 +20,7 @@ The mailboxes, inboxes and typed publishers are in ``channels.py``, the zenoh co
 from __future__ import annotations
 
 import collections
+import faulthandler
 import logging
 import os
 import signal
@@ -47,6 +50,9 @@ from services.runtime.config import RuntimeSettings
 from services.runtime.faults import FaultState
 from services.runtime.logs import RateLimitedLog, setup_logging
 from services.runtime.zenoh_config import build_zenoh_config, open_session
+
+# Below the launcher's (and compose's) 3 s stop grace period: the stacks are out before SIGKILL.
+STOP_STACK_DUMP_S = 2.0
 
 # Imported from here by many callers: the channels and the zenoh config live next door.
 __all__ = [
@@ -175,8 +181,12 @@ class ServiceRuntime:
         self._declared.clear()
         self.faults.close()
         if self._session is not None:
-            self._session.close()
+            try:
+                self._session.close()
+            except Exception as exc:  # the process is exiting: the router drops us on lease
+                self.log.warning("closing the zenoh session failed: %r", exc)
             self._session = None
+        faulthandler.cancel_dump_traceback_later()  # closed in time: nothing to show
         self.log.info("stopped")
 
     def raise_priority(self, nice_delta: int = -10) -> None:
@@ -201,6 +211,7 @@ class ServiceRuntime:
 
     def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
         self.log.info("signal %s: stopping", signal.Signals(signum).name)
+        faulthandler.dump_traceback_later(STOP_STACK_DUMP_S, exit=False)
         self.stop_event.set()
 
     @property

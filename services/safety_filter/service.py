@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -136,6 +137,7 @@ def main(argv: Sequence[str]) -> int:
         # The autopilot's own limits, as the bridge read them back: the filter plans with them.
         params_box = rt.mailbox(topics.autopilot_params(cfg.follower))
         params_seen: AutopilotParams | None = None
+        limits_logged: tuple[Any, ...] | None = None
         out = rt.publisher(topics.safe_command(cfg.follower), signed=True)
         solve_us = LatencyStats()
         # Every status says which parameters the filter is using (runs record these).
@@ -156,10 +158,13 @@ def main(argv: Sequence[str]) -> int:
                 params_seen = params
                 refused = node.follow_autopilot(params.values)
                 rt.status_fields["filter_parameters"] = node.parameters()
-                rt.log.info("limits from the autopilot: xy %.2f up %.2f down %.2f m/s%s",
-                            node.config.v_xy_max_mps, node.config.v_z_up_max_mps,
-                            node.config.v_z_dn_max_mps,
-                            f"; kept configured: {refused}" if refused else "")
+                # The bridge re-reads them every second; say so once, and again on a change.
+                limits = (node.config.v_xy_max_mps, node.config.v_z_up_max_mps,
+                          node.config.v_z_dn_max_mps, sorted(refused.items()))
+                if limits != limits_logged:
+                    limits_logged = limits
+                    rt.log.info("limits from the autopilot: xy %.2f up %.2f down %.2f m/s%s",
+                                *limits[:3], f"; kept configured: {refused}" if refused else "")
             try:
                 nominal = choose_nominal(desired_box.get(), takeoff_box.get(), now,
                                          cfg.filter.desired_deadline_s)

@@ -29,13 +29,29 @@ SETPOINT_GAP_LIMIT_MS = 250
 SAFE_COMMAND_GAP_LIMIT_MS = 300
 
 
+def _why_not_zero(out: Path, codes: dict[str, int | None]) -> str:
+    """The launcher's events and the log tail of each service that stopped badly (None: it
+    ignored SIGTERM and was killed), for the failure message."""
+    parts = []
+    log = out / "services.log"
+    if log.exists():
+        parts += [line for line in log.read_text().splitlines() if line.startswith("launcher")]
+    for name, code in codes.items():
+        if code != 0:
+            own = out / "logs" / f"{name}.log"
+            tail = own.read_text().splitlines()[-40:] if own.exists() else ["(no log)"]
+            parts += [f"--- {name} exited {code}; its log ends:", *tail]
+    return "\n".join(parts)
+
+
 def check_run(out: Path, metrics: dict) -> None:
     for name in REPORT_FILES:
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     for field in METRIC_FIELDS:
         assert field in metrics, field
     assert metrics["run"]["error"] is None
-    assert all(code == 0 for code in metrics["run"]["exit_codes"].values()), metrics["run"]
+    codes = metrics["run"]["exit_codes"]
+    assert all(code == 0 for code in codes.values()), f"exit codes {codes}\n{_why_not_zero(out, codes)}"
     cmds = metrics["commands"]
     assert cmds["published"] > 100
     assert cmds["barrier_rows_checked"] > 0.9 * cmds["by_status"].get("unchanged", 0)
