@@ -35,5 +35,6 @@ rc=0
 echo "== pytest: fast and montecarlo tiers, in parallel (pytest-xdist)" >&2
 python -m pytest -m "fast or montecarlo" -n auto || rc=$?
 echo "== pytest: integration, e2e, faults, px4, multihost, containers tiers" >&2
-python -m pytest -m "not fast and not montecarlo" || rc=$?
+# --durations: where the wall time of this tier goes, printed at the end of every run.
+python -m pytest -m "not fast and not montecarlo" --durations=25 || rc=$?
 exit "$rc"
