@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping, Sequence
-from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -26,7 +25,6 @@ from schemas import (
     VelocityCommand,
 )
 from schemas.keys import check_chunk
-from schemas.models import AutopilotParams
 from services.runtime import RuntimeSettings, ServiceRuntime, load_config
 from services.runtime.args import runtime_overrides, service_parser
 from services.runtime.channels import Mailbox
@@ -136,8 +134,7 @@ def main(argv: Sequence[str]) -> int:
         takeoff_box = rt.mailbox(topics.takeoff_request(cfg.follower), authenticated=True)
         # The autopilot's own limits, as the bridge read them back: the filter plans with them.
         params_box = rt.mailbox(topics.autopilot_params(cfg.follower))
-        params_seen: AutopilotParams | None = None
-        limits_logged: tuple[Any, ...] | None = None
+        params_seen: Mapping[str, float] | None = None
         out = rt.publisher(topics.safe_command(cfg.follower), signed=True)
         solve_us = LatencyStats()
         # Every status says which parameters the filter is using (runs record these).
@@ -154,17 +151,15 @@ def main(argv: Sequence[str]) -> int:
                 wait_for_nominal(track_box.get(), desired_box, cfg.desired_wait_s)
             now = time.time()
             params = params_box.get()
-            if params is not None and params is not params_seen:
-                params_seen = params
+            # The bridge re-reads them every second: plan with (and log) new values only.
+            if params is not None and params.values != params_seen:
+                params_seen = params.values
                 refused = node.follow_autopilot(params.values)
                 rt.status_fields["filter_parameters"] = node.parameters()
-                # The bridge re-reads them every second; say so once, and again on a change.
-                limits = (node.config.v_xy_max_mps, node.config.v_z_up_max_mps,
-                          node.config.v_z_dn_max_mps, sorted(refused.items()))
-                if limits != limits_logged:
-                    limits_logged = limits
-                    rt.log.info("limits from the autopilot: xy %.2f up %.2f down %.2f m/s%s",
-                                *limits[:3], f"; kept configured: {refused}" if refused else "")
+                rt.log.info("limits from the autopilot: xy %.2f up %.2f down %.2f m/s%s",
+                            node.config.v_xy_max_mps, node.config.v_z_up_max_mps,
+                            node.config.v_z_dn_max_mps,
+                            f"; kept configured: {refused}" if refused else "")
             try:
                 nominal = choose_nominal(desired_box.get(), takeoff_box.get(), now,
                                          cfg.filter.desired_deadline_s)
