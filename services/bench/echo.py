@@ -9,7 +9,6 @@ exits on stdin EOF (the parent closing the pipe) or SIGTERM, closing its session
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import threading
 from collections.abc import Sequence
@@ -17,6 +16,7 @@ from collections.abc import Sequence
 import zenoh
 
 from schemas import PayloadError, TrackState, decode, encode, encoding_for
+from services.runtime.signals import install_stop_signals
 from services.runtime.zenoh_config import build_zenoh_config, loopback_peer
 
 
@@ -26,7 +26,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--base", required=True)
     args = p.parse_args(argv)
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    install_stop_signals(stop)
     settings = loopback_peer(args.connect)
     enc = encoding_for(TrackState)
     with zenoh.open(build_zenoh_config(settings)) as session:

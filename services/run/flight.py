@@ -18,7 +18,6 @@ watches in ``live.py``, the landing in ``landing.py``, the metrics and report in
 from __future__ import annotations
 
 import argparse
-import signal
 import socket
 import sys
 import threading
@@ -47,6 +46,7 @@ from services.run.recorder import McapRecorder
 from services.run.scoring import analyse
 from services.runtime.args import _Parser
 from services.runtime.auth import CommandSigner, load_key, write_key
+from services.runtime.signals import SignalWatcher, stop_on_signals
 from services.runtime.zenoh_config import build_zenoh_config, loopback_peer
 from services.view.core import ViewConfig
 
@@ -117,10 +117,8 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
     stop = threading.Event()
     abort = threading.Event()  # a second signal: stop waiting for the landing too
 
-    def on_signal(*_: object) -> None:
-        (abort if stop.is_set() else stop).set()
-
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    signals = SignalWatcher(lambda _sig: (abort if stop.is_set() else stop).set())
+    signals.__enter__()
     # The run's own session (recorder, live view, faults) is a peer: it opens before the router
     # is up and waits for it; the services are the router's clients, so it reaches them there.
     session = zenoh.open(build_zenoh_config(loopback_peer(f"tcp/127.0.0.1:{zenoh_port}")))
@@ -232,8 +230,7 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
         facts["launcher_events"] = launcher.events
         session.close()
         log_file.close()
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+        signals.__exit__(None, None, None)
     facts["wall_s"] = time.monotonic() - t_start
     return facts
 
@@ -286,13 +283,12 @@ def up_main(argv: Sequence[str]) -> int:
         specs, zenoh_endpoint=f"tcp/127.0.0.1:{args.zenoh_port}", prefix=args.prefix, only=only
     )
     stop = threading.Event()
-    for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, lambda *_: stop.set())
-    try:
-        launcher.start()
-        launcher.event("all services alive; Ctrl-C stops them")
-        stop.wait()
-    finally:
-        codes = launcher.stop()
-        launcher.event(f"stopped: {codes}")
+    with stop_on_signals(stop):
+        try:
+            launcher.start()
+            launcher.event("all services alive; Ctrl-C stops them")
+            stop.wait()
+        finally:
+            codes = launcher.stop()
+            launcher.event(f"stopped: {codes}")
     return 0

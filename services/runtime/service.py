@@ -10,6 +10,8 @@ Rules this module enforces (docs/architecture.md "Zenoh in practice"):
 - Each service sets a short transport lease so a frozen (SIGSTOPped) service is dropped, and
   its liveliness token with it, within about 2 s; as the router's client it redials afterwards.
 - SIGTERM and SIGINT set one stop event; loops wait on it, so shutdown takes well under 1 s.
+  The handler itself only writes to a pipe (``signals.py``: setting the event from the handler
+  can deadlock the main thread waiting on it).
   A shutdown still running after ``STOP_STACK_DUMP_S`` prints every thread's stack to stderr
   (the service's log) before the launcher's SIGKILL, so a hang names itself.
 
@@ -28,7 +30,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from types import FrameType, TracebackType
+from types import TracebackType
 from typing import Any, TypeVar, overload
 
 import zenoh
@@ -49,6 +51,7 @@ from services.runtime.channels import (
 from services.runtime.config import RuntimeSettings
 from services.runtime.faults import FaultState
 from services.runtime.logs import RateLimitedLog, setup_logging
+from services.runtime.signals import SignalWatcher
 from services.runtime.zenoh_config import build_zenoh_config, open_session
 
 # Below the launcher's (and compose's) 3 s stop grace period: the stacks are out before SIGKILL.
@@ -107,6 +110,7 @@ class ServiceRuntime:
         self._counter_lock = threading.Lock()
         self._declared: list[Any] = []
         self._install_signals = install_signals
+        self._signals: SignalWatcher | None = None
         self._started_mono_s = time.monotonic()
         self._status_seq = 0
         self._status_thread: threading.Thread | None = None
@@ -131,10 +135,10 @@ class ServiceRuntime:
 
     def __enter__(self) -> ServiceRuntime:
         if self._install_signals and threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGTERM, self._on_signal)
-            signal.signal(signal.SIGINT, self._on_signal)
-        self._session = open_session(self.settings.zenoh)
+            self._signals = SignalWatcher(self._on_signal, name=f"{self.service}-signals")
+            self._signals.__enter__()
         try:
+            self._session = open_session(self.settings.zenoh)
             token = self._session.liveliness().declare_token(
                 self.keys.alive(self.service, self.instance)
             )
@@ -187,6 +191,9 @@ class ServiceRuntime:
                 self.log.warning("closing the zenoh session failed: %r", exc)
             self._session = None
         faulthandler.cancel_dump_traceback_later()  # closed in time: nothing to show
+        if self._signals is not None:
+            self._signals.__exit__(None, None, None)
+            self._signals = None
         self.log.info("stopped")
 
     def raise_priority(self, nice_delta: int = -10) -> None:
@@ -209,8 +216,9 @@ class ServiceRuntime:
             "FAULT %s on %s for %.1f s", command.kind, command.key_expr, command.duration_s
         )
 
-    def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
-        self.log.info("signal %s: stopping", signal.Signals(signum).name)
+    def _on_signal(self, sig: signal.Signals) -> None:
+        """On the SignalWatcher's thread, never in the handler itself (see signals.py)."""
+        self.log.info("signal %s: stopping", sig.name)
         faulthandler.dump_traceback_later(STOP_STACK_DUMP_S, exit=False)
         self.stop_event.set()
 

@@ -21,9 +21,9 @@ import socket
 import sys
 import threading
 import time
-from types import FrameType
 
 from services.mavlink_common import mavlink2
+from services.runtime.signals import SignalWatcher
 from services.sim.autopilot import (
     AutopilotConfig,
     OffboardLossAction,
@@ -190,38 +190,37 @@ def main(argv: list[str] | None = None) -> int:
     )
     stop = threading.Event()
 
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        log.info("signal %d: stopping", signum)
+    def on_signal(sig: signal.Signals) -> None:
+        log.info("signal %s: stopping", sig.name)
         stop.set()
 
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-    try:
-        endpoint.start()
-    except OSError as e:
-        log.error("cannot bind %s:%d: %s", args.local_host, args.local_port, e)
-        return 2
-    try:
-        while not stop.wait(5.0):
-            st = endpoint.stats()
-            log.debug(
-                "ticks=%d dropped=%d max_late=%.4fs tx=%d rx=%d",
-                st.ticks,
-                st.ticks_dropped,
-                st.max_tick_lateness_s,
-                st.tx_messages,
-                st.rx_datagrams,
-            )
-    finally:
-        endpoint.stop(timeout_s=0.8)
-    st = endpoint.stats()
-    log.info(
-        "stopped: ticks=%d dropped=%d tx=%d rx=%d",
-        st.ticks,
-        st.ticks_dropped,
-        st.tx_messages,
-        st.rx_datagrams,
-    )
+    with SignalWatcher(on_signal):
+        try:
+            endpoint.start()
+        except OSError as e:
+            log.error("cannot bind %s:%d: %s", args.local_host, args.local_port, e)
+            return 2
+        try:
+            while not stop.wait(5.0):
+                st = endpoint.stats()
+                log.debug(
+                    "ticks=%d dropped=%d max_late=%.4fs tx=%d rx=%d",
+                    st.ticks,
+                    st.ticks_dropped,
+                    st.max_tick_lateness_s,
+                    st.tx_messages,
+                    st.rx_datagrams,
+                )
+        finally:
+            endpoint.stop(timeout_s=0.8)
+        st = endpoint.stats()
+        log.info(
+            "stopped: ticks=%d dropped=%d tx=%d rx=%d",
+            st.ticks,
+            st.ticks_dropped,
+            st.tx_messages,
+            st.rx_datagrams,
+        )
     return 0
 
 

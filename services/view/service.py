@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import signal
 import sys
 import threading
 from collections import Counter
@@ -27,6 +26,7 @@ from services.runtime import RuntimeSettings, load_config
 from services.runtime.args import runtime_overrides, service_parser
 from services.runtime.logs import RateLimitedLog, setup_logging
 from services.runtime.service import build_zenoh_config
+from services.runtime.signals import install_stop_signals
 from services.view.core import ViewConfig, ViewCore
 from services.view.messages import ViewOutput, ViewTopic, json_schema
 
@@ -112,8 +112,7 @@ def main(argv: Sequence[str]) -> int:
     setup_logging("view", config.runtime.instance or "view", config.runtime.log_level,
                   config.runtime.log_format)
     stop = threading.Event()
-    for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, lambda *_: stop.set())
+    install_stop_signals(stop)
     context = foxglove.Context()
     try:
         ws = foxglove.start_server(name="safefollow", host=config.server.host,

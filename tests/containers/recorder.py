@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import threading
 import time
@@ -36,6 +35,7 @@ from services.run.scoring import analyse
 from services.runtime import RuntimeSettings, load_config
 from services.runtime.auth import CommandSigner, load_key
 from services.runtime.service import build_zenoh_config
+from services.runtime.signals import install_stop_signals
 
 
 class _Cfg(BaseModel):
@@ -76,8 +76,7 @@ def fly(args: argparse.Namespace, out: Path, settings: RuntimeSettings) -> dict[
     view = LiveView()
     facts: dict[str, Any] = {"ports": {"zenoh": list(settings.zenoh.connect)}}
     stop = threading.Event()
-    for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, lambda *_: stop.set())
+    install_stop_signals(stop)
     t_start = time.monotonic()
     log(f"connecting to {list(settings.zenoh.connect)} (prefix {settings.prefix!r})")
     session = zenoh.open(build_zenoh_config(settings.zenoh))

@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import queue
-import signal
 import sys
 import threading
 import time
@@ -27,6 +26,7 @@ from schemas.codec import PayloadError, decode
 from schemas.keys import Keys
 from services.runtime.config import ZenohSettings
 from services.runtime.service import build_zenoh_config
+from services.runtime.signals import install_stop_signals
 
 
 def main(argv: list[str]) -> int:
@@ -39,8 +39,7 @@ def main(argv: list[str]) -> int:
     keys = Keys(args.prefix)
     lines: queue.SimpleQueue[dict[str, Any] | None] = queue.SimpleQueue()
     stop = threading.Event()
-    for s in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(s, lambda *_: stop.set())
+    install_stop_signals(stop)
     truth_count: dict[str, int] = {}
 
     def on_truth(sample: zenoh.Sample) -> None:

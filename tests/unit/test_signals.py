@@ -1,0 +1,102 @@
+"""SIGTERM must stop a process even when it lands while the main thread holds a lock.
+
+The CI failure this guards against: a service's main thread sat in ``stop_event.wait()``; the
+SIGTERM handler ran inside that call, just after ``Condition.wait`` had re-taken the event's
+lock, and called ``stop_event.set()``, which waits for that same lock: the process never
+exited. Here the lock is held on purpose when the signal is delivered, so the old handler
+deadlocks every time, not one run in a hundred.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+pytestmark = pytest.mark.fast
+
+EXIT_LIMIT_S = 10.0
+
+# The child holds stop's condition lock while SIGTERM is delivered to itself; the handler runs
+# at the next bytecode, lock still held. It must then stop within the limit, exit code 0.
+_HOLD_THE_LOCK = """
+import os, signal, threading
+stop = threading.Event()
+{install}
+with stop._cond:  # what Event.wait() holds when it re-takes its lock
+    os.kill(os.getpid(), signal.SIGTERM)
+    for _ in range(1000):  # bytecodes for the handler to run in, lock held
+        pass
+if not stop.wait(5.0):
+    raise SystemExit("the signal never set the stop event")
+print("stopped")
+"""
+
+
+def _run(install: str) -> subprocess.CompletedProcess[str]:
+    code = textwrap.dedent(_HOLD_THE_LOCK).format(install=install)
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=EXIT_LIMIT_S)
+
+
+def test_that_the_watcher_stops_a_process_whose_main_thread_holds_the_lock() -> None:
+    done = _run("from services.runtime.signals import install_stop_signals\n"
+                "install_stop_signals(stop)")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "stopped"
+
+
+def test_that_the_naive_handler_deadlocks_there_which_is_why_the_watcher_exists() -> None:
+    # The control: the handler every service used to have. If this stops deadlocking (a
+    # CPython change), the test above no longer proves anything and should be rethought.
+    with pytest.raises(subprocess.TimeoutExpired):
+        subprocess.run(
+            [sys.executable, "-c", textwrap.dedent(_HOLD_THE_LOCK).format(
+                install="signal.signal(signal.SIGTERM, lambda *_: stop.set())")],
+            capture_output=True, text=True, timeout=3.0,
+        )
+
+
+def test_that_a_service_runtime_stops_on_sigterm_with_the_lock_held() -> None:
+    # The real shell, with a real (peer, loopback-free) zenoh session, in its own process.
+    install = textwrap.dedent("""
+        from services.runtime.config import RuntimeSettings
+        from services.runtime.service import ServiceRuntime
+        settings = RuntimeSettings.model_validate(
+            {"zenoh": {"mode": "peer", "connect": [], "listen": ["tcp/127.0.0.1:0"]}})
+        rt = ServiceRuntime("signaltest", settings).__enter__()
+        stop = rt.stop_event
+    """)
+    code = textwrap.dedent(_HOLD_THE_LOCK).format(install=install) + "rt._close()\n"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=EXIT_LIMIT_S)
+    assert done.returncode == 0, done.stderr
+    assert "stopped" in done.stdout
+    assert "signal SIGTERM: stopping" in done.stderr, done.stderr
+
+
+def test_that_a_second_signal_is_a_second_call_and_exit_restores_the_handlers() -> None:
+    code = textwrap.dedent("""
+        import os, signal, threading, time
+        from services.runtime.signals import SignalWatcher
+        seen = []
+        both = threading.Event()
+        def on(sig):
+            seen.append(sig.name)
+            if len(seen) == 2:
+                both.set()
+        before = signal.getsignal(signal.SIGINT)
+        with SignalWatcher(on):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
+            os.kill(os.getpid(), signal.SIGTERM)
+            assert both.wait(5.0), seen
+        assert signal.getsignal(signal.SIGINT) is before
+        print(",".join(seen))
+    """)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=EXIT_LIMIT_S)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "SIGINT,SIGTERM"
