@@ -67,6 +67,11 @@ TARGETS = {
     "mavlink-bridge": [(KEYS.cmd_safe("follower"), "safe"), (KEYS.operator("follower"), "operator")],
     "localisation-mocap": [(KEYS.truth("target"), "truth")],
 }
+# What each service must still accept after the flood: a topic no other service publishes on
+# in this test, so that only the probe can move its ok count (the bridge's cmd_safe gets the
+# filter's own commands at 50 Hz: it would pass without the probe).
+PROBES = {service: targets[0] for service, targets in TARGETS.items()}
+PROBES["mavlink-bridge"] = TARGETS["mavlink-bridge"][1]
 
 
 def mutate(rng: random.Random, good: bytes) -> bytes:
@@ -108,20 +113,26 @@ def _rx(counters: dict[str, int]) -> int:
                if k.startswith("rx.") and k.rsplit(".", 1)[-1] in ("ok", "rejected"))
 
 
+def _rejected(counters: dict[str, int]) -> int:
+    return sum(v for k, v in counters.items() if k.startswith("rx.") and k.endswith(".rejected"))
+
+
 def _settled_counters(statuses: Collector, service: str, limit_s: float = 90.0) -> dict[str, int]:
     """A service's counters once its backlog is worked through: two status reports (1 s
-    apart) with the same received count. A loaded machine can take tens of seconds."""
+    apart) with the same rejected count. Only the flood is rejected: the services' own traffic
+    (the filter's safe command to the bridge, 50 Hz) keeps the ok counts moving, and waiting
+    for those to stop took the limit each time (3 min of the test). A loaded machine can take
+    tens of seconds to work through a backlog."""
     deadline = time.monotonic() + limit_s
     last = -1
     while time.monotonic() < deadline:
         st = _latest(statuses, service)
-        n = _rx(st.counters) if st else -1
+        n = _rejected(st.counters) if st else -1
         if n == last and n > 0:
             return st.counters  # type: ignore[union-attr]
         last = n
         time.sleep(1.1)
-    st = _latest(statuses, service)
-    return st.counters if st else {}
+    raise AssertionError(f"{service} still rejecting the flood {limit_s:.0f} s after it ended")
 
 
 # How far the flood may run ahead of what a service has counted. A BLOCK put that cannot be
@@ -211,8 +222,7 @@ def test_that_every_subscriber_survives_100k_random_and_mutated_payloads(
         # ... and that it still works afterwards: valid, fresh messages to each service are
         # decoded and accepted (its ok counter moves), and the adapter's next pose is the newest
         # truth, not anything left over from the flood.
-        for service, targets in TARGETS.items():
-            key, sample = targets[0]
+        for service, (key, sample) in PROBES.items():
             before = _ok(_settled_counters(statuses, service), SAMPLES[sample])
 
             def accepted(key: str = key, sample: str = sample, service: str = service,
