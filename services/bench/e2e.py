@@ -83,6 +83,46 @@ _PIPELINE_CONFIG = {
 }
 
 
+# Where a sample's time goes on its way to the autopilot, per command, from the recording.
+STAGES = (
+    "sensor latency (the model)",  # pose stamp -> the adapter sends it
+    "pose sent -> track stamped (hop, tracker)",
+    "track stamped -> filter step starts (hop, nominal wait)",
+    "filter step (solve_time_us)",
+)
+
+
+def stage_breakdown(path: Path) -> dict[str, dict[str, float]]:
+    """p50/p99 (ms) of each of STAGES over the run's commands, each traced back through its
+    track (``track_seq``) to the pose it rests on (``newest_measurement_stamp``)."""
+    from schemas import PoseEstimate, SafeCommand, TrackState
+    from services.run.recorder import read_recording
+
+    poses: dict[float, PoseEstimate] = {}
+    tracks: dict[int, TrackState] = {}
+    samples: list[tuple[float, ...]] = []
+    for rec in read_recording(path):
+        m = rec.message
+        if isinstance(m, PoseEstimate) and m.sent_at is not None:
+            poses[round(m.stamp, 6)] = m
+        elif isinstance(m, TrackState):
+            tracks[m.seq] = m
+        elif isinstance(m, SafeCommand) and m.track_seq is not None:
+            track = tracks.get(m.track_seq)
+            pose = poses.get(round(track.newest_measurement_stamp, 6)) if track else None
+            if track is None or pose is None or pose.sent_at is None:
+                continue
+            samples.append((pose.sent_at - pose.stamp, track.stamp - pose.sent_at,
+                            m.stamp - track.stamp, m.solve_time_us * 1e-6))
+    if not samples:
+        return {}
+    import numpy as np
+
+    a = np.asarray(samples) * 1e3
+    return {name: {"p50": float(np.percentile(a[:, i], 50)),
+                   "p99": float(np.percentile(a[:, i], 99))} for i, name in enumerate(STAGES)}
+
+
 def _statuses(path: Path) -> dict[str, dict[str, int]]:
     from schemas import ServiceStatus
     from services.run.recorder import read_recording
@@ -134,6 +174,14 @@ def run(*, rates: list[float], out_dir: Path, hop_json: Path, timeout_s: float,
             entry["error"] = tail
         st = _statuses(run_dir / "recording.mcap")
         entry["counters"] = st
+        try:
+            entry["stages_ms"] = stage_breakdown(run_dir / "recording.mcap")
+        except Exception as exc:  # a broken recording: the figures above still stand
+            entry["stages_ms"] = {"_error": {f"{type(exc).__name__}: {exc}"[:200]: 0.0}}
+        hold = st.get("mavlink-bridge", {})
+        if "cmd_hold_p50_us" in hold:
+            entry["stages_ms"]["bridge: command in -> setpoint out"] = {
+                "p50": hold["cmd_hold_p50_us"] / 1e3, "p99": hold["cmd_hold_p99_us"] / 1e3}
         flt = st.get("safety-filter", {})
         entry["filter_ticks_missed"] = int(flt.get("ticks.missed", 0)) if st else None
         entry["tracker_ticks_missed"] = int(st.get("tracker", {}).get("ticks.missed", 0))
@@ -196,8 +244,20 @@ def _plot(doc: dict[str, Any], out_dir: Path) -> None:
 
 def summary(doc: dict[str, Any]) -> str:
     h = doc["hop_one_way_us"]
-    return (f"hop one-way p50 {h['p50']:.0f} µs ({h['source']}); highest filter rate with no "
-            f"missed filter tick: {doc['highest_rate_no_missed_tick']}")
+    lines = [f"hop one-way p50 {h['p50']:.0f} µs ({h['source']}); highest filter rate with no "
+             f"missed filter tick: {doc['highest_rate_no_missed_tick']}"]
+    for r in doc["cases"]:
+        stages = {k: v for k, v in (r.get("stages_ms") or {}).items() if not k.startswith("_")}
+        e2e_p50 = (r.get("e2e_latency_ms") or {}).get("p50")
+        if not stages or e2e_p50 is None:
+            continue
+        lines.append(f"\nwhere the time goes, {r['rate_hz']:g} Hz {r['tracker_trigger']} "
+                     "(p50 / p99 ms, per command):")
+        lines += [f"  {name:<58} {v['p50']:6.2f} / {v['p99']:6.2f}" for name, v in stages.items()]
+        rest = e2e_p50 - sum(v["p50"] for v in stages.values())
+        lines.append(f"  {'rest: filter publish, sign, hop, verify (e2e p50 - the p50s)':<58} "
+                     f"{rest:6.2f}")
+    return "\n".join(lines)
 
 
 def table_rows(doc: dict[str, Any]) -> tuple[list[str], list[list[Any]]]:

@@ -61,6 +61,10 @@ class MavlinkBridge:
         )
         self._boot_clock = BootClock()
         self.latency = LatencyStats()
+        # Arrival of a command -> its setpoint sent (the bridge's own share of e2e), once per
+        # command: repeats of the last one at the keep-alive rate are not new latency.
+        self.cmd_hold = LatencyStats()
+        self._held_stamp_s = -math.inf
         self._max_gap_s = 0.0
         self._last_setpoint_mono: float | None = None
         self.telemetry = Telemetry(rt, cfg.follower, self._boot_clock, self.view, self._view_lock)
@@ -211,6 +215,10 @@ class MavlinkBridge:
             if out.forwarded is not None:
                 input_age_s = sent_unix - out.forwarded.input_stamp_s
                 self.latency.add(input_age_s)
+                if cmd_msg is not None and out.forwarded.stamp_s == cmd_msg.stamp \
+                        and cmd_msg.stamp > self._held_stamp_s:
+                    self._held_stamp_s = cmd_msg.stamp
+                    self.cmd_hold.add(time.monotonic() - arrival)
                 if input_age_s > self.cfg.bridge.input_deadline_s:  # checks the gate: must be 0
                     self.rt.count("forwarded_stale_input")
         state = {
@@ -233,6 +241,7 @@ class MavlinkBridge:
         gauges.update(
             {f"e2e_latency_{name}_us": v for name, v in self.latency.summary_us().items()}
         )
+        gauges.update({f"cmd_hold_{name}_us": v for name, v in self.cmd_hold.summary_us().items()})
         gauges["setpoint_max_gap_ms"] = int(self._max_gap_s * 1000)
         gauges.update(self._boot_clock.status())
         gauges.update(self.param_io.params_gauges())

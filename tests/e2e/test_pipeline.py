@@ -89,6 +89,26 @@ def test_that_the_full_flight_lands_at_the_end(landed_run: tuple[Path, dict]) ->
     assert metrics["run"]["landed"] is True
 
 
+def test_that_the_latency_breakdown_traces_every_stage_of_a_real_run(
+    landed_run: tuple[Path, dict],
+) -> None:
+    # bench e2e's "where the time goes": each command traced back through its track to its pose
+    from services.bench.e2e import STAGES, _statuses, stage_breakdown
+    from services.localisation.sensing import default_config
+
+    out, metrics = landed_run
+    stages = stage_breakdown(out / "recording.mcap")
+    assert list(stages) == list(STAGES), stages
+    assert all(0.0 <= v["p50"] <= v["p99"] for v in stages.values()), stages
+    # the adapter's latency model (mocap: 5 ms mean) is what the first stage must find
+    model_ms = default_config("mocap").latency_mean_s * 1e3
+    assert abs(stages[STAGES[0]]["p50"] - model_ms) < 0.5 * model_ms, stages
+    # the stages are parts of the bridge's end-to-end figure, not more than it
+    assert sum(v["p50"] for v in stages.values()) < metrics["e2e_latency_ms"]["p50"], stages
+    bridge = _statuses(out / "recording.mcap")["mavlink-bridge"]
+    assert 0 < bridge["cmd_hold_p50_us"] <= bridge["cmd_hold_p99_us"], bridge
+
+
 def test_that_the_html_report_renders_with_every_image_in_a_real_browser(
     landed_run: tuple[Path, dict],
 ) -> None:
