@@ -94,33 +94,40 @@ STAGES = (
 
 def stage_breakdown(path: Path) -> dict[str, dict[str, float]]:
     """p50/p99 (ms) of each of STAGES over the run's commands, each traced back through its
-    track (``track_seq``) to the pose it rests on (``newest_measurement_stamp``)."""
+    track (``track_seq``) to the target's pose it rests on (``newest_measurement_stamp``: the
+    tracker copies the pose's stamp, so the float matches exactly), and ``matched``: how many
+    of the commands could be traced (one before its track's recording cannot)."""
     from schemas import PoseEstimate, SafeCommand, TrackState
     from services.run.recorder import read_recording
 
-    poses: dict[float, PoseEstimate] = {}
+    poses: dict[tuple[str, str, float], PoseEstimate] = {}
     tracks: dict[int, TrackState] = {}
     samples: list[tuple[float, ...]] = []
+    commands = 0
     for rec in read_recording(path):
         m = rec.message
         if isinstance(m, PoseEstimate) and m.sent_at is not None:
-            poses[round(m.stamp, 6)] = m
+            poses[(m.vehicle, m.source, m.stamp)] = m
         elif isinstance(m, TrackState):
             tracks[m.seq] = m
         elif isinstance(m, SafeCommand) and m.track_seq is not None:
+            commands += 1
             track = tracks.get(m.track_seq)
-            pose = poses.get(round(track.newest_measurement_stamp, 6)) if track else None
+            pose = (poses.get((track.target, track.source, track.newest_measurement_stamp))
+                    if track else None)
             if track is None or pose is None or pose.sent_at is None:
                 continue
             samples.append((pose.sent_at - pose.stamp, track.stamp - pose.sent_at,
                             m.stamp - track.stamp, m.solve_time_us * 1e-6))
     if not samples:
-        return {}
+        return {"matched": {"commands": float(commands), "traced": 0.0}}
     import numpy as np
 
     a = np.asarray(samples) * 1e3
-    return {name: {"p50": float(np.percentile(a[:, i], 50)),
-                   "p99": float(np.percentile(a[:, i], 99))} for i, name in enumerate(STAGES)}
+    out = {name: {"p50": float(np.percentile(a[:, i], 50)),
+                  "p99": float(np.percentile(a[:, i], 99))} for i, name in enumerate(STAGES)}
+    out["matched"] = {"commands": float(commands), "traced": float(len(samples))}
+    return out
 
 
 def _statuses(path: Path) -> dict[str, dict[str, int]]:
@@ -179,7 +186,7 @@ def run(*, rates: list[float], out_dir: Path, hop_json: Path, timeout_s: float,
         except Exception as exc:  # a broken recording: the figures above still stand
             entry["stages_ms"] = {"_error": {f"{type(exc).__name__}: {exc}"[:200]: 0.0}}
         hold = st.get("mavlink-bridge", {})
-        if "cmd_hold_p50_us" in hold:
+        if "cmd_hold_p50_us" in hold and STAGES[0] in entry["stages_ms"]:
             entry["stages_ms"]["bridge: command in -> setpoint out"] = {
                 "p50": hold["cmd_hold_p50_us"] / 1e3, "p99": hold["cmd_hold_p99_us"] / 1e3}
         flt = st.get("safety-filter", {})
@@ -247,12 +254,15 @@ def summary(doc: dict[str, Any]) -> str:
     lines = [f"hop one-way p50 {h['p50']:.0f} µs ({h['source']}); highest filter rate with no "
              f"missed filter tick: {doc['highest_rate_no_missed_tick']}"]
     for r in doc["cases"]:
-        stages = {k: v for k, v in (r.get("stages_ms") or {}).items() if not k.startswith("_")}
+        stages = {k: v for k, v in (r.get("stages_ms") or {}).items()
+                  if not k.startswith("_") and k != "matched"}
         e2e_p50 = (r.get("e2e_latency_ms") or {}).get("p50")
-        if not stages or e2e_p50 is None:
+        if STAGES[0] not in stages or e2e_p50 is None:
             continue
+        n = r["stages_ms"]["matched"]
         lines.append(f"\nwhere the time goes, {r['rate_hz']:g} Hz {r['tracker_trigger']} "
-                     "(p50 / p99 ms, per command):")
+                     f"(p50 / p99 ms, per command; {n['traced']:.0f} of {n['commands']:.0f} "
+                     "traced to their pose):")
         lines += [f"  {name:<58} {v['p50']:6.2f} / {v['p99']:6.2f}" for name, v in stages.items()]
         rest = e2e_p50 - sum(v["p50"] for v in stages.values())
         lines.append(f"  {'rest: filter publish, sign, hop, verify (e2e p50 - the p50s)':<58} "

@@ -190,10 +190,10 @@ class ServiceRuntime:
             except Exception as exc:  # the process is exiting: the router drops us on lease
                 self.log.warning("closing the zenoh session failed: %r", exc)
             self._session = None
-        faulthandler.cancel_dump_traceback_later()  # closed in time: nothing to show
         if self._signals is not None:
             self._signals.__exit__(None, None, None)
             self._signals = None
+        faulthandler.cancel_dump_traceback_later()  # closed in time: nothing to show
         self.log.info("stopped")
 
     def raise_priority(self, nice_delta: int = -10) -> None:
@@ -218,9 +218,9 @@ class ServiceRuntime:
 
     def _on_signal(self, sig: signal.Signals) -> None:
         """On the SignalWatcher's thread, never in the handler itself (see signals.py)."""
+        self.stop_event.set()
         self.log.info("signal %s: stopping", sig.name)
         faulthandler.dump_traceback_later(STOP_STACK_DUMP_S, exit=False)
-        self.stop_event.set()
 
     @property
     def stopping(self) -> bool:

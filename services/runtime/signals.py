@@ -14,6 +14,7 @@ set the stop event, anything else) as an ordinary thread, where taking a lock is
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import signal
 import threading
@@ -21,7 +22,8 @@ from collections.abc import Callable, Iterable
 from types import FrameType, TracebackType
 
 STOP_SIGNALS: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM)
-_WAKE_TO_CLOSE = 0  # not a signal number: tells the watcher thread to end
+
+log = logging.getLogger(__name__)
 
 
 class SignalWatcher:
@@ -42,15 +44,17 @@ class SignalWatcher:
         self._signals = tuple(signals)
         self._name = name
         self._previous: dict[signal.Signals, object] = {}
-        self._read_fd = -1
         self._write_fd = -1
         self._thread: threading.Thread | None = None
 
     def __enter__(self) -> SignalWatcher:
         if threading.current_thread() is not threading.main_thread():
             raise RuntimeError("signal handlers can only be installed from the main thread")
-        self._read_fd, self._write_fd = os.pipe()
-        self._thread = threading.Thread(target=self._watch, name=self._name, daemon=True)
+        read_fd, self._write_fd = os.pipe()
+        os.set_blocking(self._write_fd, False)  # a full pipe drops a signal, never blocks
+        # The thread owns the read end (a local: a closed fd's number may be reused).
+        self._thread = threading.Thread(target=self._watch, args=(read_fd,), name=self._name,
+                                        daemon=True)
         self._thread.start()
         for sig in self._signals:
             self._previous[sig] = signal.signal(sig, self._handler)
@@ -63,35 +67,34 @@ class SignalWatcher:
         tb: TracebackType | None,
     ) -> None:
         for sig, previous in self._previous.items():
-            signal.signal(sig, previous)  # type: ignore[arg-type]
+            if previous is not None:  # None: installed from C, cannot be put back from Python
+                signal.signal(sig, previous)  # type: ignore[arg-type]
         self._previous.clear()
+        write_fd, self._write_fd = self._write_fd, -1
+        with contextlib.suppress(OSError):
+            os.close(write_fd)  # the watcher reads EOF, ends and closes the read end
         if self._thread is not None:
-            with contextlib.suppress(OSError):
-                os.write(self._write_fd, bytes([_WAKE_TO_CLOSE]))
             self._thread.join(timeout=1.0)
             self._thread = None
-        for fd in (self._read_fd, self._write_fd):
-            with contextlib.suppress(OSError):
-                os.close(fd)
-        self._read_fd = self._write_fd = -1
 
     def _handler(self, signum: int, _frame: FrameType | None) -> None:
         # Only os.write here: it takes no Python lock (see the module docstring).
         with contextlib.suppress(OSError):  # pipe full (hundreds of signals) or closed
             os.write(self._write_fd, bytes([signum]))
 
-    def _watch(self) -> None:
-        while True:
-            try:
-                data = os.read(self._read_fd, 64)
-            except OSError:
-                return
-            for signum in data:
-                if signum == _WAKE_TO_CLOSE:
-                    return
-                self._on_signal(signal.Signals(signum))
-            if not data:
-                return
+    def _watch(self, read_fd: int) -> None:
+        try:
+            while data := os.read(read_fd, 64):  # b"": the write end closed
+                for signum in data:
+                    try:
+                        self._on_signal(signal.Signals(signum))
+                    except Exception:  # the next signal must still get through
+                        log.exception("signal %d: the handler failed", signum)
+        except OSError:
+            pass
+        finally:
+            with contextlib.suppress(OSError):
+                os.close(read_fd)
 
 
 def stop_on_signals(stop: threading.Event) -> SignalWatcher:

@@ -98,12 +98,15 @@ def test_that_the_latency_breakdown_traces_every_stage_of_a_real_run(
 
     out, metrics = landed_run
     stages = stage_breakdown(out / "recording.mcap")
+    matched = stages.pop("matched")
+    assert matched["traced"] >= 0.9 * matched["commands"] > 0, matched
     assert list(stages) == list(STAGES), stages
     assert all(0.0 <= v["p50"] <= v["p99"] for v in stages.values()), stages
     # the adapter's latency model (mocap: 5 ms mean) is what the first stage must find
     model_ms = default_config("mocap").latency_mean_s * 1e3
     assert abs(stages[STAGES[0]]["p50"] - model_ms) < 0.5 * model_ms, stages
-    # the stages are parts of the bridge's end-to-end figure, not more than it
+    # the stages are parts of the bridge's end-to-end figure (medians do not add, but the
+    # rest, a hop and the bridge's receive, is over a millisecond)
     assert sum(v["p50"] for v in stages.values()) < metrics["e2e_latency_ms"]["p50"], stages
     bridge = _statuses(out / "recording.mcap")["mavlink-bridge"]
     assert 0 < bridge["cmd_hold_p50_us"] <= bridge["cmd_hold_p99_us"], bridge

@@ -132,6 +132,8 @@ def _settled_counters(statuses: Collector, service: str, limit_s: float = 90.0) 
             return st.counters  # type: ignore[union-attr]
         last = n
         time.sleep(1.1)
+    if last <= 0:
+        raise AssertionError(f"{service} rejected nothing of the flood (did any reach it?)")
     raise AssertionError(f"{service} still rejecting the flood {limit_s:.0f} s after it ended")
 
 
@@ -248,6 +250,11 @@ def test_that_every_subscriber_survives_100k_random_and_mutated_payloads(
                     f"{exc}; ok before {before}, latest status {age} s old, counters "
                     f"{st.counters if st else None}; log tail:\n{proc.log_text()[-3000:]}"
                 ) from None
+        # The bridge's cmd_safe subscriber is not probed above (the filter's own 50 Hz commands
+        # would pass for the probe): those commands still being counted shows it works.
+        safe_ok = _ok(_latest(statuses, "mavlink-bridge").counters, SAMPLES["safe"])
+        wait_for(lambda: _ok(_latest(statuses, "mavlink-bridge").counters, SAMPLES["safe"])
+                 > safe_ok, 10, "the bridge still takes the filter's commands after the flood")
         poses = Collector()
         zsession.declare_subscriber(KEYS.pose("target", "mocap"),
                                     lambda s: poses.add(decode(s.payload.to_bytes(), PoseEstimate)))

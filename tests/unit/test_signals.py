@@ -100,3 +100,27 @@ def test_that_a_second_signal_is_a_second_call_and_exit_restores_the_handlers() 
                           timeout=EXIT_LIMIT_S)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "SIGINT,SIGTERM"
+
+
+def test_that_a_failing_callback_does_not_swallow_the_next_signal() -> None:
+    code = textwrap.dedent("""
+        import os, signal, threading
+        from services.runtime.signals import SignalWatcher
+        calls = []
+        second = threading.Event()
+        def on(sig):
+            calls.append(sig.name)
+            if len(calls) == 1:
+                raise RuntimeError("the first handler call fails")
+            second.set()
+        with SignalWatcher(on):
+            os.kill(os.getpid(), signal.SIGTERM)
+            os.kill(os.getpid(), signal.SIGTERM)
+            assert second.wait(5.0), calls
+        print(len(calls))
+    """)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=EXIT_LIMIT_S)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "2"
+    assert "the handler failed" in done.stderr  # said, not hidden
