@@ -6,9 +6,14 @@ returns. A handler that then calls ``set()`` on the same event waits for a lock 
 holds, forever. CI saw exactly that: a localisation service, its main thread in
 ``stop_event.wait()``, logged "signal SIGTERM: stopping" and never exited.
 
-So the handler here takes no Python lock: it writes the signal number to a pipe
-(``os.write``) and returns. A watcher thread reads the pipe and does the real work (log,
-set the stop event, anything else) as an ordinary thread, where taking a lock is safe.
+So nothing here takes a Python lock in the handler: the pipe's write end is the process's
+wake-up fd (``signal.set_wakeup_fd``), to which CPython's C-level handler writes the signal's
+number the moment it arrives, and the Python handler does nothing. A watcher thread reads the
+pipe and does the real work (log, set the stop event, anything else) as an ordinary thread,
+where taking a lock is safe. The wake-up fd also stops a main thread blocked in native code
+that releases the GIL and does not return on a signal (a zenoh call, say), where a Python
+handler would wait for the call to end. Where another wake-up fd is already set (an asyncio
+loop's), the Python handler writes the byte instead.
 """
 
 from __future__ import annotations
@@ -46,6 +51,7 @@ class SignalWatcher:
         self._previous: dict[signal.Signals, object] = {}
         self._write_fd = -1
         self._thread: threading.Thread | None = None
+        self._wakeup_fd_is_ours = False
 
     def __enter__(self) -> SignalWatcher:
         if threading.current_thread() is not threading.main_thread():
@@ -56,6 +62,10 @@ class SignalWatcher:
         self._thread = threading.Thread(target=self._watch, args=(read_fd,), name=self._name,
                                         daemon=True)
         self._thread.start()
+        previous_wakeup_fd = signal.set_wakeup_fd(self._write_fd, warn_on_full_buffer=False)
+        self._wakeup_fd_is_ours = previous_wakeup_fd == -1
+        if not self._wakeup_fd_is_ours:  # someone's (an asyncio loop): theirs stays
+            signal.set_wakeup_fd(previous_wakeup_fd)
         for sig in self._signals:
             self._previous[sig] = signal.signal(sig, self._handler)
         return self
@@ -70,6 +80,11 @@ class SignalWatcher:
             if previous is not None:  # None: installed from C, cannot be put back from Python
                 signal.signal(sig, previous)  # type: ignore[arg-type]
         self._previous.clear()
+        if self._wakeup_fd_is_ours:  # before the close: the C handler must not write to it
+            current = signal.set_wakeup_fd(-1)
+            if current != self._write_fd:  # set by someone since: theirs stays
+                signal.set_wakeup_fd(current)
+            self._wakeup_fd_is_ours = False
         write_fd, self._write_fd = self._write_fd, -1
         with contextlib.suppress(OSError):
             os.close(write_fd)  # the watcher reads EOF, ends and closes the read end
@@ -78,6 +93,8 @@ class SignalWatcher:
             self._thread = None
 
     def _handler(self, signum: int, _frame: FrameType | None) -> None:
+        if self._wakeup_fd_is_ours:
+            return  # the C-level handler has written the byte already
         # Only os.write here: it takes no Python lock (see the module docstring).
         with contextlib.suppress(OSError):  # pipe full (hundreds of signals) or closed
             os.write(self._write_fd, bytes([signum]))
@@ -86,6 +103,8 @@ class SignalWatcher:
         try:
             while data := os.read(read_fd, 64):  # b"": the write end closed
                 for signum in data:
+                    if signum not in self._signals:  # the wake-up fd gets every signal
+                        continue
                     try:
                         self._on_signal(signal.Signals(signum))
                     except Exception:  # the next signal must still get through

@@ -124,3 +124,27 @@ def test_that_a_failing_callback_does_not_swallow_the_next_signal() -> None:
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "2"
     assert "the handler failed" in done.stderr  # said, not hidden
+
+
+def test_that_a_main_thread_blocked_in_native_code_is_still_told_to_stop() -> None:
+    # libc's system() releases the GIL (ctypes) and waits for its child through any signal;
+    # a Python-level handler would run only after it returns (3 s), the wake-up fd at once.
+    code = textwrap.dedent("""
+        import ctypes, os, signal, threading, time
+        from services.runtime.signals import SignalWatcher
+        t0 = time.monotonic()
+        told = []
+        def on(sig):
+            told.append(time.monotonic() - t0)
+        threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGTERM)).start()
+        with SignalWatcher(on):
+            ctypes.CDLL(None).system(b"sleep 3")
+            blocked_s = time.monotonic() - t0
+        print(f"{told[0]:.2f} {blocked_s:.2f}")
+    """)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=EXIT_LIMIT_S)
+    assert done.returncode == 0, done.stderr
+    told_s, blocked_s = (float(x) for x in done.stdout.split())
+    assert blocked_s >= 2.5, done.stdout  # the main thread really was held in native code
+    assert told_s < 1.5, done.stdout
