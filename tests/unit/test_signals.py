@@ -35,10 +35,13 @@ print("stopped")
 """
 
 
-def _run(install: str) -> subprocess.CompletedProcess[str]:
-    code = textwrap.dedent(_HOLD_THE_LOCK).format(install=install)
+def _run_code(code: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=EXIT_LIMIT_S)
+
+
+def _run(install: str) -> subprocess.CompletedProcess[str]:
+    return _run_code(textwrap.dedent(_HOLD_THE_LOCK).format(install=install))
 
 
 def test_that_the_watcher_stops_a_process_whose_main_thread_holds_the_lock() -> None:
@@ -70,8 +73,7 @@ def test_that_a_service_runtime_stops_on_sigterm_with_the_lock_held() -> None:
         stop = rt.stop_event
     """)
     code = textwrap.dedent(_HOLD_THE_LOCK).format(install=install) + "rt._close()\n"
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=EXIT_LIMIT_S)
+    done = _run_code(code)
     assert done.returncode == 0, done.stderr
     assert "stopped" in done.stdout
     assert "signal SIGTERM: stopping" in done.stderr, done.stderr
@@ -96,8 +98,7 @@ def test_that_a_second_signal_is_a_second_call_and_exit_restores_the_handlers() 
         assert signal.getsignal(signal.SIGINT) is before
         print(",".join(seen))
     """)
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=EXIT_LIMIT_S)
+    done = _run_code(code)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "SIGINT,SIGTERM"
 
@@ -119,8 +120,7 @@ def test_that_a_failing_callback_does_not_swallow_the_next_signal() -> None:
             assert second.wait(5.0), calls
         print(len(calls))
     """)
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=EXIT_LIMIT_S)
+    done = _run_code(code)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "2"
     assert "the handler failed" in done.stderr  # said, not hidden
@@ -142,8 +142,7 @@ def test_that_a_main_thread_blocked_in_native_code_is_still_told_to_stop() -> No
             blocked_s = time.monotonic() - t0
         print(f"{told[0]:.2f} {blocked_s:.2f}")
     """)
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=EXIT_LIMIT_S)
+    done = _run_code(code)
     assert done.returncode == 0, done.stderr
     told_s, blocked_s = (float(x) for x in done.stdout.split())
     assert blocked_s >= 2.5, done.stdout  # the main thread really was held in native code
