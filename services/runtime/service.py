@@ -51,11 +51,8 @@ from services.runtime.channels import (
 from services.runtime.config import RuntimeSettings
 from services.runtime.faults import FaultState
 from services.runtime.logs import RateLimitedLog, setup_logging
-from services.runtime.signals import SignalWatcher
+from services.runtime.signals import STOP_STACK_DUMP_S, SignalWatcher
 from services.runtime.zenoh_config import build_zenoh_config, open_session
-
-# Below the launcher's (and compose's) 3 s stop grace period: the stacks are out before SIGKILL.
-STOP_STACK_DUMP_S = 2.0
 
 # Imported from here by many callers: the channels and the zenoh config live next door.
 __all__ = [

@@ -27,6 +27,9 @@ from collections.abc import Callable, Iterable
 from types import FrameType, TracebackType
 
 STOP_SIGNALS: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM)
+# A stop still running this long after the signal prints every thread's stack (faulthandler):
+# below the launcher's (and compose's) 3 s grace period, so the stacks are out before SIGKILL.
+STOP_STACK_DUMP_S = 2.0
 
 log = logging.getLogger(__name__)
 

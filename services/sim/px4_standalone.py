@@ -14,6 +14,7 @@ SIGTERM / SIGINT stop it cleanly (exit 0 within 1 s).
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
 import math
 import signal
@@ -23,7 +24,7 @@ import threading
 import time
 
 from services.mavlink_common import mavlink2
-from services.runtime.signals import SignalWatcher
+from services.runtime.signals import STOP_STACK_DUMP_S, SignalWatcher
 from services.sim.autopilot import (
     AutopilotConfig,
     OffboardLossAction,
@@ -191,8 +192,9 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
 
     def on_signal(sig: signal.Signals) -> None:
-        log.info("signal %s: stopping", sig.name)
         stop.set()
+        log.info("signal %s: stopping", sig.name)
+        faulthandler.dump_traceback_later(STOP_STACK_DUMP_S, exit=False)  # a hang names itself
 
     with SignalWatcher(on_signal):
         try:
@@ -213,6 +215,7 @@ def main(argv: list[str] | None = None) -> int:
                 )
         finally:
             endpoint.stop(timeout_s=0.8)
+        faulthandler.cancel_dump_traceback_later()
         st = endpoint.stats()
         log.info(
             "stopped: ticks=%d dropped=%d tx=%d rx=%d",
