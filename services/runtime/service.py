@@ -215,9 +215,11 @@ class ServiceRuntime:
 
     def _on_signal(self, sig: signal.Signals) -> None:
         """On the SignalWatcher's thread, never in the handler itself (see signals.py)."""
+        first = not self.stop_event.is_set()
         self.stop_event.set()
         self.log.info("signal %s: stopping", sig.name)
-        faulthandler.dump_traceback_later(STOP_STACK_DUMP_S, exit=False)
+        if first:  # a second Ctrl-C must not push the stack dump back
+            faulthandler.dump_traceback_later(STOP_STACK_DUMP_S, exit=False)
 
     @property
     def stopping(self) -> bool:

@@ -97,7 +97,13 @@ class SignalWatcher:
 
     def _handler(self, signum: int, _frame: FrameType | None) -> None:
         if self._wakeup_fd_is_ours:
-            return  # the C-level handler has written the byte already
+            # Still ours (an asyncio handler added since may have taken it, or reset it)?
+            current = signal.set_wakeup_fd(self._write_fd, warn_on_full_buffer=False)
+            if current == self._write_fd:
+                return  # the C-level handler has written the byte already
+            if current != -1:  # theirs now: it stays, and this byte is ours to write
+                signal.set_wakeup_fd(current)
+                self._wakeup_fd_is_ours = False
         # Only os.write here: it takes no Python lock (see the module docstring).
         with contextlib.suppress(OSError):  # pipe full (hundreds of signals) or closed
             os.write(self._write_fd, bytes([signum]))

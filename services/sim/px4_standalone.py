@@ -192,9 +192,11 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
 
     def on_signal(sig: signal.Signals) -> None:
+        first = not stop.is_set()
         stop.set()
         log.info("signal %s: stopping", sig.name)
-        faulthandler.dump_traceback_later(STOP_STACK_DUMP_S, exit=False)  # a hang names itself
+        if first:  # a hang names itself; a second signal does not push that back
+            faulthandler.dump_traceback_later(STOP_STACK_DUMP_S, exit=False)
 
     with SignalWatcher(on_signal):
         try:

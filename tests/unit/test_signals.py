@@ -147,3 +147,24 @@ def test_that_a_main_thread_blocked_in_native_code_is_still_told_to_stop() -> No
     told_s, blocked_s = (float(x) for x in done.stdout.split())
     assert blocked_s >= 2.5, done.stdout  # the main thread really was held in native code
     assert told_s < 1.5, done.stdout
+
+
+def test_that_an_asyncio_loop_taking_the_wakeup_fd_later_loses_no_signal() -> None:
+    # asyncio sets its own wake-up fd for add_signal_handler and resets it to -1 on removal:
+    # the watcher must notice at the signal, not trust what it found at entry.
+    code = textwrap.dedent("""
+        import asyncio, os, signal, threading
+        from services.runtime.signals import SignalWatcher
+        told = threading.Event()
+        with SignalWatcher(lambda sig: told.set()):
+            loop = asyncio.new_event_loop()
+            loop.add_signal_handler(signal.SIGUSR1, lambda: None)
+            loop.remove_signal_handler(signal.SIGUSR1)  # the wake-up fd is now -1
+            loop.close()
+            os.kill(os.getpid(), signal.SIGTERM)
+            assert told.wait(5.0), "SIGTERM lost"
+        print("ok")
+    """)
+    done = _run_code(code)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "ok"
