@@ -10,8 +10,8 @@ Rules this module enforces (docs/architecture.md "Zenoh in practice"):
 - Each service sets a short transport lease so a frozen (SIGSTOPped) service is dropped, and
   its liveliness token with it, within about 2 s; as the router's client it redials afterwards.
 - SIGTERM and SIGINT set one stop event; loops wait on it, so shutdown takes well under 1 s.
-  The handler itself only writes to a pipe (``signals.py``: setting the event from the handler
-  can deadlock the main thread waiting on it).
+  The signal reaches a watcher thread through a pipe (``signals.py``: setting the event from
+  a Python handler can deadlock the main thread waiting on it).
   A shutdown still running after ``STOP_STACK_DUMP_S`` prints every thread's stack to stderr
   (the service's log) before the launcher's SIGKILL, so a hang names itself.
 
