@@ -115,7 +115,7 @@ def stage_breakdown(path: Path) -> dict[str, dict[str, float]]:
             track = tracks.get(m.track_seq)
             pose = (poses.get((track.target, track.source, track.newest_measurement_stamp))
                     if track else None)
-            if track is None or pose is None or pose.sent_at is None:
+            if track is None or pose is None:  # (only poses with sent_at are kept)
                 continue
             samples.append((pose.sent_at - pose.stamp, track.stamp - pose.sent_at,
                             m.stamp - track.stamp, m.solve_time_us * 1e-6))

@@ -51,7 +51,7 @@ from services.runtime.channels import (
 from services.runtime.config import RuntimeSettings
 from services.runtime.faults import FaultState
 from services.runtime.logs import RateLimitedLog, setup_logging
-from services.runtime.signals import STOP_STACK_DUMP_S, SignalWatcher
+from services.runtime.signals import SignalWatcher, stop_and_name_a_hang
 from services.runtime.zenoh_config import build_zenoh_config, open_session
 
 # Imported from here by many callers: the channels and the zenoh config live next door.
@@ -215,11 +215,7 @@ class ServiceRuntime:
 
     def _on_signal(self, sig: signal.Signals) -> None:
         """On the SignalWatcher's thread, never in the handler itself (see signals.py)."""
-        first = not self.stop_event.is_set()
-        self.stop_event.set()
-        self.log.info("signal %s: stopping", sig.name)
-        if first:  # a second Ctrl-C must not push the stack dump back
-            faulthandler.dump_traceback_later(STOP_STACK_DUMP_S, exit=False)
+        stop_and_name_a_hang(self.stop_event, sig, self.log)
 
     @property
     def stopping(self) -> bool:

@@ -19,6 +19,7 @@ loop's), the Python handler writes the byte instead.
 from __future__ import annotations
 
 import contextlib
+import faulthandler
 import logging
 import os
 import signal
@@ -123,6 +124,19 @@ class SignalWatcher:
         finally:
             with contextlib.suppress(OSError):
                 os.close(read_fd)
+
+
+def stop_and_name_a_hang(stop: threading.Event, sig: signal.Signals,
+                         logger: logging.Logger) -> None:
+    """A service's answer to a stop signal (on the watcher's thread): set ``stop``, say so,
+    and on the first signal arm ``faulthandler`` to print every thread's stack if the stop
+    is still running after ``STOP_STACK_DUMP_S`` (a repeated Ctrl-C must not push it back).
+    The caller cancels it (``faulthandler.cancel_dump_traceback_later``) once it has stopped."""
+    first = not stop.is_set()
+    stop.set()
+    logger.info("signal %s: stopping", sig.name)
+    if first:
+        faulthandler.dump_traceback_later(STOP_STACK_DUMP_S, exit=False)
 
 
 def stop_on_signals(stop: threading.Event) -> SignalWatcher:

@@ -17,14 +17,13 @@ import argparse
 import faulthandler
 import logging
 import math
-import signal
 import socket
 import sys
 import threading
 import time
 
 from services.mavlink_common import mavlink2
-from services.runtime.signals import STOP_STACK_DUMP_S, SignalWatcher
+from services.runtime.signals import SignalWatcher, stop_and_name_a_hang
 from services.sim.autopilot import (
     AutopilotConfig,
     OffboardLossAction,
@@ -191,14 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     stop = threading.Event()
 
-    def on_signal(sig: signal.Signals) -> None:
-        first = not stop.is_set()
-        stop.set()
-        log.info("signal %s: stopping", sig.name)
-        if first:  # a hang names itself; a second signal does not push that back
-            faulthandler.dump_traceback_later(STOP_STACK_DUMP_S, exit=False)
-
-    with SignalWatcher(on_signal):
+    with SignalWatcher(lambda sig: stop_and_name_a_hang(stop, sig, log)):
         try:
             endpoint.start()
         except OSError as e:
