@@ -143,11 +143,14 @@ def test_that_a_killed_bridge_leaves_px4_safe_and_the_flight_resumes_and_lands(
     assert faults[0].get("time_to_safe_s") is not None, f"no safe state after the kill: {faults}"
 
 
-@pytest.mark.parametrize("speed", [0.95, 1.05])
+@pytest.mark.parametrize("speed", [
+    pytest.param(s, marks=pytest.mark.px4_settings(speed_factor=s)) for s in (0.95, 1.05)
+])
 def test_that_px4_clock_running_slow_or_fast_is_flown_safely(
     px4_factory: Any, tmp_path: Path, px4_rows: list[dict[str, Any]], speed: float,
 ) -> None:
-    px4 = px4_factory(speed_factor=speed)
+    px4 = px4_factory()
+    assert px4.speed_factor == speed, f"PX4 started at speed factor {px4.speed_factor}"
     run = run_stack(px4, tmp_path / "out", scenario="forward", source="mocap")
     check_flight(px4, run, f"speed factor {speed:g}", px4_rows)
 
