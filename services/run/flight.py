@@ -121,7 +121,12 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
     signals.__enter__()
     # The run's own session (recorder, live view, faults) is a peer: it opens before the router
     # is up and waits for it; the services are the router's clients, so it reaches them there.
-    session = zenoh.open(build_zenoh_config(loopback_peer(f"tcp/127.0.0.1:{zenoh_port}")))
+    try:
+        session = zenoh.open(build_zenoh_config(loopback_peer(f"tcp/127.0.0.1:{zenoh_port}")))
+    except BaseException:  # nothing started yet: give the signals and the log back
+        signals.__exit__(None, None, None)
+        log_file.close()
+        raise
     recorder = None
     subs: list[Any] = []
     scheduler = FaultScheduler(FaultContext(session, keys, [], launcher.signal), [])

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import collections
 import faulthandler
+import gc
 import logging
 import os
 import signal
@@ -77,6 +78,21 @@ class Tick:
     index: int
     now_mono_s: float
     late_s: float  # how late this tick started against its deadline
+
+
+def freeze_startup_objects() -> None:
+    """Take what a service built at start out of the garbage collector's sight.
+
+    The modules, schemas, compiled kernels and warm solver a service loads (~120 000 objects in
+    the filter) live as long as the process, and a full collection walks every one of them with
+    the command path stopped: 18-33 ms in the filter, tracker and bridge on an idle machine,
+    90-100 ms on a loaded one. Full collections are rare in a flight (none in a 35 s run) but
+    do come in a long one. Collected once here and frozen, those objects are never walked
+    again (a full collection afterwards: under 0.1 ms); what the loop allocates later is
+    collected as before.
+    """
+    gc.collect()
+    gc.freeze()
 
 
 class ServiceRuntime:
@@ -152,6 +168,7 @@ class ServiceRuntime:
         except BaseException:
             self._close()
             raise
+        freeze_startup_objects()
         self.log.info("started", extra={"zid": str(self._session.zid())})
         return self
 
