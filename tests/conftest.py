@@ -12,15 +12,6 @@ import zenoh
 from tests.support import free_port, zenoh_config
 
 
-@pytest.fixture(autouse=True)
-def _px4_spare_ahead(request: pytest.FixtureRequest,
-                     tmp_path_factory: pytest.TempPathFactory) -> None:
-    """Start the PX4 tier's first PX4 a few tests before the tier (tests/px4/spare.py)."""
-    from tests.px4.spare import SPARE
-
-    SPARE.before(request.node, tmp_path_factory)
-
-
 @pytest.fixture
 def zenoh_endpoint() -> Iterator[str]:
     """A zenoh router in this process on a fresh loopback port; yields its endpoint."""

@@ -80,6 +80,9 @@ class Tick:
     late_s: float  # how late this tick started against its deadline
 
 
+_startup_frozen = False  # once per process (tests enter several runtimes in one)
+
+
 def freeze_startup_objects() -> None:
     """Take what a service built at start out of the garbage collector's sight.
 
@@ -91,6 +94,10 @@ def freeze_startup_objects() -> None:
     again (a full collection afterwards: under 0.1 ms); what the loop allocates later is
     collected as before.
     """
+    global _startup_frozen
+    if _startup_frozen:
+        return
+    _startup_frozen = True
     gc.collect()
     gc.freeze()
 
@@ -165,10 +172,10 @@ class ServiceRuntime:
                 target=self._status_loop, name=f"{self.service}-status", daemon=True
             )
             self._status_thread.start()
+            freeze_startup_objects()
         except BaseException:
             self._close()
             raise
-        freeze_startup_objects()
         self.log.info("started", extra={"zid": str(self._session.zid())})
         return self
 

@@ -8,7 +8,7 @@ explicitly with ``-m "not px4"`` to run without PX4. ``.ci/run`` sets the variab
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -20,11 +20,8 @@ from tests.px4.spare import SPARE, Px4Settings
 PX4_ROWS: list[dict[str, Any]] = []
 
 
-
-
 @pytest.hookimpl(trylast=True)  # after -m/-k deselection: only what will really run
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    SPARE.set_plan(items)
     selected = [i for i in items if i.get_closest_marker("px4") is not None]
     if not selected:
         return
@@ -37,6 +34,10 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             "px4-sitl folder\n!!! (start.sh, bin/px4), or deselect them explicitly with "
             "-m \"not px4\".\n" + "!" * 78
         ) from None
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    SPARE.set_plan(session)  # the final selection and order, --lf/--ff/--nf included
 
 
 def pytest_sessionfinish(session: pytest.Session) -> None:
@@ -68,25 +69,25 @@ def px4_rows() -> list[dict[str, Any]]:
 @pytest.fixture
 def px4_factory(
     request: pytest.FixtureRequest, tmp_path: Path, tmp_path_factory: pytest.TempPathFactory
-) -> Iterator[Any]:
+) -> Iterator[Callable[[], Px4Sitl]]:
     """``make()``: a fresh, never-flown PX4 in its own namespace, with the settings of the
-    test's ``px4_settings`` marker (the spare started ahead for this test, if it is ready).
+    test's ``px4_settings`` marker: the spare started during the previous test when it has
+    them (waiting for it to finish starting), else one started now.
 
     Each PX4 is torn down at the end of the test, whatever happened.
     """
     started: list[Px4Sitl] = []
-    nodeid = request.node.nodeid
     settings = Px4Settings.of(request.node)
 
     def make() -> Px4Sitl:
-        px4 = SPARE.take(nodeid, settings)
+        px4 = SPARE.take(settings)
         if px4 is None:
             px4 = settings.make(tmp_path / f"px4-{len(started)}")
             started.append(px4)
             px4.start()
         else:
             started.append(px4)
-        SPARE.after_take(nodeid, tmp_path_factory)
+        SPARE.after_take(request.node.nodeid, tmp_path_factory)
         px4.taken_unix = time.time()
         return px4
 

@@ -2,10 +2,11 @@
 
 PX4 refuses to arm for 12-50 s while its estimator converges (36-38 s in CI). A never-flown
 instance started ahead (own namespace, own run directory) is just as fresh and saves that
-wait. The tier's tests run one after another, so the order is known at collection: each test
-declares the PX4 it needs with ``@pytest.mark.px4_settings(speed_factor=..., params=...)``
-(none: the defaults), and the spare is started with the settings of the test that comes next.
-The first PX4 test's spare is started ``AHEAD_ITEMS`` tests before it (whatever those are).
+wait. The tier's tests run one after another, so their order is known once collection is
+done: each test declares the PX4 it needs with
+``@pytest.mark.px4_settings(speed_factor=..., params=...)`` (none: the defaults), and when a
+test takes its PX4 the spare is started with the settings of the PX4 test that comes next.
+The tier's first test starts its own (a spare then would run beside another tier's test).
 """
 
 from __future__ import annotations
@@ -21,11 +22,9 @@ import pytest
 from tests.px4.sitl import Px4Sitl
 
 MARKER = "px4_settings"
-# The first PX4 test's spare starts this many tests ahead of it: in CI the three-host flight
-# (~60 s) and the five zenoh-config checks (~1 s each) come before the tier,
-# and a spare needs ~40 s to be ready to arm (it waits if it is early).
-AHEAD_ITEMS = 6
-TAKE_TIMEOUT_S = 90.0  # a spare's start (heartbeat) is bounded by Px4Sitl itself
+# Px4Sitl.start is bounded by its own timeouts (the heartbeat's 60 s and the commands around
+# it); a spare still starting after this is given up.
+TAKE_TIMEOUT_S = 150.0
 
 
 @dataclass(frozen=True)
@@ -55,77 +54,73 @@ class Px4Settings:
                        ns=f"sfpx4-{uuid.uuid4().hex[:8]}")
 
 
+@dataclass
+class _Starting:
+    """One spare and what its start thread found (each spare its own: a start that outlives
+    its wait cannot mark the next spare as failed)."""
+
+    settings: Px4Settings
+    px4: Px4Sitl
+    thread: threading.Thread | None = None
+    error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            self.px4.start()
+        except BaseException as exc:  # the test that wanted it starts its own
+            self.error = exc
+
+
 class SparePx4:
     """At most one PX4 started ahead, for the next PX4 test in run order."""
 
     def __init__(self) -> None:
         self.plan: list[tuple[str, Px4Settings]] = []  # (nodeid, settings), run order
-        self.first_index = -1  # the first PX4 test's index among all selected items
-        self._index_of: dict[str, int] = {}  # every selected item's index in run order
-        self._px4: Px4Sitl | None = None
-        self._for: str | None = None  # the nodeid the running spare was started for
-        self._thread: threading.Thread | None = None
-        self._error: BaseException | None = None
+        self._spare: _Starting | None = None
 
-    def set_plan(self, items: list[pytest.Item]) -> None:
-        """Called at collection with every selected item, in run order."""
-        self.plan = [(i.nodeid, Px4Settings.of(i)) for i in items
-                     if i.get_closest_marker("px4") is not None]
-        self._index_of = {item.nodeid: k for k, item in enumerate(items)}
-        self.first_index = self._index_of[self.plan[0][0]] if self.plan else -1
-
-    def before(self, item: pytest.Item, work_dir_factory: pytest.TempPathFactory) -> None:
-        """Every test's setup: start the first PX4 test's spare ``AHEAD_ITEMS`` tests early."""
-        if self.first_index < 0 or self._thread is not None:
+    def set_plan(self, session: pytest.Session) -> None:
+        """Called once collection is final (after -m, -k, --lf and every other reordering).
+        No plan in a pytest-xdist worker: it runs only some of the tests, in no known order."""
+        if hasattr(session.config, "workerinput"):
+            self.plan = []
             return
-        index = self._index_of.get(item.nodeid, -1)
-        if index >= 0 and self.first_index - AHEAD_ITEMS <= index < self.first_index:
-            self._start(0, work_dir_factory)
+        self.plan = [(i.nodeid, Px4Settings.of(i)) for i in session.items
+                     if i.get_closest_marker("px4") is not None]
 
-    def take(self, nodeid: str, settings: Px4Settings) -> Px4Sitl | None:
-        """The spare if it was started for this test and started fine (the caller's now)."""
-        if self._thread is None:
+    def take(self, settings: Px4Settings) -> Px4Sitl | None:
+        """The spare if it has these settings and started fine (the caller's now); a spare
+        with other settings stays for the test it was started for."""
+        spare = self._spare
+        if spare is None or spare.settings != settings or spare.thread is None:
             return None
-        self._thread.join(TAKE_TIMEOUT_S)
-        px4, error, alive, meant_for = self._px4, self._error, self._thread.is_alive(), self._for
-        self._px4 = self._thread = self._for = None
-        usable = (px4 is not None and error is None and not alive and px4.alive()
-                  and meant_for == nodeid and Px4Settings(
-                      tuple(sorted(px4.params.items())), px4.speed_factor) == settings)
-        if not usable:
-            if px4 is not None:
-                px4.stop()
-            return None
-        return px4
+        self._spare = None
+        spare.thread.join(TAKE_TIMEOUT_S)
+        if spare.error is None and not spare.thread.is_alive() and spare.px4.alive():
+            return spare.px4
+        spare.px4.stop()
+        return None
 
     def after_take(self, nodeid: str, work_dir_factory: pytest.TempPathFactory) -> None:
-        """Start the spare for the PX4 test after ``nodeid``."""
+        """Start the spare for the PX4 test after ``nodeid`` (if none is running)."""
         ids = [n for n, _ in self.plan]
-        if nodeid in ids:
-            self._start(ids.index(nodeid) + 1, work_dir_factory)
-
-    def _start(self, plan_index: int, work_dir_factory: pytest.TempPathFactory) -> None:
-        if self._thread is not None or plan_index >= len(self.plan):
+        if self._spare is not None or nodeid not in ids:
             return
-        nodeid, settings = self.plan[plan_index]
-        px4 = settings.make(work_dir_factory.mktemp("spare-px4"))
-        self._px4, self._for, self._error = px4, nodeid, None
-
-        def run() -> None:
-            try:
-                px4.start()
-            except BaseException as exc:  # the test that takes it starts its own
-                self._error = exc
-
-        self._thread = threading.Thread(target=run, name="spare-px4", daemon=True)
-        self._thread.start()
+        following = ids.index(nodeid) + 1
+        if following >= len(self.plan):
+            return
+        settings = self.plan[following][1]
+        spare = _Starting(settings, settings.make(work_dir_factory.mktemp("spare-px4")))
+        spare.thread = threading.Thread(target=spare.run, name="spare-px4", daemon=True)
+        self._spare = spare
+        spare.thread.start()
 
     def stop(self) -> None:
-        if self._thread is not None:
-            self._thread.join(TAKE_TIMEOUT_S)
-        if self._px4 is not None:
-            self._px4.stop()
-        self._px4 = self._thread = self._for = None
+        spare, self._spare = self._spare, None
+        if spare is None:
+            return
+        if spare.thread is not None:
+            spare.thread.join(TAKE_TIMEOUT_S)
+        spare.px4.stop()
 
 
 SPARE = SparePx4()
