@@ -12,9 +12,8 @@ The tier's first test starts its own (a spare then would run beside another tier
 from __future__ import annotations
 
 import threading
-import uuid
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
@@ -50,21 +49,24 @@ class Px4Settings:
         return cls(tuple(sorted(params.items())), None if speed is None else float(speed))
 
     def make(self, work_dir: Path) -> Px4Sitl:
-        return Px4Sitl(work_dir, params=dict(self.params), speed_factor=self.speed_factor,
-                       ns=f"sfpx4-{uuid.uuid4().hex[:8]}")
+        return Px4Sitl(work_dir, params=dict(self.params), speed_factor=self.speed_factor)
 
 
 @dataclass
 class _Starting:
-    """One spare and what its start thread found (each spare its own: a start that outlives
-    its wait cannot mark the next spare as failed)."""
+    """One spare, started on construction, and what its start thread found (each spare its
+    own: a start that outlives its wait cannot mark the next spare as failed)."""
 
     settings: Px4Settings
     px4: Px4Sitl
-    thread: threading.Thread | None = None
     error: BaseException | None = None
+    thread: threading.Thread = field(init=False)
 
-    def run(self) -> None:
+    def __post_init__(self) -> None:
+        self.thread = threading.Thread(target=self._run, name="spare-px4", daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
         try:
             self.px4.start()
         except BaseException as exc:  # the test that wanted it starts its own
@@ -91,7 +93,7 @@ class SparePx4:
         """The spare if it has these settings and started fine (the caller's now); a spare
         with other settings stays for the test it was started for."""
         spare = self._spare
-        if spare is None or spare.settings != settings or spare.thread is None:
+        if spare is None or spare.settings != settings:
             return None
         self._spare = None
         spare.thread.join(TAKE_TIMEOUT_S)
@@ -109,17 +111,13 @@ class SparePx4:
         if following >= len(self.plan):
             return
         settings = self.plan[following][1]
-        spare = _Starting(settings, settings.make(work_dir_factory.mktemp("spare-px4")))
-        spare.thread = threading.Thread(target=spare.run, name="spare-px4", daemon=True)
-        self._spare = spare
-        spare.thread.start()
+        self._spare = _Starting(settings, settings.make(work_dir_factory.mktemp("spare-px4")))
 
     def stop(self) -> None:
         spare, self._spare = self._spare, None
         if spare is None:
             return
-        if spare.thread is not None:
-            spare.thread.join(TAKE_TIMEOUT_S)
+        spare.thread.join(TAKE_TIMEOUT_S)
         spare.px4.stop()
 
 
