@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 
 import zenoh
@@ -12,9 +13,29 @@ from services.runtime.config import ZenohSettings
 
 log = logging.getLogger(__name__)
 
+# zenoh (1.10) closes a TCP link with SO_LINGER 10 s, so closing a link that died with data
+# unsent (a radio link cut: the lease expires) blocks the thread that runs the close until the
+# data is acknowledged or 10 s pass. Those closes run on zenoh's receive runtime, which has 2
+# threads: a router whose remote clients (tracker, filter, localisation behind one cut link)
+# expire together stops routing for every session, the vehicle's own included. The three-host
+# test's 3 s cut showed it in 4 runs of 4: the sim's truth reached the on-board observer 1.8-2.1 s
+# late, all at once when the link came back (eclipse-zenoh/zenoh#2718 reports the same stall).
+# More receive threads than links that can die at once keep the rest routing; idle tokio
+# workers cost nothing. A ZENOH_RUNTIME the user sets is theirs and is left alone.
+ZENOH_RX_WORKER_THREADS = 8
+ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"
+
+
+def size_zenoh_runtime() -> None:
+    """Give zenoh's receive runtime ``ZENOH_RX_WORKER_THREADS`` threads in this process (and the
+    processes it starts). Takes effect only before the process's first session opens."""
+    os.environ.setdefault(ZENOH_RUNTIME_ENV, f"(rx: (worker_threads: {ZENOH_RX_WORKER_THREADS}))")
+
 
 def build_zenoh_config(settings: ZenohSettings) -> zenoh.Config:
-    """A zenoh config from our settings: explicit endpoints, no multicast, short lease."""
+    """A zenoh config from our settings: explicit endpoints, no multicast, short lease. Every
+    session is opened from one, so it also sizes the process's zenoh runtime first."""
+    size_zenoh_runtime()
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(settings.mode))
     conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))

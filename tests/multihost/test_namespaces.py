@@ -83,6 +83,13 @@ MIN_LATE_APPROACH_M = 1.5
 # hops per command on a machine running 8 processes) 6.95 m: 1.5 m bounds that honestly; the
 # end-to-end latencies are printed next to it.
 PRE_CUT_MEAN_TOLERANCE_M = 1.5
+# The vehicle's own zenoh traffic (sim truth to the on-board observer) must keep flowing through
+# the on-board router while the link is down. The observer keeps every 2nd sample of the 100 Hz
+# truth, 20 ms apart. With zenoh's default 2 receive threads the router stopped routing for
+# 1.8-2.1 s from ~1 s into the cut (the ground clients' leases expiring, their TCP closes
+# lingering on unsent data) in 4 runs of 4 here, and in CI the truth of the cut's last 0.5 s
+# never arrived at all (services/runtime/zenoh_config.py).
+VEHICLE_GAP_MAX_S = 0.5
 # The settled stand-off behind the hovering target at the end.
 SETTLED_TOLERANCE_M = 0.5
 # Both runs fly the emulated PX4 without its clock and estimate errors: they are slow random
@@ -319,6 +326,12 @@ def test_that_the_stack_flies_across_three_hosts_and_survives_a_cut_vehicle_link
     in_cut = _window(multi, cut_down - t0, cut_up - t0)
     at_hold = _window(multi, first_hold - t0, cut_up - t0)
     held = _window(multi, cut_up - t0 - 0.5, cut_up - t0)  # the last half second of the cut
+    arrivals = np.array([s["rx"] for s in observed.truth["follower"]
+                         if cut_down - 0.5 <= s["rx"] <= cut_up + 0.5])
+    vehicle_gap_s = float(np.diff(arrivals).max()) if arrivals.size > 1 else float("inf")
+    assert vehicle_gap_s < VEHICLE_GAP_MAX_S, (
+        f"the on-board router stopped routing the vehicle's own truth for {vehicle_gap_s:.2f} s "
+        "during the cut")
     assert held["t"].size > 10, "no follower truth seen on the vehicle during the cut"
     last_cmd_before = max(c["rx"] for c in before)
 
@@ -336,6 +349,7 @@ def test_that_the_stack_flies_across_three_hosts_and_survives_a_cut_vehicle_link
         ("link down (ip link down -> up)", f"{cut_up - cut_down:.2f} s"),
         ("commands gap seen on the vehicle", f"{first_cmd_after - last_cmd_before:.2f} s"),
         ("follower speed when cut", f"{in_cut['speed'][0]:.2f} m/s"),
+        ("longest gap in truth arriving on the vehicle, cut", f"{vehicle_gap_s:.2f} s"),
         ("bridge HOLD after cut", f"{first_hold - cut_down:.2f} s"),
         ("follower speed at HOLD", f"{at_hold['speed'][0]:.2f} m/s"),
         ("follower speed, last 0.5 s of cut, max", f"{held['speed'].max():.2f} m/s"),

@@ -1,0 +1,62 @@
+"""One zenoh session for the router-cut test, run inside a network namespace.
+
+``python -m tests.multihost.cut_node ROLE ENDPOINT NAME [OUT]``
+
+- ``router``: a router listening on ENDPOINT.
+- ``pub``: a client of ENDPOINT publishing 200 B on ``cut/NAME`` at 100 Hz and subscribed to
+  ``cut/**`` (so the router has data to send it: a cut link then holds unsent data).
+- ``sub``: a client of ENDPOINT writing the Unix arrival time of each ``cut/local`` sample to OUT.
+
+Sessions are built by ``build_zenoh_config``, as every service's is.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+
+import zenoh
+
+from services.runtime.config import ZenohSettings
+from services.runtime.signals import install_stop_signals
+from services.runtime.zenoh_config import build_zenoh_config
+
+PUBLISH_PERIOD_S = 0.01
+PAYLOAD = b"x" * 200
+
+
+def main(argv: list[str]) -> int:
+    role, endpoint, name = argv[0], argv[1], argv[2]
+    stop = threading.Event()
+    install_stop_signals(stop)
+    if role == "router":
+        settings = ZenohSettings(mode="router", listen=(endpoint,), connect=())
+    else:
+        settings = ZenohSettings(mode="client", connect=(endpoint,))
+    with zenoh.open(build_zenoh_config(settings)) as session:
+        if role == "router":
+            print("started", flush=True)
+            stop.wait()
+        elif role == "sub":
+            with open(argv[3], "w") as out:
+                def on_sample(_sample: zenoh.Sample) -> None:
+                    out.write(f"{time.time()}\n")
+                    out.flush()
+
+                sub = session.declare_subscriber("cut/local", on_sample)
+                print("started", flush=True)
+                stop.wait()
+                sub.undeclare()
+        else:
+            pub = session.declare_publisher(f"cut/{name}")
+            sub = session.declare_subscriber("cut/**", lambda _sample: None)
+            print("started", flush=True)
+            while not stop.wait(PUBLISH_PERIOD_S):
+                pub.put(PAYLOAD)
+            sub.undeclare()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
