@@ -18,7 +18,7 @@ log = logging.getLogger(__name__)
 # data is acknowledged or 10 s pass. Those closes run on zenoh's receive runtime, which has 2
 # threads: a router whose remote clients (tracker, filter, localisation behind one cut link)
 # expire together stops routing for every session, the vehicle's own included. The three-host
-# test's 3 s cut showed it in 4 runs of 4: the sim's truth reached the on-board observer 1.8-2.1 s
+# test's 3 s cut showed it in 3 runs of 3: the sim's truth reached the on-board observer 1.8-2.1 s
 # late, all at once when the link came back (eclipse-zenoh/zenoh#2718 reports the same stall).
 # More receive threads than links that can die at once keep the rest routing; idle tokio
 # workers cost nothing. A ZENOH_RUNTIME the user sets is theirs and is left alone.

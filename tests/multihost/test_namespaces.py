@@ -87,7 +87,7 @@ PRE_CUT_MEAN_TOLERANCE_M = 1.5
 # the on-board router while the link is down. The observer keeps every 2nd sample of the 100 Hz
 # truth, 20 ms apart. With zenoh's default 2 receive threads the router stopped routing for
 # 1.8-2.1 s from ~1 s into the cut (the ground clients' leases expiring, their TCP closes
-# lingering on unsent data) in 4 runs of 4 here, and in CI the truth of the cut's last 0.5 s
+# lingering on unsent data) in 3 runs of 3 here, and in CI the truth of the cut's last 0.5 s
 # never arrived at all (services/runtime/zenoh_config.py).
 VEHICLE_GAP_MAX_S = 0.5
 # The settled stand-off behind the hovering target at the end.
