@@ -14,7 +14,8 @@
 # A_TARGET_MAX, J_TARGET_MAX, K_SIGMA_POS, K_SIGMA_VEL, ROBUST_ALPHA; STAND_OFF for the follow
 # law) have no default here: unset, the filter's own defaults apply (robust mode, d_min 3 m:
 # services/safety_filter/config.py, the only copy), and the filter reports what it uses.
-# START_DISTANCE: how far behind the target the follower starts (`run` sets the stand-off).
+# START_DISTANCE: how far behind the target the follower starts (`run` sets it: --start-distance,
+# else the larger of 5 m and the stand-off).
 name: safefollow
 
 # The dataflow, as each service's code declares it (services/<name>/dataflow.py, checked

@@ -57,6 +57,12 @@ LANDED_LANDING = 4
 # vehicle waiting for a GPS fix can take longer. 120 s is 2.4 times the slowest seen.
 ARM_DEADLINE_S = 120.0
 # Keywords of the STATUSTEXTs that say why PX4 will not arm (Commander's preflight checks).
+# The filter "cleared" the take-off climb when its answer climbs at least this share of the
+# request. Less is the filter holding the climb back (a target near the climb), not PX4 failing
+# to climb: on the ground PX4 does not lift off on a weak climb, and a sideways escape cannot be
+# flown there (docs/px4.md, "Taking off near a target").
+TAKEOFF_CLEARED_SHARE = 0.5
+
 ARM_REFUSAL_WORDS = ("arm", "denied", "preflight", "fail", "not ready", "health", "reject")
 
 
@@ -71,7 +77,14 @@ class BridgeConfig(BaseModel):
     takeoff_climb_mps: float = Field(
         1.5, gt=0.1, le=3.0, description="climb speed (PX4 MPC_TKO_SPEED)"
     )
-    takeoff_timeout_s: float = Field(40.0, gt=0.0)
+    takeoff_timeout_s: float = Field(
+        40.0, gt=0.0, description="PX4 must reach the altitude in this much time of a climb "
+        "the filter cleared (a climb it holds back does not count)"
+    )
+    takeoff_hold_limit_s: float = Field(
+        120.0, gt=0.0, le=3600.0, description="give up a take-off the safety filter has held "
+        "back this long in all (a target within its certified distance of the climb)"
+    )
     auto_takeoff: bool = Field(True, description="arm and take off on start")
     auto_follow: bool = Field(True, description="follow cmd/safe once at altitude")
     cmd_deadline_s: float = Field(
@@ -208,6 +221,10 @@ class OffboardStateMachine:
         self.arm_attempts = 0
         self.arm_last_result: int | None = None
         self.arm_wait_s: float | None = None  # how long PX4 took to accept arming
+        # TAKEOFF: time with the climb cleared by the filter and time with it held back
+        self.takeoff_cleared_s = 0.0
+        self.takeoff_held_s = 0.0
+        self._takeoff_tick_mono_s: float | None = None
         # The parameter check (services/mavlink_bridge/params.py): None while it runs, then
         # "" to fly or the reason not to. The shell sets None at start; without a check, fly.
         self.params_block: str | None = ""
@@ -243,9 +260,29 @@ class OffboardStateMachine:
         self.detail = detail
         self._phase_mono_s = now_mono_s
         self._pending = None
+        if phase is BridgePhase.TAKEOFF:
+            self.takeoff_cleared_s = self.takeoff_held_s = 0.0
+            self._takeoff_tick_mono_s = now_mono_s
 
     def _in_phase_s(self, now_mono_s: float) -> float:
         return now_mono_s - self._phase_mono_s
+
+    def _count_takeoff_time(self, now_mono_s: float, request: tuple[float, float, float],
+                            setpoint: tuple[float, float, float], answered: bool) -> None:
+        """Book the time since the last TAKEOFF tick as cleared (the filter's answer climbs at
+        least TAKEOFF_CLEARED_SHARE of the request) or held back, and say which in the detail."""
+        last = self._takeoff_tick_mono_s
+        dt_s = max(0.0, now_mono_s - last) if last is not None else 0.0
+        self._takeoff_tick_mono_s = now_mono_s
+        climb_mps, asked_mps = -setpoint[2], -request[2]
+        if answered and climb_mps >= TAKEOFF_CLEARED_SHARE * asked_mps:
+            self.takeoff_cleared_s += dt_s
+            self.detail = f"climbing: {self.takeoff_cleared_s:.0f} s of cleared climb"
+        else:
+            self.takeoff_held_s += dt_s
+            cleared = f"clears {climb_mps:.2f} of {asked_mps:.2f} m/s" if answered else "no answer"
+            self.detail = (f"take-off held by the safety filter {self.takeoff_held_s:.0f} s "
+                           f"({cleared})")
 
     def _command(self, request: CommandRequest, now_mono_s: float) -> list[CommandRequest]:
         """Send ``request``, then again every ``ack_timeout_s`` while its effect is not seen
@@ -391,23 +428,32 @@ class OffboardStateMachine:
                     f"at {alt:.1f} m",
                 )
                 self._stale_since_mono_s = None
-            elif self._in_phase_s(now_mono_s) > c.takeoff_timeout_s:
-                self._enter(BridgePhase.FAILED, now_mono_s, f"take-off stuck at {alt:.1f} m")
+            elif self.takeoff_cleared_s > c.takeoff_timeout_s:
+                self._enter(BridgePhase.FAILED, now_mono_s, (
+                    f"take-off stuck at {alt:.1f} m: PX4 did not climb in "
+                    f"{self.takeoff_cleared_s:.0f} s of a climb the filter cleared"))
+            elif self._in_phase_s(now_mono_s) > c.takeoff_hold_limit_s:
+                self._enter(BridgePhase.FAILED, now_mono_s, (
+                    f"take-off held by the safety filter for {self.takeoff_held_s:.0f} of "
+                    f"{self._in_phase_s(now_mono_s):.0f} s at {alt:.1f} m: the target is within "
+                    "its certified distance of the climb"))
             elif not ap.armed:
                 self._enter(BridgePhase.FAILED, now_mono_s, "disarmed during take-off")
             else:
                 # NED: climbing is negative z velocity; slow down over the last metre. Only the
                 # filter's answer to this request flies; until it comes, zero (PX4 stays put).
                 takeoff_request = (0.0, 0.0, -min(c.takeoff_climb_mps, max(0.3, error)))
-                if (
+                answered = (
                     fresh is not None
                     and fresh.nominal_law is NominalLaw.TAKEOFF
                     and ap.in_mode(PX4_MAIN_OFFBOARD)
-                ):
+                )
+                if answered:
                     setpoint, source, forwarded = (
                         fresh.velocity_ned_mps, SetpointSource.FILTER, fresh
                     )
                     self.counters["setpoints.takeoff_filtered"] += 1
+                self._count_takeoff_time(now_mono_s, takeoff_request, setpoint, answered)
         elif ph is BridgePhase.FOLLOW:
             if fresh is not None and ap.in_mode(PX4_MAIN_OFFBOARD):
                 setpoint, source, forwarded = fresh.velocity_ned_mps, SetpointSource.FILTER, fresh

@@ -4,8 +4,11 @@ safety parameter, checked before anything starts."""
 from __future__ import annotations
 
 import argparse
+import math
 import os
 from pathlib import Path
+
+from pydantic import ValidationError
 
 from schemas.models import FilterTrigger, LocalisationSource, NominalLaw, Scenario
 from services.run.launcher import DEFAULT_COMPOSE
@@ -17,6 +20,7 @@ from services.safety_filter.config import (
     safety_overrides,
 )
 from services.safety_filter.service import SafetyFilterServiceConfig
+from services.sim.core import SimConfig
 from services.sim.trajectories import read_track_csv, start_distance_m
 from services.tracker.nominal import NominalConfig
 
@@ -83,6 +87,14 @@ def add_stack_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--stand-off", type=float, help="follow-law stand-off (m); default d_min + 1 m"
     )
+    p.add_argument(
+        "--start-distance",
+        type=float,
+        metavar="M",
+        help="how far south of the target's start the follower takes off (m); default the "
+        "larger of 5 m and the stand-off. A target hovering above and near the take-off spot "
+        "can hold the climb on the ground (docs/px4.md, 'Taking off near a target')",
+    )
     add_safety_arguments(p)
 
 
@@ -99,6 +111,13 @@ def resolve_stack_arguments(parser: argparse.ArgumentParser, args: argparse.Name
             parser.error(f"--track: {exc}")
         args.track = str(Path(args.track).resolve())
     args.scenario = args.scenario or "forward"
+    if getattr(args, "start_distance", None) is not None:
+        if not math.isfinite(args.start_distance):
+            parser.error(f"--start-distance must be finite (m), got {args.start_distance}")
+        try:  # the sim's own bounds, checked before anything starts
+            SimConfig(start_distance_m=args.start_distance)
+        except ValidationError as exc:
+            parser.error(f"--start-distance {args.start_distance}: {exc.errors()[0]['msg']}")
     if args.config is not None:
         args.config = str(Path(args.config).resolve())
     overrides = {"filter": safety_overrides(args, os.environ)}
@@ -118,7 +137,8 @@ def stack_variables(args: argparse.Namespace) -> dict[str, str]:
     """The compose variables for the scenario, the track and the safety parameters."""
     out = {"SCENARIO": args.scenario, **safety_compose_variables(args)}
     stand_off = NominalConfig(d_min_m=args.filter.d_min_m, d_follow_m=args.stand_off).stand_off_m
-    out["START_DISTANCE"] = str(start_distance_m(stand_off))
+    start = getattr(args, "start_distance", None)
+    out["START_DISTANCE"] = str(start_distance_m(stand_off) if start is None else start)
     for name, value in (("TRACK", args.track), ("CONFIG", args.config),
                         ("STAND_OFF", args.stand_off)):
         if value is not None:

@@ -118,6 +118,31 @@ def check_flight(px4: Px4Sitl, run: StackRun, case: str, rows: list[dict[str, An
     return m
 
 
+def takeoff_offset_m(out_dir: Path) -> float | None:
+    """How far north of the follower's take-off spot the target started (m): the target's
+    first state against the follower's first true one (SIH's, not PX4's estimate, which comes
+    first)."""
+    keys = Keys("safefollow")
+    first: dict[str, VehicleState] = {}
+    for key, m in read_messages(out_dir / "recording.mcap", (VehicleState,)):
+        true_follower = m.vehicle != "follower" or m.source is StateSource.SIM
+        if key == keys.truth(m.vehicle) and m.vehicle not in first and true_follower:
+            first[m.vehicle] = m
+        if len(first) == 2:
+            return first["target"].position_ned_m[0] - first["follower"].position_ned_m[0]
+    return None
+
+
+# A GPS-tracked target hovering 5 m north of the take-off spot, 10 m up, is at the edge of the
+# robust filter's certified set from the ground (a target above costs 4-10 m of floor more than
+# a level one, GPS's track margins ~3 m more: docs/robust-cbf.md, "The stand-off floor"), and
+# on the ground the follower cannot fly the sideways escape the filter adds to the climb. In
+# CI it sat there until the bridge's take-off limit (40 s) ran out. From 10 m the climb is
+# clear; the follower then closes in to where the filter holds it (docs/px4.md, "Taking off
+# near a target").
+START_DISTANCE_M = {"gps": 10.0}
+
+
 @pytest.mark.parametrize(("scenario", "source"), [
     ("forward", "mocap"), ("backward", "gps"), ("turns", "uips"),
 ])
@@ -125,8 +150,15 @@ def test_that_the_stack_flies_real_px4_keeps_d_min_and_lands(
     px4_factory: Any, tmp_path: Path, px4_rows: list[dict[str, Any]], scenario: str, source: str,
 ) -> None:
     px4 = px4_factory()
-    run = run_stack(px4, tmp_path / "out", scenario=scenario, source=source)
+    start_m = START_DISTANCE_M.get(source)
+    extra = ["--start-distance", str(start_m)] if start_m is not None else []
+    run = run_stack(px4, tmp_path / "out", scenario=scenario, source=source, extra=extra)
     check_flight(px4, run, f"{scenario}/{source}", px4_rows)
+    # The sim anchors the target's frame on that first true state: 5.00 and 10.00 m here.
+    offset_m = takeoff_offset_m(run.out_dir)
+    expected_m = 5.0 if start_m is None else start_m
+    assert offset_m is not None and abs(offset_m - expected_m) < 0.5, (
+        f"the target started {offset_m} m north of the take-off spot, not {expected_m} m")
 
 
 def test_that_a_killed_bridge_leaves_px4_safe_and_the_flight_resumes_and_lands(

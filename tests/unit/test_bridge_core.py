@@ -137,6 +137,44 @@ def test_that_the_take_off_climb_flies_only_as_the_filter_cleared_it() -> None:
     assert loop.sm.phase is BridgePhase.TAKEOFF
 
 
+def test_that_a_take_off_the_filter_holds_back_waits_and_is_told_apart_from_px4_not_climbing(
+) -> None:
+    # The filter answers every request with a tenth of the climb (a target near the climb):
+    # past takeoff_timeout_s the bridge still waits, and says who holds the climb.
+    loop = Loop(filter_takeoff=False, takeoff_altitude_m=3.0, takeoff_timeout_s=5.0,
+                takeoff_hold_limit_s=12.0)
+    loop.run_until(BridgePhase.TAKEOFF)
+    while loop.t < 10.0:
+        request = loop.outputs[-1].takeoff_request_ned_mps
+        if request is not None:
+            loop.cmd = SafeVelocity(len(loop.outputs), T0_UNIX + loop.t, 0.5,
+                                    (-0.6, 0.0, 0.1 * request[2]), T0_UNIX + loop.t,
+                                    NominalLaw.TAKEOFF)
+            loop.cmd_arrival = loop.t
+        loop.step()
+        loop.ap.altitude_m = 0.0  # on the ground: PX4 does not lift off on a weak climb
+    assert loop.sm.phase is BridgePhase.TAKEOFF, loop.sm.detail
+    assert loop.sm.detail.startswith("take-off held by the safety filter"), loop.sm.detail
+    assert "clears 0.15 of 1.50 m/s" in loop.sm.detail
+    assert loop.sm.takeoff_cleared_s == 0.0 and loop.sm.takeoff_held_s > 5.0
+    # ... and gives up at the hold limit, naming the filter, not PX4.
+    loop.step(int(4.0 / DT))
+    assert loop.sm.phase is BridgePhase.FAILED
+    assert "held by the safety filter" in loop.sm.detail and "certified" in loop.sm.detail
+
+
+def test_that_a_cleared_climb_px4_does_not_fly_fails_the_take_off_after_its_timeout() -> None:
+    loop = Loop(takeoff_altitude_m=3.0, takeoff_timeout_s=5.0, takeoff_hold_limit_s=60.0)
+    loop.run_until(BridgePhase.TAKEOFF)
+    entered = loop.t
+    while loop.sm.phase is BridgePhase.TAKEOFF and loop.t < entered + 20.0:
+        loop.step()
+        loop.ap.altitude_m = 0.0  # the filter passes the climb through; PX4 does not climb
+    assert loop.sm.phase is BridgePhase.FAILED
+    assert loop.sm.detail.startswith("take-off stuck at 0.0 m: PX4 did not climb"), loop.sm.detail
+    assert 5.0 < loop.t - entered < 6.0
+
+
 def test_that_a_stale_command_is_never_forwarded_and_the_bridge_brakes_then_holds() -> None:
     loop = Loop(takeoff_altitude_m=2.0, hold_after_s=1.0)
     loop.run_until(BridgePhase.FOLLOW)
