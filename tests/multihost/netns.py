@@ -18,8 +18,10 @@ import signal
 import subprocess
 import sys
 import uuid
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
+
+import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -101,6 +103,23 @@ class Network:
                 problems.append(f"{ns}: {gone.stderr.strip()}")
         self.made.clear()
         return problems
+
+
+@contextlib.contextmanager
+def network_for_test(hosts: Mapping[str, int], subnet: str = "10.201.0") -> Iterator[Network]:
+    """A test's network: fails the test (never skips) where namespaces cannot be made, and
+    fails it too if any namespace outlives it."""
+    try:
+        check_available()
+    except NetnsUnavailableError as exc:
+        pytest.fail(f"this test needs network namespaces (root, iproute2): {exc}")
+    net = Network(hosts, subnet)
+    try:
+        net.create()
+        yield net
+    finally:
+        problems = net.destroy()
+        assert not problems, f"namespaces left behind: {problems}"
 
 
 class NsProcess:

@@ -28,6 +28,7 @@ import json
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -36,13 +37,7 @@ import pytest
 
 from schemas import TargetState, VehicleState
 from services.run.recorder import read_recording
-from tests.multihost.netns import (
-    REPO,
-    NetnsUnavailableError,
-    Network,
-    NsProcess,
-    check_available,
-)
+from tests.multihost.netns import REPO, Network, NsProcess, network_for_test
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -207,18 +202,9 @@ def _single_host_series(tmp: Path) -> tuple[dict[str, np.ndarray], dict[str, Any
 
 
 @pytest.fixture
-def network() -> Any:
-    try:
-        check_available()
-    except NetnsUnavailableError as exc:
-        pytest.fail(f"multi-host test needs network namespaces (root, iproute2): {exc}")
-    net = Network(HOSTS)
-    try:
-        net.create()
+def network() -> Iterator[Network]:
+    with network_for_test(HOSTS) as net:
         yield net
-    finally:
-        problems = net.destroy()
-        assert not problems, f"namespaces left behind: {problems}"
 
 
 def test_that_the_stack_flies_across_three_hosts_and_survives_a_cut_vehicle_link(

@@ -15,13 +15,13 @@ more threads (services/runtime/zenoh_config.py); this test fails without it
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
 
-from tests.multihost.netns import NetnsUnavailableError, Network, NsProcess, check_available
+from tests.multihost.netns import Network, NsProcess, network_for_test
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -37,18 +37,9 @@ LOCAL_GAP_MAX_S = 0.3
 
 
 @pytest.fixture
-def network() -> Any:
-    try:
-        check_available()
-    except NetnsUnavailableError as exc:
-        pytest.fail(f"router-cut test needs network namespaces (root, iproute2): {exc}")
-    net = Network(HOSTS, subnet=SUBNET)
-    try:
-        net.create()
+def network() -> Iterator[Network]:
+    with network_for_test(HOSTS, SUBNET) as net:
         yield net
-    finally:
-        problems = net.destroy()
-        assert not problems, f"namespaces left behind: {problems}"
 
 
 def _started(procs: list[NsProcess], timeout_s: float = 30.0) -> None:
