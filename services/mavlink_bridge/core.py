@@ -56,13 +56,15 @@ LANDED_LANDING = 4
 # denied: Resolve system health failures first") until its estimator converges; a real
 # vehicle waiting for a GPS fix can take longer. 120 s is 2.4 times the slowest seen.
 ARM_DEADLINE_S = 120.0
-# Keywords of the STATUSTEXTs that say why PX4 will not arm (Commander's preflight checks).
 # The filter "cleared" the take-off climb when its answer climbs at least this share of the
 # request. Less is the filter holding the climb back (a target near the climb), not PX4 failing
 # to climb: on the ground PX4 does not lift off on a weak climb, and a sideways escape cannot be
 # flown there (docs/px4.md, "Taking off near a target").
 TAKEOFF_CLEARED_SHARE = 0.5
-
+# Height above the take-off spot from which a held climb may end the take-off where it is: PX4
+# reports "in air" as soon as its thrust rises, before the vehicle has moved.
+TAKEOFF_AIRBORNE_HEIGHT_M = 1.0
+# Keywords of the STATUSTEXTs that say why PX4 will not arm (Commander's preflight checks).
 ARM_REFUSAL_WORDS = ("arm", "denied", "preflight", "fail", "not ready", "health", "reject")
 
 
@@ -78,12 +80,18 @@ class BridgeConfig(BaseModel):
         1.5, gt=0.1, le=3.0, description="climb speed (PX4 MPC_TKO_SPEED)"
     )
     takeoff_timeout_s: float = Field(
-        40.0, gt=0.0, description="PX4 must reach the altitude in this much time of a climb "
-        "the filter cleared (a climb it holds back does not count)"
+        40.0, gt=0.0, le=600.0, description="PX4 must reach the altitude within this much time "
+        "of a climb the filter cleared or did not answer (a climb it holds back does not count)"
     )
     takeoff_hold_limit_s: float = Field(
-        120.0, gt=0.0, le=3600.0, description="give up a take-off the safety filter has held "
-        "back this long in all (a target within its certified distance of the climb)"
+        60.0, gt=0.0, le=3600.0, description="on the ground, give up a take-off whose climb the "
+        "safety filter has held back this long in all (a target within its certified distance "
+        "of the climb)"
+    )
+    takeoff_accept_held_s: float = Field(
+        5.0, gt=0.0, le=60.0, description="airborne, a climb the filter holds back this long in "
+        "a row ends the take-off where the vehicle is: FOLLOW, the filter flying it, rather than "
+        "PX4's hold"
     )
     auto_takeoff: bool = Field(True, description="arm and take off on start")
     auto_follow: bool = Field(True, description="follow cmd/safe once at altitude")
@@ -117,6 +125,15 @@ class BridgeTrigger(StrEnum):
 
     COMMAND = "command"  # each new cmd/safe at once; setpoint_rate_hz is the keep-alive
     CLOCK = "clock"  # a fixed-rate loop (the design before issue 15; the e2e bench's floor)
+
+
+class TakeoffTime(StrEnum):
+    """What a tick of TAKEOFF was: the bridge's climb cleared by the filter, held back by it, or
+    not answered at all (no fresh take-off answer, or PX4 not in OFFBOARD)."""
+
+    CLEARED = "cleared"
+    HELD = "held"
+    UNANSWERED = "unanswered"
 
 
 class SetpointSource(StrEnum):
@@ -221,10 +238,10 @@ class OffboardStateMachine:
         self.arm_attempts = 0
         self.arm_last_result: int | None = None
         self.arm_wait_s: float | None = None  # how long PX4 took to accept arming
-        # TAKEOFF: time with the climb cleared by the filter and time with it held back
-        self.takeoff_cleared_s = 0.0
-        self.takeoff_held_s = 0.0
-        self._takeoff_tick_mono_s: float | None = None
+        # TAKEOFF: the time of each kind, the last tick's, and since when the climb is held
+        self.takeoff_time_s: dict[TakeoffTime, float] = dict.fromkeys(TakeoffTime, 0.0)
+        self._takeoff_tick_mono_s = 0.0
+        self._takeoff_held_since_mono_s: float | None = None
         # The parameter check (services/mavlink_bridge/params.py): None while it runs, then
         # "" to fly or the reason not to. The shell sets None at start; without a check, fly.
         self.params_block: str | None = ""
@@ -261,28 +278,78 @@ class OffboardStateMachine:
         self._phase_mono_s = now_mono_s
         self._pending = None
         if phase is BridgePhase.TAKEOFF:
-            self.takeoff_cleared_s = self.takeoff_held_s = 0.0
+            self.takeoff_time_s = dict.fromkeys(TakeoffTime, 0.0)
             self._takeoff_tick_mono_s = now_mono_s
+            self._takeoff_held_since_mono_s = None
 
     def _in_phase_s(self, now_mono_s: float) -> float:
         return now_mono_s - self._phase_mono_s
 
     def _count_takeoff_time(self, now_mono_s: float, request: tuple[float, float, float],
-                            setpoint: tuple[float, float, float], answered: bool) -> None:
-        """Book the time since the last TAKEOFF tick as cleared (the filter's answer climbs at
-        least TAKEOFF_CLEARED_SHARE of the request) or held back, and say which in the detail."""
-        last = self._takeoff_tick_mono_s
-        dt_s = max(0.0, now_mono_s - last) if last is not None else 0.0
+                            setpoint: tuple[float, float, float], answered: bool,
+                            ap: AutopilotView) -> TakeoffTime:
+        """Book the time since the last TAKEOFF tick by what this tick was (cleared: the
+        filter's answer climbs at least TAKEOFF_CLEARED_SHARE of the request) and say it in
+        the detail."""
+        dt_s = max(0.0, now_mono_s - self._takeoff_tick_mono_s)
         self._takeoff_tick_mono_s = now_mono_s
         climb_mps, asked_mps = -setpoint[2], -request[2]
-        if answered and climb_mps >= TAKEOFF_CLEARED_SHARE * asked_mps:
-            self.takeoff_cleared_s += dt_s
-            self.detail = f"climbing: {self.takeoff_cleared_s:.0f} s of cleared climb"
+        if not answered:
+            kind = TakeoffTime.UNANSWERED
+        elif climb_mps >= TAKEOFF_CLEARED_SHARE * asked_mps:
+            kind = TakeoffTime.CLEARED
         else:
-            self.takeoff_held_s += dt_s
-            cleared = f"clears {climb_mps:.2f} of {asked_mps:.2f} m/s" if answered else "no answer"
-            self.detail = (f"take-off held by the safety filter {self.takeoff_held_s:.0f} s "
-                           f"({cleared})")
+            kind = TakeoffTime.HELD
+        self.takeoff_time_s[kind] += dt_s
+        if kind is TakeoffTime.HELD:
+            if self._takeoff_held_since_mono_s is None:
+                self._takeoff_held_since_mono_s = now_mono_s
+        else:
+            self._takeoff_held_since_mono_s = None
+        t = self.takeoff_time_s[kind]
+        self.detail = {
+            TakeoffTime.CLEARED: f"climbing: {t:.0f} s of a climb the filter cleared",
+            TakeoffTime.HELD: f"take-off held by the safety filter {t:.0f} s (it clears "
+            f"{climb_mps:.2f} of {asked_mps:.2f} m/s)",
+            TakeoffTime.UNANSWERED: f"no answer to the take-off climb for {t:.0f} s ("
+            + ("no fresh cmd/safe for it)" if ap.in_mode(PX4_MAIN_OFFBOARD)
+               else f"autopilot in {ap.mode_name}, not OFFBOARD)"),
+        }[kind]
+        return kind
+
+    def _check_takeoff_time(self, now_mono_s: float, alt_m: float, kind: TakeoffTime,
+                            ap: AutopilotView) -> None:
+        """End a take-off that is not getting anywhere, naming who holds it: PX4 (a climb the
+        filter cleared, or no answer at all, past takeoff_timeout_s), or the filter (a held
+        climb: on the ground past takeoff_hold_limit_s it fails; airborne, held for
+        takeoff_accept_held_s in a row, the take-off ends where the vehicle is)."""
+        c = self.config
+        t = self.takeoff_time_s
+        flying_s = t[TakeoffTime.CLEARED] + t[TakeoffTime.UNANSWERED]
+        height_m = alt_m - (self._start_altitude_m or 0.0)
+        held_since = self._takeoff_held_since_mono_s
+        airborne = ap.landed_state == LANDED_IN_AIR and height_m >= TAKEOFF_AIRBORNE_HEIGHT_M
+        if flying_s > c.takeoff_timeout_s:
+            why = (
+                f"take-off stuck at {alt_m:.1f} m: PX4 did not climb in "
+                f"{t[TakeoffTime.CLEARED]:.0f} s of a climb the filter cleared"
+                if t[TakeoffTime.CLEARED] >= t[TakeoffTime.UNANSWERED]
+                else f"take-off failed at {alt_m:.1f} m: {self.detail}"
+            )
+            self._enter(BridgePhase.FAILED, now_mono_s, why)
+        elif kind is TakeoffTime.HELD and airborne and held_since is not None and (
+            now_mono_s - held_since >= c.takeoff_accept_held_s
+        ):
+            self._enter(
+                BridgePhase.FOLLOW if c.auto_follow else BridgePhase.HOLD,
+                now_mono_s,
+                f"take-off ended at {alt_m:.1f} m: the safety filter holds the climb",
+            )
+            self._stale_since_mono_s = None
+        elif t[TakeoffTime.HELD] > c.takeoff_hold_limit_s:
+            self._enter(BridgePhase.FAILED, now_mono_s, (
+                f"take-off held by the safety filter for {t[TakeoffTime.HELD]:.0f} s at "
+                f"{alt_m:.1f} m: the target is within its certified distance of the climb"))
 
     def _command(self, request: CommandRequest, now_mono_s: float) -> list[CommandRequest]:
         """Send ``request``, then again every ``ack_timeout_s`` while its effect is not seen
@@ -428,15 +495,6 @@ class OffboardStateMachine:
                     f"at {alt:.1f} m",
                 )
                 self._stale_since_mono_s = None
-            elif self.takeoff_cleared_s > c.takeoff_timeout_s:
-                self._enter(BridgePhase.FAILED, now_mono_s, (
-                    f"take-off stuck at {alt:.1f} m: PX4 did not climb in "
-                    f"{self.takeoff_cleared_s:.0f} s of a climb the filter cleared"))
-            elif self._in_phase_s(now_mono_s) > c.takeoff_hold_limit_s:
-                self._enter(BridgePhase.FAILED, now_mono_s, (
-                    f"take-off held by the safety filter for {self.takeoff_held_s:.0f} of "
-                    f"{self._in_phase_s(now_mono_s):.0f} s at {alt:.1f} m: the target is within "
-                    "its certified distance of the climb"))
             elif not ap.armed:
                 self._enter(BridgePhase.FAILED, now_mono_s, "disarmed during take-off")
             else:
@@ -453,7 +511,11 @@ class OffboardStateMachine:
                         fresh.velocity_ned_mps, SetpointSource.FILTER, fresh
                     )
                     self.counters["setpoints.takeoff_filtered"] += 1
-                self._count_takeoff_time(now_mono_s, takeoff_request, setpoint, answered)
+                self._check_takeoff_time(
+                    now_mono_s, alt,
+                    self._count_takeoff_time(now_mono_s, takeoff_request, setpoint, answered, ap),
+                    ap,
+                )
         elif ph is BridgePhase.FOLLOW:
             if fresh is not None and ap.in_mode(PX4_MAIN_OFFBOARD):
                 setpoint, source, forwarded = fresh.velocity_ned_mps, SetpointSource.FILTER, fresh

@@ -248,6 +248,8 @@ class MavlinkBridge:
         if self.sm.arm_wait_s is not None:
             gauges["arm_wait_ms"] = round(self.sm.arm_wait_s * 1000)
         gauges["arm.attempts"] = self.sm.arm_attempts
+        gauges.update({f"takeoff.{kind.value}_ms": round(t_s * 1000)
+                       for kind, t_s in self.sm.takeoff_time_s.items()})
         self.rt.set_gauges(gauges)
 
     def close(self) -> None:

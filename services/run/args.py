@@ -111,13 +111,6 @@ def resolve_stack_arguments(parser: argparse.ArgumentParser, args: argparse.Name
             parser.error(f"--track: {exc}")
         args.track = str(Path(args.track).resolve())
     args.scenario = args.scenario or "forward"
-    if getattr(args, "start_distance", None) is not None:
-        if not math.isfinite(args.start_distance):
-            parser.error(f"--start-distance must be finite (m), got {args.start_distance}")
-        try:  # the sim's own bounds, checked before anything starts
-            SimConfig(start_distance_m=args.start_distance)
-        except ValidationError as exc:
-            parser.error(f"--start-distance {args.start_distance}: {exc.errors()[0]['msg']}")
     if args.config is not None:
         args.config = str(Path(args.config).resolve())
     overrides = {"filter": safety_overrides(args, os.environ)}
@@ -131,13 +124,24 @@ def resolve_stack_arguments(parser: argparse.ArgumentParser, args: argparse.Name
         ).filter
     except ConfigError as exc:
         parser.error(str(exc))
+    if args.start_distance is not None:
+        if not math.isfinite(args.start_distance):
+            parser.error(f"--start-distance must be finite (m), got {args.start_distance}")
+        try:  # the sim's own bounds, checked before anything starts
+            SimConfig(start_distance_m=args.start_distance)
+        except ValidationError as exc:
+            parser.error(f"--start-distance {args.start_distance}: {exc.errors()[0]['msg']}")
+        if args.start_distance <= args.filter.d_min_m:
+            parser.error(f"--start-distance {args.start_distance} m is not beyond d_min "
+                         f"({args.filter.d_min_m} m): the follower would climb to the target's "
+                         "altitude inside it")
 
 
 def stack_variables(args: argparse.Namespace) -> dict[str, str]:
     """The compose variables for the scenario, the track and the safety parameters."""
     out = {"SCENARIO": args.scenario, **safety_compose_variables(args)}
     stand_off = NominalConfig(d_min_m=args.filter.d_min_m, d_follow_m=args.stand_off).stand_off_m
-    start = getattr(args, "start_distance", None)
+    start = args.start_distance
     out["START_DISTANCE"] = str(start_distance_m(stand_off) if start is None else start)
     for name, value in (("TRACK", args.track), ("CONFIG", args.config),
                         ("STAND_OFF", args.stand_off)):

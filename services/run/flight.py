@@ -183,7 +183,8 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
                     mins = f"{dmin:5.2f} m" if np.isfinite(dmin) else "  -  "
                     with view.lock:
                         why = view.bridge_detail[:70]
-                    waiting = phase in (BridgePhase.PRESTREAM, BridgePhase.ARMING)
+                    waiting = phase in (BridgePhase.PRESTREAM, BridgePhase.ARMING,
+                                        BridgePhase.TAKEOFF)
                     extra = f" {why}" if waiting else ""
                     print(
                         f"\r[{now - t_start:5.1f} s] bridge={phase or '?':<10} target={mode:<9} "
@@ -207,8 +208,11 @@ def fly(args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
                     facts["error"] = f"bridge failed: {view.bridge_detail}"
                     break
                 if now > deadline:
+                    with view.lock:
+                        why = view.bridge_detail
                     facts["error"] = (
-                        f"timed out after {args.timeout} s (bridge {phase or '?'}, target {mode})"
+                        f"timed out after {args.timeout} s (bridge {phase or '?'}: {why}; "
+                        f"target {mode})"
                     )
                     break
                 stop.wait(0.1)

@@ -20,16 +20,25 @@ log = logging.getLogger(__name__)
 # expire together stops routing for every session, the vehicle's own included. The three-host
 # test's 3 s cut showed it in 3 runs of 3: the sim's truth reached the on-board observer 1.8-2.1 s
 # late, all at once when the link came back (eclipse-zenoh/zenoh#2718 reports the same stall).
-# More receive threads than links that can die at once keep the rest routing; idle tokio
-# workers cost nothing. A ZENOH_RUNTIME the user sets is theirs and is left alone.
+# With 8 receive threads no stall was seen with 1 to 16 remote clients cut for 3 s
+# (tests/multihost/test_router_cut.py; docs/deploy.md has the table); idle tokio workers cost
+# nothing. A ZENOH_RUNTIME the user sets is theirs and is left alone.
 ZENOH_RX_WORKER_THREADS = 8
 ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"
 
 
 def size_zenoh_runtime() -> None:
     """Give zenoh's receive runtime ``ZENOH_RX_WORKER_THREADS`` threads in this process (and the
-    processes it starts). Takes effect only before the process's first session opens."""
-    os.environ.setdefault(ZENOH_RUNTIME_ENV, f"(rx: (worker_threads: {ZENOH_RX_WORKER_THREADS}))")
+    processes it starts, which inherit the variable). zenoh reads it when its runtime starts,
+    at the process's first session: every session here is opened from ``build_zenoh_config``,
+    which calls this first."""
+    user = os.environ.get(ZENOH_RUNTIME_ENV)
+    if user is None:
+        os.environ[ZENOH_RUNTIME_ENV] = f"(rx: (worker_threads: {ZENOH_RX_WORKER_THREADS}))"
+    elif "rx" not in user:
+        log.warning("%s=%r leaves zenoh's receive runtime at its 2 threads: a router then stops "
+                    "routing while a cut link's clients expire (docs/deploy.md)",
+                    ZENOH_RUNTIME_ENV, user)
 
 
 def build_zenoh_config(settings: ZenohSettings) -> zenoh.Config:

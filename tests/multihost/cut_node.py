@@ -12,9 +12,11 @@ Sessions are built by ``build_zenoh_config``, as every service's is.
 
 from __future__ import annotations
 
+import argparse
 import sys
 import threading
 import time
+from enum import StrEnum
 
 import zenoh
 
@@ -26,20 +28,34 @@ PUBLISH_PERIOD_S = 0.01
 PAYLOAD = b"x" * 200
 
 
+class Role(StrEnum):
+    ROUTER = "router"
+    PUB = "pub"
+    SUB = "sub"
+
+
 def main(argv: list[str]) -> int:
-    role, endpoint, name = argv[0], argv[1], argv[2]
+    p = argparse.ArgumentParser(prog="cut_node")
+    p.add_argument("role", type=Role, choices=tuple(Role))
+    p.add_argument("endpoint")
+    p.add_argument("name")
+    p.add_argument("out", nargs="?", help="sub: where to write the arrival times")
+    args = p.parse_args(argv)
+    role, endpoint, name = args.role, args.endpoint, args.name
+    if role is Role.SUB and args.out is None:
+        p.error("sub needs OUT")
     stop = threading.Event()
     install_stop_signals(stop)
-    if role == "router":
+    if role is Role.ROUTER:
         settings = ZenohSettings(mode="router", listen=(endpoint,), connect=())
     else:
         settings = ZenohSettings(mode="client", connect=(endpoint,))
     with zenoh.open(build_zenoh_config(settings)) as session:
-        if role == "router":
+        if role is Role.ROUTER:
             print("started", flush=True)
             stop.wait()
-        elif role == "sub":
-            with open(argv[3], "w") as out:
+        elif role is Role.SUB:
+            with open(args.out, "w") as out:
                 def on_sample(_sample: zenoh.Sample) -> None:
                     out.write(f"{time.time()}\n")
                     out.flush()

@@ -117,9 +117,14 @@ def network_for_test(hosts: Mapping[str, int], subnet: str = "10.201.0") -> Iter
     try:
         net.create()
         yield net
-    finally:
+    except BaseException as exc:
+        # the test's own failure stays the one reported; leftovers are noted on it
         problems = net.destroy()
-        assert not problems, f"namespaces left behind: {problems}"
+        if problems:
+            exc.add_note(f"namespaces left behind: {problems}")
+        raise
+    problems = net.destroy()
+    assert not problems, f"namespaces left behind: {problems}"
 
 
 class NsProcess:

@@ -312,9 +312,11 @@ def test_that_the_stack_flies_across_three_hosts_and_survives_a_cut_vehicle_link
     in_cut = _window(multi, cut_down - t0, cut_up - t0)
     at_hold = _window(multi, first_hold - t0, cut_up - t0)
     held = _window(multi, cut_up - t0 - 0.5, cut_up - t0)  # the last half second of the cut
-    arrivals = np.array([s["rx"] for s in observed.truth["follower"]
-                         if cut_down - 0.5 <= s["rx"] <= cut_up + 0.5])
-    vehicle_gap_s = float(np.diff(arrivals).max()) if arrivals.size > 1 else float("inf")
+    # By arrival, not by stamp (a stalled router delivers the samples late, stamps intact); the
+    # window's ends count as arrivals, so a stall that outlasts it is a gap too.
+    window = (cut_down - 0.5, cut_up + 0.5)
+    arrivals = [s["rx"] for s in observed.truth["follower"] if window[0] <= s["rx"] <= window[1]]
+    vehicle_gap_s = float(np.diff([window[0], *arrivals, window[1]]).max())
     assert vehicle_gap_s < VEHICLE_GAP_MAX_S, (
         f"the on-board router stopped routing the vehicle's own truth for {vehicle_gap_s:.2f} s "
         "during the cut")

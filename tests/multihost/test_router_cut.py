@@ -86,8 +86,10 @@ def test_that_a_router_keeps_routing_local_traffic_while_its_remote_clients_link
     arrivals = np.array([float(x) for x in arrivals_path.read_text().split()])
     before = arrivals[arrivals < cut_down]
     assert before.size > 100, f"only {before.size} local samples before the cut"
-    during = arrivals[(arrivals >= cut_down - 0.1) & (arrivals <= cut_up + 0.5)]
-    gap_s = float(np.diff(during).max()) if during.size > 1 else float("inf")
+    # The window's ends count as arrivals: a stall that outlasts the window is a gap too.
+    window = (cut_down - 0.1, cut_up + 0.5)
+    during = arrivals[(arrivals >= window[0]) & (arrivals <= window[1])]
+    gap_s = float(np.diff(np.concatenate([[window[0]], during, [window[1]]])).max())
     print(f"\nlocal samples through the router, {REMOTE_CLIENTS} remote clients cut "
           f"{cut_up - cut_down:.2f} s: longest gap {gap_s * 1000:.0f} ms ({during.size} samples)")
     assert gap_s < LOCAL_GAP_MAX_S, (

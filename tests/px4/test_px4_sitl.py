@@ -27,6 +27,8 @@ import pytest
 
 from schemas import BridgePhase, ServiceStatus, StateSource, TargetState, VehicleState
 from schemas.keys import Keys
+from services.sim.scenario_geometry import start_distance_m
+from services.tracker.nominal import NominalConfig
 from tests.px4.sitl import REPO, Px4Sitl, StackRun, run_stack
 from tests.support.recording import read_messages
 
@@ -140,7 +142,7 @@ def takeoff_offset_m(out_dir: Path) -> float | None:
 # CI it sat there until the bridge's take-off limit (40 s) ran out. From 10 m the climb is
 # clear; the follower then closes in to where the filter holds it (docs/px4.md, "Taking off
 # near a target").
-START_DISTANCE_M = {"gps": 10.0}
+TAKEOFF_DISTANCE_M_BY_CASE = {("backward", "gps"): 10.0}
 
 
 @pytest.mark.parametrize(("scenario", "source"), [
@@ -150,13 +152,14 @@ def test_that_the_stack_flies_real_px4_keeps_d_min_and_lands(
     px4_factory: Any, tmp_path: Path, px4_rows: list[dict[str, Any]], scenario: str, source: str,
 ) -> None:
     px4 = px4_factory()
-    start_m = START_DISTANCE_M.get(source)
+    start_m = TAKEOFF_DISTANCE_M_BY_CASE.get((scenario, source))
     extra = ["--start-distance", str(start_m)] if start_m is not None else []
     run = run_stack(px4, tmp_path / "out", scenario=scenario, source=source, extra=extra)
     check_flight(px4, run, f"{scenario}/{source}", px4_rows)
     # The sim anchors the target's frame on that first true state: 5.00 and 10.00 m here.
     offset_m = takeoff_offset_m(run.out_dir)
-    expected_m = 5.0 if start_m is None else start_m
+    expected_m = (start_distance_m(NominalConfig(d_min_m=D_MIN_M).stand_off_m)
+                  if start_m is None else start_m)
     assert offset_m is not None and abs(offset_m - expected_m) < 0.5, (
         f"the target started {offset_m} m north of the take-off spot, not {expected_m} m")
 

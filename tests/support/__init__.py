@@ -27,6 +27,7 @@ from schemas import (
     encode,
     encoding_for,
 )
+from services.runtime.zenoh_config import size_zenoh_runtime
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -39,6 +40,7 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
 
 def zenoh_config(connect: Sequence[str] = (), listen: Sequence[str] = ("tcp/127.0.0.1:0",),
                  mode: str = "peer", lease_ms: int = 1000) -> zenoh.Config:
+    size_zenoh_runtime()  # the tests' sessions run on the runtime the services' do
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))

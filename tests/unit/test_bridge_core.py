@@ -17,6 +17,7 @@ from services.mavlink_bridge.core import (
     OffboardStateMachine,
     SafeVelocity,
     SetpointSource,
+    TakeoffTime,
 )
 from services.px4_modes import (
     PX4_MAIN_AUTO,
@@ -137,42 +138,90 @@ def test_that_the_take_off_climb_flies_only_as_the_filter_cleared_it() -> None:
     assert loop.sm.phase is BridgePhase.TAKEOFF
 
 
-def test_that_a_take_off_the_filter_holds_back_waits_and_is_told_apart_from_px4_not_climbing(
+def _answer_takeoff(loop: Loop, climb_share: float) -> None:
+    """The filter's answer to the bridge's last take-off request: a sideways escape and this
+    share of the climb (a target near the climb)."""
+    request = loop.outputs[-1].takeoff_request_ned_mps
+    if request is not None:
+        loop.cmd = SafeVelocity(len(loop.outputs), T0_UNIX + loop.t, 0.5,
+                                (-0.6, 0.0, climb_share * request[2]), T0_UNIX + loop.t,
+                                NominalLaw.TAKEOFF)
+        loop.cmd_arrival = loop.t
+
+
+def _fly_takeoff(loop: Loop, for_s: float, climb_share: float | None,
+                 altitude_m: float | None = 0.0) -> None:
+    """Step TAKEOFF for ``for_s`` (or until it ends) with the filter answering each request
+    with ``climb_share`` of the climb (None: no answer) and PX4 held at ``altitude_m`` (None:
+    it climbs as asked)."""
+    end = loop.t + for_s
+    while loop.sm.phase is BridgePhase.TAKEOFF and loop.t < end:
+        if climb_share is not None:
+            _answer_takeoff(loop, climb_share)
+        loop.step()
+        if altitude_m is not None:
+            loop.ap.altitude_m = altitude_m
+
+
+def test_that_a_take_off_the_filter_holds_back_on_the_ground_waits_then_fails_naming_it(
 ) -> None:
-    # The filter answers every request with a tenth of the climb (a target near the climb):
-    # past takeoff_timeout_s the bridge still waits, and says who holds the climb.
     loop = Loop(filter_takeoff=False, takeoff_altitude_m=3.0, takeoff_timeout_s=5.0,
                 takeoff_hold_limit_s=12.0)
     loop.run_until(BridgePhase.TAKEOFF)
-    while loop.t < 10.0:
-        request = loop.outputs[-1].takeoff_request_ned_mps
-        if request is not None:
-            loop.cmd = SafeVelocity(len(loop.outputs), T0_UNIX + loop.t, 0.5,
-                                    (-0.6, 0.0, 0.1 * request[2]), T0_UNIX + loop.t,
-                                    NominalLaw.TAKEOFF)
-            loop.cmd_arrival = loop.t
-        loop.step()
-        loop.ap.altitude_m = 0.0  # on the ground: PX4 does not lift off on a weak climb
+    entered = loop.t
+    # A tenth of the climb, on the ground (PX4 does not lift off on it): past takeoff_timeout_s
+    # the bridge still waits, and says who holds the climb.
+    _fly_takeoff(loop, 8.0, climb_share=0.1)
     assert loop.sm.phase is BridgePhase.TAKEOFF, loop.sm.detail
     assert loop.sm.detail.startswith("take-off held by the safety filter"), loop.sm.detail
-    assert "clears 0.15 of 1.50 m/s" in loop.sm.detail
-    assert loop.sm.takeoff_cleared_s == 0.0 and loop.sm.takeoff_held_s > 5.0
+    assert "it clears 0.15 of 1.50 m/s" in loop.sm.detail
+    assert loop.sm.takeoff_time_s[TakeoffTime.HELD] > 7.5
+    assert loop.sm.takeoff_time_s[TakeoffTime.CLEARED] == 0.0
     # ... and gives up at the hold limit, naming the filter, not PX4.
-    loop.step(int(4.0 / DT))
+    _fly_takeoff(loop, 10.0, climb_share=0.1)
     assert loop.sm.phase is BridgePhase.FAILED
-    assert "held by the safety filter" in loop.sm.detail and "certified" in loop.sm.detail
+    assert "held by the safety filter for 12 s" in loop.sm.detail, loop.sm.detail
+    assert "certified distance" in loop.sm.detail
+    assert 12.0 < loop.t - entered < 12.2
+
+
+def test_that_an_airborne_take_off_the_filter_holds_ends_where_it_is_and_follows() -> None:
+    loop = Loop(filter_takeoff=False, takeoff_altitude_m=10.0, takeoff_accept_held_s=2.0)
+    loop.run_until(BridgePhase.TAKEOFF)
+    _fly_takeoff(loop, 2.5, climb_share=1.0, altitude_m=None)  # cleared: it climbs
+    assert loop.sm.phase is BridgePhase.TAKEOFF and loop.ap.altitude_m > 2.0
+    held_at = loop.t
+    _fly_takeoff(loop, 5.0, climb_share=0.0, altitude_m=None)  # then held, in the air
+    assert loop.sm.phase is BridgePhase.FOLLOW, loop.sm.detail
+    assert loop.sm.detail.startswith("take-off ended at") and "holds the climb" in loop.sm.detail
+    assert 2.0 <= loop.t - held_at < 2.2
 
 
 def test_that_a_cleared_climb_px4_does_not_fly_fails_the_take_off_after_its_timeout() -> None:
-    loop = Loop(takeoff_altitude_m=3.0, takeoff_timeout_s=5.0, takeoff_hold_limit_s=60.0)
+    loop = Loop(takeoff_altitude_m=3.0, takeoff_timeout_s=5.0, takeoff_hold_limit_s=1.0)
     loop.run_until(BridgePhase.TAKEOFF)
     entered = loop.t
-    while loop.sm.phase is BridgePhase.TAKEOFF and loop.t < entered + 20.0:
-        loop.step()
-        loop.ap.altitude_m = 0.0  # the filter passes the climb through; PX4 does not climb
+    _fly_takeoff(loop, 20.0, climb_share=None)  # Loop's filter passes the climb through
     assert loop.sm.phase is BridgePhase.FAILED
     assert loop.sm.detail.startswith("take-off stuck at 0.0 m: PX4 did not climb"), loop.sm.detail
-    assert 5.0 < loop.t - entered < 6.0
+    assert 5.0 < loop.t - entered < 5.2  # the hold limit (1 s) is not what ended it
+
+
+def test_that_a_take_off_climb_nobody_answers_fails_after_its_timeout_saying_so() -> None:
+    loop = Loop(filter_takeoff=False, takeoff_altitude_m=3.0, takeoff_timeout_s=5.0)
+    loop.run_until(BridgePhase.TAKEOFF)
+    entered = loop.t
+    _fly_takeoff(loop, 2.0, climb_share=None)  # the filter is silent
+    assert loop.sm.detail.startswith("no answer to the take-off climb"), loop.sm.detail
+    assert "no fresh cmd/safe" in loop.sm.detail
+    loop.ap.main_mode, loop.ap.sub_mode = PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER  # PX4 left OFFBOARD
+    _fly_takeoff(loop, 0.5, climb_share=1.0)
+    assert "not OFFBOARD" in loop.sm.detail, loop.sm.detail
+    assert loop.outputs[-1].setpoint_ned_mps == (0.0, 0.0, 0.0)
+    _fly_takeoff(loop, 10.0, climb_share=1.0)
+    assert loop.sm.phase is BridgePhase.FAILED
+    assert loop.sm.detail.startswith("take-off failed at 0.0 m: no answer"), loop.sm.detail
+    assert 5.0 < loop.t - entered < 5.2
 
 
 def test_that_a_stale_command_is_never_forwarded_and_the_bridge_brakes_then_holds() -> None:

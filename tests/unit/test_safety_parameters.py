@@ -188,3 +188,27 @@ def test_that_the_robust_cores_period_is_the_filters_rate_and_is_reported() -> N
     with pytest.raises(ValueError, match="shorter than the filter period"):
         FilterConfig(rate_hz=10.0)  # a 0.07 s hold cannot cover a 0.1 s period
     assert FilterConfig(rate_hz=10.0, hold_s=0.15).tick_s == pytest.approx(0.1)
+
+
+def test_that_run_start_distance_reaches_the_sim_through_the_compose_file(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from services.run.args import build_parser, resolve_stack_arguments, stack_variables
+    from services.runtime.config import load_config
+    from services.sim.core import SimConfig
+
+    def sim_start_m(argv: list[str]) -> float | None:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        resolve_stack_arguments(parser, args)
+        spec = next(s for s in load_stack(DEFAULT_COMPOSE, stack_variables(args))
+                    if s.name == "sim")
+        return load_config(SimConfig, None, section="sim", env=spec.environment).start_distance_m
+
+    assert sim_start_m(["--start-distance", "10"]) == 10.0
+    assert sim_start_m([]) == 5.0  # the larger of 5 m and the stand-off (4 m)
+    assert sim_start_m(["--d-min", "6"]) == 7.0  # the stand-off, d_min + 1 m
+    for bad, why in (("-1", "greater than 0"), ("nan", "finite"), ("2", "not beyond d_min")):
+        with pytest.raises(SystemExit):
+            sim_start_m(["--start-distance", bad])
+        assert why in capsys.readouterr().err
