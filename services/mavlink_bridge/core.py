@@ -307,14 +307,15 @@ class OffboardStateMachine:
         else:
             self._takeoff_held_since_mono_s = None
         t = self.takeoff_time_s[kind]
-        self.detail = {
-            TakeoffTime.CLEARED: f"climbing: {t:.0f} s of a climb the filter cleared",
-            TakeoffTime.HELD: f"take-off held by the safety filter {t:.0f} s (it clears "
-            f"{climb_mps:.2f} of {asked_mps:.2f} m/s)",
-            TakeoffTime.UNANSWERED: f"no answer to the take-off climb for {t:.0f} s ("
-            + ("no fresh cmd/safe for it)" if ap.in_mode(PX4_MAIN_OFFBOARD)
-               else f"autopilot in {ap.mode_name}, not OFFBOARD)"),
-        }[kind]
+        if kind is TakeoffTime.CLEARED:
+            self.detail = f"climbing: {t:.0f} s of a climb the filter cleared"
+        elif kind is TakeoffTime.HELD:
+            self.detail = (f"take-off held by the safety filter {t:.0f} s (it clears "
+                           f"{climb_mps:.2f} of {asked_mps:.2f} m/s)")
+        else:
+            why = ("no fresh cmd/safe for it" if ap.in_mode(PX4_MAIN_OFFBOARD)
+                   else f"autopilot in {ap.mode_name}, not OFFBOARD")
+            self.detail = f"no answer to the take-off climb for {t:.0f} s ({why})"
         return kind
 
     def _check_takeoff_time(self, now_mono_s: float, alt_m: float, kind: TakeoffTime,
@@ -325,11 +326,11 @@ class OffboardStateMachine:
         takeoff_accept_held_s in a row, the take-off ends where the vehicle is)."""
         c = self.config
         t = self.takeoff_time_s
-        flying_s = t[TakeoffTime.CLEARED] + t[TakeoffTime.UNANSWERED]
+        timed_s = t[TakeoffTime.CLEARED] + t[TakeoffTime.UNANSWERED]  # takeoff_timeout_s counts it
         height_m = alt_m - (self._start_altitude_m or 0.0)
         held_since = self._takeoff_held_since_mono_s
         airborne = ap.landed_state == LANDED_IN_AIR and height_m >= TAKEOFF_AIRBORNE_HEIGHT_M
-        if flying_s > c.takeoff_timeout_s:
+        if timed_s > c.takeoff_timeout_s:
             why = (
                 f"take-off stuck at {alt_m:.1f} m: PX4 did not climb in "
                 f"{t[TakeoffTime.CLEARED]:.0f} s of a climb the filter cleared"

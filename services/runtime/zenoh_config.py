@@ -19,7 +19,7 @@ log = logging.getLogger(__name__)
 # threads: a router whose remote clients (tracker, filter, localisation behind one cut link)
 # expire together stops routing for every session, the vehicle's own included. The three-host
 # test's 3 s cut showed it in 3 runs of 3: the sim's truth reached the on-board observer 1.8-2.1 s
-# late, all at once when the link came back (eclipse-zenoh/zenoh#2718 reports the same stall).
+# late, all at once when the link came back (eclipse-zenoh/zenoh#2718 reports a similar stall).
 # With 8 receive threads no stall was seen with 1 to 16 remote clients cut for 3 s
 # (tests/multihost/test_router_cut.py; docs/deploy.md has the table); idle tokio workers cost
 # nothing. A ZENOH_RUNTIME the user sets is theirs and is left alone.

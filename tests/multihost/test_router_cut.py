@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 from tests.multihost.netns import Network, NsProcess, network_for_test
+from tests.support import wait_for
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -43,12 +44,12 @@ def network() -> Iterator[Network]:
 
 
 def _started(procs: list[NsProcess], timeout_s: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout_s
     for p in procs:
-        while "started" not in p.tail():
+        def up(p: NsProcess = p) -> bool:
             assert p.alive(), f"{p.name} exited:\n{p.tail()}"
-            assert time.monotonic() < deadline, f"{p.name} did not start:\n{p.tail()}"
-            time.sleep(0.05)
+            return "started" in p.tail()
+
+        wait_for(up, timeout_s, f"{p.name} to start", poll_s=0.05)
 
 
 def test_that_a_router_keeps_routing_local_traffic_while_its_remote_clients_link_is_cut(
