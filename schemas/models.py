@@ -205,6 +205,11 @@ class PoseEstimate(Message):
     source: Name = Field(description="localisation source: gps, mocap, uips, mavlink, ...")
     position_ned_m: Vec3
     covariance_ned_m2: Cov3 = Field(description="measurement covariance, 3x3 row-major, m^2")
+    bias_covariance_ned_m2: Cov3 | None = Field(
+        default=None,
+        description="the part of covariance_ned_m2 that is a slowly varying bias, the same in "
+        "consecutive samples (filtering does not average it out); none: all of it is white",
+    )
     velocity_ned_mps: Vec3 | None = Field(default=None, description="if the source measures it")
     sent_at: Stamp | None = Field(
         default=None, description="Unix time (s) the adapter published it (for latency)"

@@ -100,6 +100,7 @@ class Measurement:
     deliver_at_s: float  # when the consumer receives it
     position_ned_m: np.ndarray  # (3,), read-only
     covariance_ned_m2: np.ndarray  # (3, 3), read-only: stated accuracy incl. bias
+    bias_covariance_ned_m2: np.ndarray  # (3, 3), read-only: the bias part of it
     quality: Quality = Quality.NONE
 
     @property
@@ -158,6 +159,8 @@ class SensingModel:
         self._anchor = np.asarray(config.range_anchor_ned_m, dtype=float)
         self._cov = config.stated_covariance_ned_m2()
         self._cov.setflags(write=False)
+        self._bias_cov = config.bias_covariance_ned_m2()
+        self._bias_cov.setflags(write=False)
         self._p_gb, self._p_bg = config.link_transition_probabilities()
         excess_mean = config.latency_mean_s - config.latency_min_s
         if config.latency_std_s > 0.0:
@@ -327,6 +330,7 @@ class SensingModel:
             deliver_at_s=deliver_s,
             position_ned_m=pos,
             covariance_ned_m2=self._cov,
+            bias_covariance_ned_m2=self._bias_cov,
             quality=quality,
         )
 

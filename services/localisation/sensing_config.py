@@ -135,6 +135,10 @@ class SensingConfig(BaseModel):
         var = np.square(self.noise_std_ned_m) + np.square(self.bias_std_ned_m)
         return np.diag(var)
 
+    def bias_covariance_ned_m2(self) -> np.ndarray:
+        """The bias part of the stated accuracy, diagonal (m²): it does not average out."""
+        return np.diag(np.square(self.bias_std_ned_m))
+
     def link_transition_probabilities(self) -> tuple[float, float]:
         """Per-sample (good→bad, bad→good) probabilities at the nominal rate."""
         p_gb = -math.expm1(-self.period_s / self.burst_mean_good_s)

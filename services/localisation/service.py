@@ -85,6 +85,9 @@ def to_pose(m: Measurement, sent_at: float) -> PoseEstimate:
         source=m.source,
         position_ned_m=as_vec3(m.position_ned_m),
         covariance_ned_m2=tuple(float(x) for x in np.asarray(m.covariance_ned_m2).reshape(9)),
+        bias_covariance_ned_m2=tuple(
+            float(x) for x in np.asarray(m.bias_covariance_ned_m2).reshape(9)
+        ),
         sent_at=sent_at,
     )
 

@@ -160,9 +160,16 @@ class TrackerCore:
         if -skew_s > MAX_PAST_STAMP_S:
             return PoseVerdict.REJECTED_OLD_STAMP
         self._heard_unix[pose.source] = now_unix_s
+        bias = pose.bias_covariance_ned_m2
+        bias_cov = None if bias is None else np.asarray(bias).reshape(3, 3)
+        if bias_cov is not None and not (
+            covariance_is_psd(bias_cov) and covariance_is_psd(cov - bias_cov)
+        ):  # a bias is a part of the stated accuracy, never more than all of it
+            return PoseVerdict.REJECTED_COVARIANCE
         try:
             outcome = self.kalman.update(
-                pose.stamp, np.asarray(pose.position_ned_m), cov, pose.source
+                pose.stamp, np.asarray(pose.position_ned_m), cov, pose.source,
+                bias_covariance_ned_m2=bias_cov,
             )
         except Exception:  # one sample must never end the tracker
             _log.exception("tracker update failed on a %s sample", pose.source)

@@ -18,6 +18,12 @@ is re-run from the checkpoint before it, so the result equals in-order processin
 than the window are discarded and counted. ``predict_to(t)`` extrapolates to any query time
 without changing the filter.
 
+Bias: a sample may say which part of its covariance is a slowly varying bias (a GNSS fix's
+error lasts minutes). The update averages only the white rest, ``R = covariance − bias``: the
+filter then tracks the biased position the samples give, and the published position covariance
+adds the bias back (``P + B``), since no number of samples sharing it averages it away. Stated
+all-white instead, the covariance shrinks below the bias: over-confident (docs/robust-cbf.md).
+
 Gating: an innovation whose squared Mahalanobis distance exceeds ``gate_chi2`` is rejected and
 counted; after ``reset_after_rejections`` consecutive rejections the filter re-initialises its
 position at the measurement (the estimate was wrong, not the samples), so it never locks out.
@@ -114,7 +120,8 @@ class VehicleTracker:
     # -- samples ---------------------------------------------------------------------------
     def add(self, m: PositionSample) -> UpdateOutcome:
         """``update`` from a sample object (e.g. a sensing ``Measurement``)."""
-        return self.update(m.t_true_s, m.position_ned_m, m.covariance_ned_m2, m.source)
+        return self.update(m.t_true_s, m.position_ned_m, m.covariance_ned_m2, m.source,
+                           bias_covariance_ned_m2=getattr(m, "bias_covariance_ned_m2", None))
 
     def update(
         self,
@@ -122,27 +129,45 @@ class VehicleTracker:
         position_ned_m: np.ndarray,
         covariance_ned_m2: np.ndarray,
         source: str,
+        *,
+        bias_covariance_ned_m2: np.ndarray | None = None,
     ) -> UpdateOutcome:
-        """Apply one position sample at its stamp (when it was true). Returns its outcome."""
-        outcome = self._update(float(stamp_s), position_ned_m, covariance_ned_m2, source)
+        """Apply one position sample at its stamp (when it was true). Returns its outcome.
+
+        ``bias_covariance_ned_m2``: the part of the covariance that is a slowly varying bias
+        (INVALID unless within the covariance). The update averages only the white rest; the
+        bias is added back to the output, since the next samples carry the same one."""
+        outcome = self._update(
+            float(stamp_s), position_ned_m, covariance_ned_m2, source, bias_covariance_ned_m2
+        )
         self.stats.counts[outcome] += 1
         if outcome in (UpdateOutcome.REJECTED, UpdateOutcome.RESET):
             log.debug("%s: sample at %.3f from %s %s", self.vehicle, stamp_s, source, outcome.value)
         return outcome
 
     def _update(
-        self, stamp_s: float, position: np.ndarray, cov: np.ndarray, source: str
+        self, stamp_s: float, position: np.ndarray, cov: np.ndarray, source: str,
+        bias_cov: np.ndarray | None,
     ) -> UpdateOutcome:
         z = np.array(position, dtype=float)
         R = np.array(cov, dtype=float)
+        B = np.zeros((3, 3)) if bias_cov is None else np.array(bias_cov, dtype=float)
         # a sum is finite only if every element is (overflow counts as invalid too)
         if (
-            z.shape != (3,) or R.shape != (3, 3) or not math.isfinite(stamp_s)
-            or not math.isfinite(float(z.sum() + R.sum()))
+            z.shape != (3,) or R.shape != (3, 3) or B.shape != (3, 3)
+            or not math.isfinite(stamp_s)
+            or not math.isfinite(float(z.sum() + R.sum() + B.sum()))
             or R[0, 0] < 0.0 or R[1, 1] < 0.0 or R[2, 2] < 0.0
         ):  # fmt: skip
             return UpdateOutcome.INVALID
         R = 0.5 * (R + R.T)
+        if bias_cov is not None:
+            B = 0.5 * (B + B.T)
+            tol = 1e-9 * max(1.0, float(np.trace(R)))
+            # the bias is a part of the stated accuracy: PSD, and no larger than all of it
+            if np.linalg.eigvalsh(B)[0] < -tol or np.linalg.eigvalsh(R - B)[0] < -tol:
+                return UpdateOutcome.INVALID
+            R = R - B
         floor = self.config.min_measurement_std_m**2
         for k in range(3):
             if R[k, k] < floor:
@@ -162,7 +187,7 @@ class VehicleTracker:
         elif self._source_at(stamp_s) != source:
             return UpdateOutcome.IGNORED_SOURCE
 
-        entry = _Entry(stamp_s, source, z, R, switch=switching)
+        entry = _Entry(stamp_s, source, z, R, B, switch=switching)
         if switching:
             self._pending = None
             # Samples of the old source stamped after the switch no longer belong.
@@ -256,6 +281,7 @@ class VehicleTracker:
             st.P = np.zeros((6, 6))
             st.P[:3, :3] = e.R
             st.P[3:, 3:] = _I3 * cfg.init_velocity_std_mps**2
+            st.B = e.B
             st.t_s = e.stamp_s
             st.newest_meas_s = e.stamp_s
             st.rejects = 0
@@ -281,6 +307,7 @@ class VehicleTracker:
         IKH[:, :3] -= K
         P = IKH @ st.P @ IKH.T + K @ e.R @ K.T  # Joseph form: stays PSD with mm-level R
         st.P = 0.5 * (P + P.T)
+        st.B = e.B
         st.rejects = 0
         st.newest_meas_s = e.stamp_s
         return UpdateOutcome.ACCEPTED
@@ -297,6 +324,8 @@ class VehicleTracker:
         x, P = (
             _predict(st.x, st.P, dt, self._q(t_s)) if dt != 0.0 else (st.x.copy(), st.P.copy())
         )
+        # The filter tracks the biased position the samples give; the truth is a bias away.
+        P[:3, :3] += st.B
         offset = np.zeros(3)
         b = self._blend
         # the offset belongs to states on the new source, i.e. at or after the switch

@@ -31,9 +31,10 @@ class TrackerConfig(BaseModel):
         # Tuned by `safefollow consistency` (docs/robust-cbf.md, "Is the track's covariance
         # true?"): at 4.0 the velocity covariance of mocap and uips was 8x and 5x too large
         # (NEES/dof 0.12 and 0.18 over 50 seeds of 3-D erratic targets); at 0.1 / 0.5 it is
-        # 0.75 / 0.73. GPS keeps 4.0: its position is over-confident already (its slowly
-        # varying bias is fused as white noise) and a smaller q would make that worse.
-        default_factory=lambda: {"mocap": 0.1, "uips": 0.5},
+        # 0.75 / 0.73. GPS: 2.0, once its slowly varying bias is kept out of the update and
+        # added to the output (the sample's bias_covariance): position 0.96, velocity 0.75
+        # over 30 seeds; at 4.0 velocity was 0.44, at 1.0 over-confident (1.40).
+        default_factory=lambda: {"mocap": 0.1, "uips": 0.5, "gps": 2.0},
         description="accel_psd_m2ps3 for these sources (the rest use accel_psd_m2ps3)",
     )
     history_s: float = Field(
@@ -143,20 +144,24 @@ class PositionSample(Protocol):
     def position_ned_m(self) -> np.ndarray: ...
     @property
     def covariance_ned_m2(self) -> np.ndarray: ...
+    @property
+    def bias_covariance_ned_m2(self) -> np.ndarray | None: ...
 
 
 @dataclass(slots=True)
 class _State:
     x: np.ndarray
-    P: np.ndarray
+    P: np.ndarray  # of the filter, against the biased position the samples measure
     t_s: float
     newest_meas_s: float
     rejects: int
     initialised: bool
+    B: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))  # the samples' bias (m²)
 
     def copy(self) -> _State:
-        # shallow: the filter replaces x and P, never writes into them
-        return _State(self.x, self.P, self.t_s, self.newest_meas_s, self.rejects, self.initialised)
+        # shallow: the filter replaces x, P and B, never writes into them
+        return _State(self.x, self.P, self.t_s, self.newest_meas_s, self.rejects,
+                      self.initialised, self.B)
 
 
 @dataclass(slots=True)
@@ -164,7 +169,8 @@ class _Entry:
     stamp_s: float
     source: str
     z: np.ndarray
-    R: np.ndarray
+    R: np.ndarray  # the white part of the sample's covariance: what the update averages
+    B: np.ndarray  # the bias part: the same in the next samples, added to the output
     switch: bool
     post: _State | None = None  # checkpoint: the state after this entry
 
@@ -225,5 +231,6 @@ def _reanchor(st: _State, e: _Entry, velocity_var: float | None) -> None:
     P[:3, :3] = e.R
     P[3:, 3:] = st.P[3:, 3:] if velocity_var is None else _I3 * velocity_var
     st.P = P
+    st.B = e.B
     st.rejects = 0
     st.newest_meas_s = e.stamp_s

@@ -58,21 +58,7 @@ def test_that_the_velocity_covariance_is_not_over_confident(source: Localisation
 
 
 @pytest.mark.montecarlo
-@pytest.mark.parametrize(
-    "source",
-    [
-        LocalisationSource.MOCAP,
-        LocalisationSource.UIPS,
-        pytest.param(
-            LocalisationSource.GPS,
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="the tracker fuses GPS's slowly varying bias as white noise, so its "
-                "position covariance shrinks below the bias (NEES/dof ≈ 1.5): docs/robust-cbf.md",
-            ),
-        ),
-    ],
-)
+@pytest.mark.parametrize("source", list(LocalisationSource))
 def test_that_the_position_covariance_is_not_over_confident(source: LocalisationSource) -> None:
     pos = _figures(source).blocks["position"]
     assert pos.mean_nees_per_dof <= pos.band_per_dof[1], pos
@@ -96,14 +82,15 @@ def test_that_the_cli_prints_the_table_and_writes_json(
 def test_that_each_source_has_its_own_process_noise() -> None:
     cfg = TrackerConfig()
     assert cfg.accel_psd_for("mocap") == 0.1 and cfg.accel_psd_for("uips") == 0.5
-    assert cfg.accel_psd_for("gps") == cfg.accel_psd_for("mavlink") == cfg.accel_psd_m2ps3
+    assert cfg.accel_psd_for("gps") == 2.0
+    assert cfg.accel_psd_for("mavlink") == cfg.accel_psd_m2ps3
     # for_accel_bound sizes one q for every source
     assert TrackerConfig.for_accel_bound(2.0).accel_psd_for("mocap") == 4.0
     with pytest.raises(ValueError, match="must be > 0"):
         TrackerConfig(accel_psd_by_source_m2ps3={"mocap": 0.0})
 
 
-@pytest.mark.parametrize("source, q", [("mocap", 0.1), ("gps", 4.0)])
+@pytest.mark.parametrize("source, q", [("mocap", 0.1), ("gps", 2.0), ("mavlink", 4.0)])
 def test_that_the_tracker_predicts_with_the_active_sources_noise(source: str, q: float) -> None:
     import numpy as np
 

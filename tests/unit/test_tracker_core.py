@@ -80,3 +80,33 @@ def test_that_a_switch_to_a_silent_source_is_refused_and_to_a_live_one_done(
     # heard too long ago: no longer live
     ok, _ = core.request_source("mocap", "test", T0 + 0.5)
     assert not ok
+
+
+def _diag(*v: float) -> tuple[float, ...]:
+    return (v[0], 0.0, 0.0, 0.0, v[1], 0.0, 0.0, 0.0, v[2])
+
+
+def test_that_a_bias_larger_than_the_stated_accuracy_is_refused(core: TrackerCore) -> None:
+    p = pose(T0, cov=EYE).model_copy(update={"bias_covariance_ned_m2": _diag(0.02, 0.0, 0.0)})
+    assert core.ingest(p, T0) is PoseVerdict.REJECTED_COVARIANCE
+    assert core.output(T0, follower(T0)).track is None
+
+
+def test_that_a_bias_is_not_averaged_away_however_many_samples_agree() -> None:
+    # 0.5 m white + 0.7 m bias (GPS-like), 10 Hz for 20 s at a hovering target. Averaging
+    # shrinks the white part only: the bias stays in every sample, so the track's position
+    # variance must not fall below it. Stated as all-white, it falls below (the old fault).
+    total, bias = _diag(0.74, 0.74, 0.74), _diag(0.49, 0.49, 0.49)
+    variances = {}
+    for split in (True, False):
+        c = TrackerCore(TrackerServiceConfig(source="gps"), T0)
+        for k in range(200):
+            p = pose(T0 + 0.1 * k, source="gps", cov=total)
+            if split:
+                p = p.model_copy(update={"bias_covariance_ned_m2": bias})
+            assert c.ingest(p, T0 + 0.1 * k) in FUSED
+        track = c.output(T0 + 19.95, follower(T0 + 19.9)).track
+        assert track is not None
+        variances[split] = np.diag(np.reshape(track.covariance, (6, 6)))[:3]
+    assert np.all(variances[True] >= 0.49) and np.all(variances[True] < 0.7), variances
+    assert np.all(variances[False] < 0.49), variances

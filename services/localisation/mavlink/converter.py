@@ -118,6 +118,8 @@ class MavlinkPoseConverter:
         s = self.settings
         self._cov_gps = diag_cov(s.gps_sigma_h_m, s.gps_sigma_v_m)
         self._cov_adsb = diag_cov(s.adsb_sigma_h_m, s.adsb_sigma_v_m)
+        self._bias_gps = tuple(s.gnss_bias_share * c for c in self._cov_gps)
+        self._bias_adsb = tuple(s.gnss_bias_share * c for c in self._cov_adsb)
         self._cov_odom = np.diag(
             [s.odometry_sigma_h_m**2, s.odometry_sigma_h_m**2, s.odometry_sigma_v_m**2]
         )
@@ -148,6 +150,7 @@ class MavlinkPoseConverter:
                 source=self.settings.source,
                 position_ned_m=tuple(float(v) for v in fix.position_ned_m),
                 covariance_ned_m2=fix.covariance,
+                bias_covariance_ned_m2=fix.bias_covariance,
                 velocity_ned_mps=(
                     None
                     if fix.velocity_ned_mps is None
@@ -250,7 +253,8 @@ class MavlinkPoseConverter:
         v_local = np.array([msg.vx, msg.vy, msg.vz], dtype=float) * 0.01
         velocity = self.ned_velocity_to_origin(lat, lon, v_local)
         stamp, sender_time = self._boot_stamp(msg, int(msg.time_boot_ms) * 1e-3, received_unix_s)
-        return Fix(vehicle, position, self._cov_gps, velocity, stamp, sender_time=sender_time)
+        return Fix(vehicle, position, self._cov_gps, velocity, stamp, sender_time=sender_time,
+                   bias_covariance=self._bias_gps)
 
     def _odometry(self, msg: Any, received_unix_s: float) -> Fix:
         vehicle = self._sysid_vehicle(msg)
@@ -354,7 +358,8 @@ class MavlinkPoseConverter:
         else:
             self.counters["adsb_no_velocity"] += 1
         stamp = received_unix_s - self.settings.adsb_latency_s - float(int(msg.tslc))
-        return Fix(vehicle, position, self._cov_adsb, velocity, stamp)
+        return Fix(vehicle, position, self._cov_adsb, velocity, stamp,
+                   bias_covariance=self._bias_adsb)
 
     def _reject(self, mtype: str, msg: Any, reason: RejectReason, detail: str) -> None:
         self.counters[f"rejected.{reason.value}"] += 1

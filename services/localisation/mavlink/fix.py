@@ -45,4 +45,5 @@ class Fix:
     velocity_ned_mps: np.ndarray | None
     stamp_s: float
     reset_counter: int | None = None  # ODOMETRY: the sender's estimator reset counter
+    bias_covariance: tuple[float, ...] | None = None  # the slowly varying part of covariance
     sender_time: SenderTime | None = None  # to order fixes on the sender's own clock

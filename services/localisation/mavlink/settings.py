@@ -51,6 +51,14 @@ class ConverterSettings(_Frozen):
     odometry_sigma_v_m: float = Field(
         default=0.1, gt=0.0, description="ODOMETRY 1σ down when it carries no covariance"
     )
+    # 0.66: the share of the simulated GPS (0.7 m of bias beside 0.5 m of noise per axis). An
+    # autonomous GNSS fix's error (ephemeris, ionosphere, multipath) stays for minutes, so
+    # consecutive fixes share most of it; a tracker that averages it as noise is over-confident.
+    gnss_bias_share: float = Field(
+        default=0.66, ge=0.0, le=1.0,
+        description="share of the GLOBAL_POSITION_INT and ADSB_VEHICLE variance that is a "
+        "slowly varying bias, not averaged out by the tracker",
+    )
     adsb_sigma_h_m: float = Field(default=5.0, gt=0.0, description="ADSB_VEHICLE 1σ north/east")
     adsb_sigma_v_m: float = Field(default=8.0, gt=0.0, description="ADSB_VEHICLE 1σ down")
     min_variance_m2: float = Field(
