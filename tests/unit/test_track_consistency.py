@@ -82,7 +82,7 @@ def test_that_the_cli_prints_the_table_and_writes_json(
 def test_that_each_source_has_its_own_process_noise() -> None:
     cfg = TrackerConfig()
     assert cfg.accel_psd_for("mocap") == 0.1 and cfg.accel_psd_for("uips") == 0.5
-    assert cfg.accel_psd_for("gps") == 2.0
+    assert cfg.accel_psd_for("gps") == 1.5
     assert cfg.accel_psd_for("mavlink") == cfg.accel_psd_m2ps3
     # for_accel_bound sizes one q for every source
     assert TrackerConfig.for_accel_bound(2.0).accel_psd_for("mocap") == 4.0
@@ -90,7 +90,7 @@ def test_that_each_source_has_its_own_process_noise() -> None:
         TrackerConfig(accel_psd_by_source_m2ps3={"mocap": 0.0})
 
 
-@pytest.mark.parametrize("source, q", [("mocap", 0.1), ("gps", 2.0), ("mavlink", 4.0)])
+@pytest.mark.parametrize("source, q", [("mocap", 0.1), ("gps", 1.5), ("mavlink", 4.0)])
 def test_that_the_tracker_predicts_with_the_active_sources_noise(source: str, q: float) -> None:
     import numpy as np
 
