@@ -44,7 +44,7 @@ class PoseVerdict(StrEnum):
     """What :meth:`TrackerCore.ingest` did with a sample (the shell counts each by name)."""
 
     REJECTED_VEHICLE = "rejected.vehicle"  # misrouted: never fuse another vehicle
-    REJECTED_COVARIANCE = "rejected.covariance"  # not positive semi-definite
+    REJECTED_COVARIANCE = "rejected.covariance"  # not PSD, or a bias not within it
     REJECTED_FUTURE_STAMP = "rejected.future_stamp"  # a clock is wrong or the stamp is garbage
     REJECTED_OLD_STAMP = "rejected.old_stamp"  # far older than any latency: garbage or replay
     UPDATE_ERROR = "update.error"  # the Kalman update raised: the sample is dropped
@@ -154,18 +154,18 @@ class TrackerCore:
         cov = np.asarray(pose.covariance_ned_m2).reshape(3, 3)
         if not covariance_is_psd(cov):  # the schema checks symmetry and diagonal only
             return PoseVerdict.REJECTED_COVARIANCE
-        skew_s = pose.stamp - now_unix_s
-        if skew_s > MAX_FUTURE_STAMP_S:
-            return PoseVerdict.REJECTED_FUTURE_STAMP
-        if -skew_s > MAX_PAST_STAMP_S:
-            return PoseVerdict.REJECTED_OLD_STAMP
-        self._heard_unix[pose.source] = now_unix_s
         bias = pose.bias_covariance_ned_m2
         bias_cov = None if bias is None else np.asarray(bias).reshape(3, 3)
         if bias_cov is not None and not (
             covariance_is_psd(bias_cov) and covariance_is_psd(cov - bias_cov)
         ):  # a bias is a part of the stated accuracy, never more than all of it
             return PoseVerdict.REJECTED_COVARIANCE
+        skew_s = pose.stamp - now_unix_s
+        if skew_s > MAX_FUTURE_STAMP_S:
+            return PoseVerdict.REJECTED_FUTURE_STAMP
+        if -skew_s > MAX_PAST_STAMP_S:
+            return PoseVerdict.REJECTED_OLD_STAMP
+        self._heard_unix[pose.source] = now_unix_s
         try:
             outcome = self.kalman.update(
                 pose.stamp, np.asarray(pose.position_ned_m), cov, pose.source,

@@ -31,7 +31,7 @@ class TrackerConfig(BaseModel):
         # Tuned by `safefollow consistency` (docs/robust-cbf.md, "Is the track's covariance
         # true?"): at 4.0 the velocity covariance of mocap and uips was 8x and 5x too large
         # (NEES/dof 0.12 and 0.18 over 50 seeds of 3-D erratic targets); at 0.1 / 0.5 it is
-        # 0.75 / 0.73. GPS: 1.5, once its slowly varying bias is kept out of the update and
+        # 0.76 / 0.74. GPS: 1.5, once its slowly varying bias is kept out of the update and
         # added to the output (the sample's bias_covariance): position 0.99, velocity 0.96
         # over 30 seeds; at 2.0 velocity was 0.75, at 4.0 0.44, at 1.0 over-confident (1.40).
         default_factory=lambda: {"mocap": 0.1, "uips": 0.5, "gps": 1.5},

@@ -198,15 +198,22 @@ def test_altitude_above_origin_is_negative_down() -> None:
     assert est.position_ned_m == pytest.approx((0.0, 0.0, -10.0), abs=1e-6)
 
 
-def test_a_gnss_fix_states_most_of_its_variance_as_bias_and_odometry_none() -> None:
-    # A GNSS error stays for minutes: the tracker must not average it as noise.
+def test_a_gnss_fix_states_its_configured_bias_share_and_odometry_none() -> None:
+    # Off by default: PX4 sends ODOMETRY and GNSS fixes under this one source, and the
+    # tracker takes a sample's bias as its whole source's (settings.gnss_bias_share).
+    est = converter().convert(gpi(alt_m=ALT0), T0)
+    assert est is not None and est.bias_covariance_ned_m2 is None
+    # Configured (a target sending GNSS fixes alone): a GNSS error stays for minutes, so the
+    # tracker must not average it as noise.
     est = converter(gnss_bias_share=0.5).convert(gpi(alt_m=ALT0), T0)
     assert est is not None and est.bias_covariance_ned_m2 is not None
     assert est.bias_covariance_ned_m2 == pytest.approx(
         tuple(0.5 * c for c in est.covariance_ned_m2)
     )
-    est = converter().convert(odom((1.0, 2.0, -3.0), (0.5, 0.0, -0.1)), T0)
+    est = converter(gnss_bias_share=0.5).convert(odom((1.0, 2.0, -3.0), (0.5, 0.0, -0.1)), T0)
     assert est is not None and est.bias_covariance_ned_m2 is None
+    with pytest.raises(ValueError):  # the white rest must stay wide enough for the gate
+        converter(gnss_bias_share=0.95)
 
 
 def test_velocity_is_rotated_into_the_origin_axes_far_away() -> None:

@@ -86,10 +86,17 @@ def _diag(*v: float) -> tuple[float, ...]:
     return (v[0], 0.0, 0.0, 0.0, v[1], 0.0, 0.0, 0.0, v[2])
 
 
-def test_that_a_bias_larger_than_the_stated_accuracy_is_refused(core: TrackerCore) -> None:
-    p = pose(T0, cov=EYE).model_copy(update={"bias_covariance_ned_m2": _diag(0.02, 0.0, 0.0)})
+@pytest.mark.parametrize("bias", [
+    _diag(0.02, 0.0, 0.0),  # larger than the stated accuracy on one axis
+    (0.001, 0.002, 0.0, 0.002, 0.001, 0.0, 0.0, 0.0, 0.001),  # symmetric but indefinite
+])
+def test_that_a_bias_not_within_the_stated_accuracy_is_refused(
+    core: TrackerCore, bias: tuple[float, ...]
+) -> None:
+    p = pose(T0, cov=EYE).model_copy(update={"bias_covariance_ned_m2": bias})
     assert core.ingest(p, T0) is PoseVerdict.REJECTED_COVARIANCE
     assert core.output(T0, follower(T0)).track is None
+    assert core.live_sources(T0) == []  # a refused sample does not make its source live
 
 
 def test_that_a_bias_is_not_averaged_away_however_many_samples_agree() -> None:
@@ -110,3 +117,12 @@ def test_that_a_bias_is_not_averaged_away_however_many_samples_agree() -> None:
         variances[split] = np.diag(np.reshape(track.covariance, (6, 6)))[:3]
     assert np.all(variances[True] >= 0.49) and np.all(variances[True] < 0.7), variances
     assert np.all(variances[False] < 0.49), variances
+    # The split publishes the white-only filter's variance plus the bias, exactly once.
+    c = TrackerCore(TrackerServiceConfig(source="gps"), T0)
+    white = _diag(0.25, 0.25, 0.25)
+    for k in range(200):
+        assert c.ingest(pose(T0 + 0.1 * k, source="gps", cov=white), T0 + 0.1 * k) in FUSED
+    track = c.output(T0 + 19.95, follower(T0 + 19.9)).track
+    assert track is not None
+    white_var = np.diag(np.reshape(track.covariance, (6, 6)))[:3]
+    assert variances[True] == pytest.approx(white_var + 0.49, rel=1e-9), (variances, white_var)

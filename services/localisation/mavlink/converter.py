@@ -118,8 +118,9 @@ class MavlinkPoseConverter:
         s = self.settings
         self._cov_gps = diag_cov(s.gps_sigma_h_m, s.gps_sigma_v_m)
         self._cov_adsb = diag_cov(s.adsb_sigma_h_m, s.adsb_sigma_v_m)
-        self._bias_gps = tuple(s.gnss_bias_share * c for c in self._cov_gps)
-        self._bias_adsb = tuple(s.gnss_bias_share * c for c in self._cov_adsb)
+        share = s.gnss_bias_share  # 0: the fixes state no bias (all of it white)
+        self._bias_gps = tuple(share * c for c in self._cov_gps) if share > 0.0 else None
+        self._bias_adsb = tuple(share * c for c in self._cov_adsb) if share > 0.0 else None
         self._cov_odom = np.diag(
             [s.odometry_sigma_h_m**2, s.odometry_sigma_h_m**2, s.odometry_sigma_v_m**2]
         )

@@ -51,13 +51,17 @@ class ConverterSettings(_Frozen):
     odometry_sigma_v_m: float = Field(
         default=0.1, gt=0.0, description="ODOMETRY 1σ down when it carries no covariance"
     )
-    # 0.66: the share of the simulated GPS (0.7 m of bias beside 0.5 m of noise per axis). An
-    # autonomous GNSS fix's error (ephemeris, ionosphere, multipath) stays for minutes, so
-    # consecutive fixes share most of it; a tracker that averages it as noise is over-confident.
+    # Off by default: the tracker takes a sample's bias as the error of its whole source, and
+    # PX4 streams ODOMETRY (no bias, ~30 Hz) and GLOBAL_POSITION_INT (~2 Hz) under this one
+    # source, so a share here would make the published covariance jump at every GNSS fix.
+    # Set it for a target that sends GNSS fixes alone (the simulated GPS's share is 0.66
+    # north/east, 0.5 down): an autonomous fix's error lasts minutes, and a tracker that
+    # averages it as noise is over-confident (docs/robust-cbf.md, "The bias kept out of the
+    # update"). At most 0.9: the white rest must stay wide enough for the innovation gate.
     gnss_bias_share: float = Field(
-        default=0.66, ge=0.0, le=1.0,
+        default=0.0, ge=0.0, le=0.9,
         description="share of the GLOBAL_POSITION_INT and ADSB_VEHICLE variance that is a "
-        "slowly varying bias, not averaged out by the tracker",
+        "slowly varying bias, not averaged out by the tracker (0: all of it white)",
     )
     adsb_sigma_h_m: float = Field(default=5.0, gt=0.0, description="ADSB_VEHICLE 1σ north/east")
     adsb_sigma_v_m: float = Field(default=8.0, gt=0.0, description="ADSB_VEHICLE 1σ down")
