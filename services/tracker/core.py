@@ -24,7 +24,12 @@ from schemas.models import as_vec3
 from services.runtime import RuntimeSettings
 from services.runtime.service import MAX_FUTURE_STAMP_S  # the one bound for every mailbox
 from services.tracker.kalman import VehicleTracker
-from services.tracker.kalman_model import TrackerConfig, TrackEstimate, UpdateOutcome
+from services.tracker.kalman_model import (
+    TrackerConfig,
+    TrackEstimate,
+    UpdateOutcome,
+    covariance_is_psd,
+)
 from services.tracker.nominal import NominalConfig, nominal_command
 
 _log = logging.getLogger(__name__)
@@ -92,15 +97,6 @@ class TrackerServiceConfig(BaseModel):
     @classmethod
     def _name(cls, value: str) -> str:
         return check_chunk(value, "name")
-
-
-def covariance_is_psd(cov: np.ndarray) -> bool:
-    """A usable measurement covariance: no negative eigenvalue (beyond rounding).
-
-    An indefinite one gives a negative Mahalanobis distance along its negative direction, so a
-    far-off sample would pass the gate and pull the estimate the wrong way.
-    """
-    return bool(np.linalg.eigvalsh(cov)[0] >= -1e-9 * max(1.0, float(np.trace(cov))))
 
 
 def track_message(cfg: TrackerServiceConfig, est: TrackEstimate, seq: int) -> TrackState:

@@ -65,6 +65,7 @@ from services.tracker.kalman_model import (
     _predict,
     _reanchor,
     _State,
+    covariance_is_psd,
 )
 
 log = logging.getLogger(__name__)
@@ -163,9 +164,8 @@ class VehicleTracker:
         R = 0.5 * (R + R.T)
         if bias_cov is not None:
             B = 0.5 * (B + B.T)
-            tol = 1e-9 * max(1.0, float(np.trace(R)))
             # the bias is a part of the stated accuracy: PSD, and no larger than all of it
-            if np.linalg.eigvalsh(B)[0] < -tol or np.linalg.eigvalsh(R - B)[0] < -tol:
+            if not (covariance_is_psd(B) and covariance_is_psd(R - B)):
                 return UpdateOutcome.INVALID
             R = R - B
         floor = self.config.min_measurement_std_m**2

@@ -133,6 +133,15 @@ class TrackEstimate:
     switch_offset_ned_m: np.ndarray  # remaining switch offset included in position_ned_m
 
 
+def covariance_is_psd(cov: np.ndarray) -> bool:
+    """A usable measurement covariance: no negative eigenvalue (beyond rounding).
+
+    An indefinite one gives a negative Mahalanobis distance along its negative direction, so a
+    far-off sample would pass the gate and pull the estimate the wrong way.
+    """
+    return bool(np.linalg.eigvalsh(cov)[0] >= -1e-9 * max(1.0, float(np.trace(cov))))
+
+
 class PositionSample(Protocol):
     """What :meth:`VehicleTracker.add` needs (a sensing ``Measurement`` has it)."""
 
