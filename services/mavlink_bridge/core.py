@@ -240,6 +240,10 @@ class OffboardStateMachine:
         self.arm_wait_s: float | None = None  # how long PX4 took to accept arming
         # TAKEOFF: the time of each kind, the last tick's, and since when the climb is held
         self.takeoff_time_s: dict[TakeoffTime, float] = dict.fromkeys(TakeoffTime, 0.0)
+        # ARMING: the time spent asking PX4 to arm (the climb cleared) or waiting for the
+        # filter's first answer; arm_timeout_s bounds it. Time the filter holds the climb counts
+        # as held take-off time instead.
+        self.arming_time_s = 0.0
         self._takeoff_tick_mono_s = 0.0
         self._takeoff_held_since_mono_s: float | None = None
         # The parameter check (services/mavlink_bridge/params.py): None while it runs, then
@@ -253,6 +257,7 @@ class OffboardStateMachine:
             "cmd.replay_blocked": 0,
             "cmd.future_blocked": 0,
             "cmd.stale_input_blocked": 0,
+            "takeoff.rearms": 0,  # PX4 disarmed a held take-off on the ground; armed again
         }
 
     # ---- inputs from the shell --------------------------------------------------------------
@@ -277,20 +282,34 @@ class OffboardStateMachine:
         self.detail = detail
         self._phase_mono_s = now_mono_s
         self._pending = None
-        if phase is BridgePhase.TAKEOFF:
-            self.takeoff_time_s = dict.fromkeys(TakeoffTime, 0.0)
+        if phase in (BridgePhase.ARMING, BridgePhase.TAKEOFF):
+            # The take-off's books run on through ARMING and TAKEOFF (and a re-arm after PX4
+            # disarmed a held take-off): only the first tick of each phase starts at zero.
             self._takeoff_tick_mono_s = now_mono_s
             self._takeoff_held_since_mono_s = None
+
+    def _start_takeoff_books(self) -> None:
+        """A new take-off: nothing held, cleared or unanswered yet, no arming time spent."""
+        self.takeoff_time_s = dict.fromkeys(TakeoffTime, 0.0)
+        self.arming_time_s = 0.0
+
+    def _takeoff_climb(self, alt_m: float) -> tuple[float, float, float]:
+        """The climb the bridge asks the filter to clear: NED, climbing is negative z; slower
+        over the last metre."""
+        c = self.config
+        error_m = (self._start_altitude_m or 0.0) + c.takeoff_altitude_m - alt_m
+        return (0.0, 0.0, -min(c.takeoff_climb_mps, max(0.3, error_m)))
 
     def _in_phase_s(self, now_mono_s: float) -> float:
         return now_mono_s - self._phase_mono_s
 
     def _count_takeoff_time(self, now_mono_s: float, request: tuple[float, float, float],
                             setpoint: tuple[float, float, float], answered: bool,
-                            ap: AutopilotView) -> TakeoffTime:
-        """Book the time since the last TAKEOFF tick by what this tick was (cleared: the
-        filter's answer climbs at least TAKEOFF_CLEARED_SHARE of the request) and say it in
-        the detail."""
+                            ap: AutopilotView, arming: bool = False) -> TakeoffTime:
+        """Book the time since the last ARMING or TAKEOFF tick by what this tick was (cleared:
+        the filter's answer climbs at least TAKEOFF_CLEARED_SHARE of the request) and say it in
+        the detail. While ``arming``, only held time is take-off time; the rest is arming
+        time (arm_timeout_s bounds it)."""
         dt_s = max(0.0, now_mono_s - self._takeoff_tick_mono_s)
         self._takeoff_tick_mono_s = now_mono_s
         climb_mps, asked_mps = -setpoint[2], -request[2]
@@ -300,23 +319,66 @@ class OffboardStateMachine:
             kind = TakeoffTime.CLEARED
         else:
             kind = TakeoffTime.HELD
-        self.takeoff_time_s[kind] += dt_s
+        if arming and kind is not TakeoffTime.HELD:
+            self.arming_time_s += dt_s
+        else:
+            self.takeoff_time_s[kind] += dt_s
         if kind is TakeoffTime.HELD:
             if self._takeoff_held_since_mono_s is None:
                 self._takeoff_held_since_mono_s = now_mono_s
         else:
             self._takeoff_held_since_mono_s = None
         t = self.takeoff_time_s[kind]
+        not_arming = "not arming: " if arming else ""
         if kind is TakeoffTime.CLEARED:
             self.detail = f"climbing: {t:.0f} s of a climb the filter cleared"
         elif kind is TakeoffTime.HELD:
-            self.detail = (f"take-off held by the safety filter {t:.0f} s (it clears "
-                           f"{climb_mps:.2f} of {asked_mps:.2f} m/s)")
+            self.detail = (f"{not_arming}take-off held by the safety filter {t:.0f} s (it "
+                           f"clears {climb_mps:.2f} of {asked_mps:.2f} m/s)")
         else:
             why = ("no fresh cmd/safe for it" if ap.in_mode(PX4_MAIN_OFFBOARD)
                    else f"autopilot in {ap.mode_name}, not OFFBOARD")
-            self.detail = f"no answer to the take-off climb for {t:.0f} s ({why})"
+            waited_s = self.arming_time_s if arming else t
+            self.detail = (f"{not_arming}no answer to the take-off climb for {waited_s:.0f} s "
+                           f"({why})")
         return kind
+
+    def _arm_tick(self, now_mono_s: float, kind: TakeoffTime,
+                  commands: list[CommandRequest]) -> None:
+        """ARMING with PX4 in OFFBOARD: ask PX4 to arm while the filter clears the climb; end
+        the take-off when the filter has held it too long, or arming (PX4 refusing, or no answer
+        from the filter) took too long."""
+        c = self.config
+        held_s = self.takeoff_time_s[TakeoffTime.HELD]
+        if held_s > c.takeoff_hold_limit_s:
+            self._enter(BridgePhase.FAILED, now_mono_s, (
+                f"take-off held by the safety filter for {held_s:.0f} s on the ground: the "
+                "target is within its certified distance of the climb"))
+        elif self.arming_time_s > c.arm_timeout_s:
+            if self.arm_attempts == 0:
+                why = f"not armed: {self.detail}"
+            else:
+                reasons = "; ".join(dict.fromkeys(self.arm_refusals[-5:])) or "no reason given"
+                why = (f"PX4 refused to arm for {c.arm_timeout_s:.0f} s "
+                       f"({self.arm_attempts} attempts): {reasons}")
+            self._enter(BridgePhase.FAILED, now_mono_s, why)
+        elif kind is TakeoffTime.CLEARED:
+            if now_mono_s - self._last_arm_attempt_mono_s >= c.arm_retry_s:
+                self._last_arm_attempt_mono_s = now_mono_s
+                self._pending = None
+                self.arm_attempts += 1
+                commands += self._command(ARM, now_mono_s)
+            why = (
+                self.arm_refusals[-1]
+                if self.arm_refusals
+                else f"ARM refused, MAV_RESULT {self.arm_last_result}"
+                if self.arm_last_result is not None
+                else "no answer yet"
+            )
+            self.detail = (
+                f"waiting for PX4 to allow arming {self.arming_time_s:.0f}/"
+                f"{c.arm_timeout_s:.0f} s: {why}"
+            )
 
     def _check_takeoff_time(self, now_mono_s: float, alt_m: float, kind: TakeoffTime,
                             ap: AutopilotView) -> None:
@@ -428,6 +490,7 @@ class OffboardStateMachine:
                 and self._in_phase_s(now_mono_s) >= c.prestream_s
                 and (self.params_block == "" or ap.armed)  # airborne: resume, check later
             ):
+                self._start_takeoff_books()
                 self._enter(BridgePhase.OFFBOARD_REQUEST, now_mono_s)
             elif self.params_block is None:
                 self.detail = "reading the autopilot's parameters"
@@ -452,43 +515,29 @@ class OffboardStateMachine:
                 self._stale_since_mono_s = None
             elif ap.armed:
                 self._start_altitude_m = ap.altitude_m or 0.0
-                self.arm_wait_s = self._in_phase_s(now_mono_s)
+                if self.arm_wait_s is None:
+                    self.arm_wait_s = self.arming_time_s
                 self._enter(
                     BridgePhase.TAKEOFF,
                     now_mono_s,
-                    f"armed after {self.arm_wait_s:.0f} s, {self.arm_attempts} attempts",
-                )
-            elif self._in_phase_s(now_mono_s) > c.arm_timeout_s:
-                reasons = "; ".join(dict.fromkeys(self.arm_refusals[-5:])) or "no reason given"
-                self._enter(
-                    BridgePhase.FAILED,
-                    now_mono_s,
-                    f"PX4 refused to arm for {c.arm_timeout_s:.0f} s "
-                    f"({self.arm_attempts} attempts): {reasons}",
+                    f"armed after {self.arming_time_s:.0f} s, {self.arm_attempts} attempts",
                 )
             elif not ap.in_mode(PX4_MAIN_OFFBOARD):
                 self._enter(BridgePhase.OFFBOARD_REQUEST, now_mono_s, "left OFFBOARD while arming")
             else:
-                if now_mono_s - self._last_arm_attempt_mono_s >= c.arm_retry_s:
-                    self._last_arm_attempt_mono_s = now_mono_s
-                    self._pending = None
-                    self.arm_attempts += 1
-                    commands += self._command(ARM, now_mono_s)
-                why = (
-                    self.arm_refusals[-1]
-                    if self.arm_refusals
-                    else f"ARM refused, MAV_RESULT {self.arm_last_result}"
-                    if self.arm_last_result is not None
-                    else "no answer yet"
-                )
-                self.detail = (
-                    f"waiting for PX4 to allow arming {self._in_phase_s(now_mono_s):.0f}/"
-                    f"{c.arm_timeout_s:.0f} s: {why}"
-                )
+                # Arm only for a climb the filter clears: PX4 disarms a vehicle that sits armed
+                # on the ground (COM_DISARM_PRFLT, 10 s), so a take-off the filter holds back
+                # waits here, disarmed, instead of being disarmed under it.
+                takeoff_request = self._takeoff_climb(ap.altitude_m or 0.0)
+                answered = fresh is not None and fresh.nominal_law is NominalLaw.TAKEOFF
+                answer = fresh.velocity_ned_mps if fresh is not None and answered else ZERO
+                kind = self._count_takeoff_time(now_mono_s, takeoff_request, answer, answered,
+                                                ap, arming=True)
+                self._arm_tick(now_mono_s, kind, commands)
         elif ph is BridgePhase.TAKEOFF:
-            target = (self._start_altitude_m or 0.0) + c.takeoff_altitude_m
             alt = ap.altitude_m if ap.altitude_m is not None else 0.0
-            error = target - alt
+            error = (self._start_altitude_m or 0.0) + c.takeoff_altitude_m - alt
+            height_m = alt - (self._start_altitude_m or 0.0)
             if error < 0.3:
                 self._enter(
                     BridgePhase.FOLLOW if c.auto_follow else BridgePhase.HOLD,
@@ -496,12 +545,22 @@ class OffboardStateMachine:
                     f"at {alt:.1f} m",
                 )
                 self._stale_since_mono_s = None
-            elif not ap.armed:
+            elif not ap.armed and (
+                ap.landed_state == LANDED_IN_AIR or height_m >= TAKEOFF_AIRBORNE_HEIGHT_M
+            ):
                 self._enter(BridgePhase.FAILED, now_mono_s, "disarmed during take-off")
+            elif not ap.armed:
+                # Still on the ground: PX4 disarmed a take-off that did not lift off in time
+                # (COM_DISARM_PRFLT). Arm again once the filter clears the climb; the books run
+                # on, so the hold limit and the timeouts still bound the whole take-off.
+                self.counters["takeoff.rearms"] += 1
+                self._enter(BridgePhase.ARMING, now_mono_s,
+                            f"PX4 disarmed on the ground after {self._in_phase_s(now_mono_s):.0f} "
+                            "s of take-off: arming again once the filter clears the climb")
             else:
-                # NED: climbing is negative z velocity; slow down over the last metre. Only the
-                # filter's answer to this request flies; until it comes, zero (PX4 stays put).
-                takeoff_request = (0.0, 0.0, -min(c.takeoff_climb_mps, max(0.3, error)))
+                # Only the filter's answer to this request flies; until it comes, zero (PX4
+                # stays put).
+                takeoff_request = self._takeoff_climb(alt)
                 answered = (
                     fresh is not None
                     and fresh.nominal_law is NominalLaw.TAKEOFF

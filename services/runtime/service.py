@@ -25,6 +25,7 @@ import collections
 import faulthandler
 import gc
 import logging
+import math
 import os
 import signal
 import threading
@@ -68,6 +69,8 @@ __all__ = [
 ]
 
 M = TypeVar("M", bound=Message)
+# A status whose only change is its detail text is published and logged at most this often.
+DETAIL_PERIOD_S = 1.0
 
 log = logging.getLogger("safefollow.runtime")
 
@@ -132,6 +135,7 @@ class ServiceRuntime:
         self._install_signals = install_signals
         self._signals: SignalWatcher | None = None
         self._started_mono_s = time.monotonic()
+        self._detail_said_mono_s = -math.inf
         self._status_seq = 0
         self._status_thread: threading.Thread | None = None
         # Service-specific typed fields of every status (e.g. the filter's parameters).
@@ -263,14 +267,18 @@ class ServiceRuntime:
 
     def set_state(self, state: ServiceState, detail: str = "", **fields: Any) -> None:
         """``fields``: typed ServiceStatus fields (e.g. ``bridge_phase``); a change publishes."""
-        changed = (
-            state is not self.state
-            or detail != self.detail
-            or any(self.status_fields.get(k) != v for k, v in fields.items())
+        changed = state is not self.state or any(
+            self.status_fields.get(k) != v for k, v in fields.items()
         )
+        # A detail that counts (e.g. "held 3 s (it clears 0.12 of 1.50 m/s)") changes every
+        # tick: say it at most once a second (the periodic status carries the latest).
+        now_mono_s = time.monotonic()
+        if detail != self.detail and now_mono_s - self._detail_said_mono_s >= DETAIL_PERIOD_S:
+            changed = True
         self.state, self.detail = state, detail
         self.status_fields.update(fields)
         if changed:
+            self._detail_said_mono_s = now_mono_s
             said = [f"{k}={v}" for k, v in fields.items()]
             self.log.info("state %s", " ".join([state.value, *said, detail]).rstrip())
             self._publish_status()

@@ -12,6 +12,7 @@ from services.mavlink_bridge.core import (
     MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_DO_SET_MODE,
     MAV_CMD_NAV_LAND,
+    TAKEOFF_AIRBORNE_HEIGHT_M,
     AutopilotView,
     BridgeConfig,
     OffboardStateMachine,
@@ -38,8 +39,11 @@ class Loop:
 
     def __init__(self, filter_takeoff: bool = True, **cfg: object) -> None:
         # filter_takeoff: answer each take-off request the way the safety filter does when the
-        # climb is safe (passed through, nominal_law TAKEOFF), one tick later.
+        # climb is safe (passed through, nominal_law TAKEOFF), one tick later. While ARMING it
+        # always answers so (the bridge arms only for a cleared climb), unless
+        # arming_answer_share says which share of the climb it clears (None: no answer).
         self.filter_takeoff = filter_takeoff
+        self.arming_answer_share: float | None = 1.0
         self.sm = OffboardStateMachine(BridgeConfig(**cfg))
         self.ap = AutopilotView(heartbeat_mono_s=0.0, main_mode=PX4_MAIN_AUTO, sub_mode=3,
                                 landed_state=LANDED_ON_GROUND, altitude_m=0.0)
@@ -54,12 +58,17 @@ class Loop:
             self.t += DT
             self.ap.heartbeat_mono_s = self.t
             request = self.outputs[-1].takeoff_request_ned_mps if self.outputs else None
-            if self.filter_takeoff and request is not None:
-                self.cmd = SafeVelocity(len(self.outputs), T0_UNIX + self.t - 0.02, 0.5, request,
+            arming = self.sm.phase is BridgePhase.ARMING
+            share = self.arming_answer_share if arming else 1.0 if self.filter_takeoff else None
+            if request is not None and share is not None:
+                answer = (request[0], request[1], share * request[2])
+                self.cmd = SafeVelocity(len(self.outputs), T0_UNIX + self.t - 0.02, 0.5, answer,
                                         T0_UNIX + self.t - 0.05, NominalLaw.TAKEOFF)
                 self.cmd_arrival = self.t
             out = self.sm.tick(self.t, T0_UNIX + self.t, self.ap, self.cmd, self.cmd_arrival)
             self.outputs.append(out)
+            if arming and out.phase is not BridgePhase.ARMING and not self.filter_takeoff:
+                self.cmd = None  # the test answers the take-off from here on
             for c in out.commands:
                 self.sent.append((self.t, c.command, c.params))
                 self._autopilot_reacts(c.command, c.params)
@@ -183,6 +192,60 @@ def test_that_a_take_off_the_filter_holds_back_on_the_ground_waits_then_fails_na
     assert "held by the safety filter for 12 s" in loop.sm.detail, loop.sm.detail
     assert "certified distance" in loop.sm.detail
     assert 12.0 < loop.t - entered < 12.2
+
+
+def test_that_the_bridge_arms_only_for_a_climb_the_filter_clears() -> None:
+    # PX4 disarms a vehicle armed on the ground that has not taken off in COM_DISARM_PRFLT
+    # (10 s): a take-off the filter holds back waits disarmed, asking for its climb.
+    loop = Loop(takeoff_altitude_m=3.0, takeoff_hold_limit_s=30.0)
+    loop.arming_answer_share = 0.2
+    loop.run_until(BridgePhase.ARMING)
+    loop.step(int(15.0 / DT))
+    assert loop.sm.phase is BridgePhase.ARMING and not loop.ap.armed
+    assert MAV_CMD_COMPONENT_ARM_DISARM not in [c for _, c, _ in loop.sent]
+    arming = [o for o in loop.outputs if o.phase is BridgePhase.ARMING]
+    assert all(o.takeoff_request_ned_mps == (0.0, 0.0, -1.5) for o in arming[1:])
+    assert all(o.setpoint_ned_mps == (0.0, 0.0, 0.0) for o in arming)  # nothing flies yet
+    assert loop.sm.detail.startswith("not arming: take-off held by the safety filter 15 s")
+    assert loop.sm.arming_time_s < 0.2  # held time is not PX4 refusing to arm
+    # No answer at all: still not armed, said so, and counted as arming time.
+    loop.arming_answer_share = None
+    loop.cmd = None
+    loop.step(int(2.0 / DT))
+    assert not loop.ap.armed and loop.sm.detail.startswith("not arming: no answer"), \
+        loop.sm.detail
+    # The filter clears the climb: the bridge arms and takes off.
+    loop.arming_answer_share = 1.0
+    loop.run_until(BridgePhase.FOLLOW, max_s=loop.t + 10.0)
+    assert loop.sm.arm_wait_s is not None and 1.9 < loop.sm.arm_wait_s < 2.5
+
+
+def test_that_a_held_take_off_px4_disarms_on_the_ground_is_armed_again_not_failed() -> None:
+    loop = Loop(filter_takeoff=False, takeoff_altitude_m=3.0, takeoff_hold_limit_s=25.0)
+    loop.run_until(BridgePhase.TAKEOFF)
+    _fly_takeoff(loop, 10.0, climb_share=0.1)  # held on the ground for 10 s ...
+    # ... and PX4, whose land detector says it never left the ground, disarms it
+    loop.ap.armed, loop.ap.landed_state = False, LANDED_ON_GROUND  # (COM_DISARM_PRFLT)
+    loop.step()
+    assert loop.sm.phase is BridgePhase.ARMING, loop.sm.detail
+    assert loop.sm.detail.startswith("PX4 disarmed on the ground after 10 s"), loop.sm.detail
+    assert loop.sm.counters["takeoff.rearms"] == 1
+    loop.run_until(BridgePhase.TAKEOFF, max_s=loop.t + 3.0)  # the climb is cleared: armed again
+    assert loop.ap.armed
+    # The books ran on: a climb still held fails at the hold limit of the whole take-off.
+    _fly_takeoff(loop, 20.0, climb_share=0.1)
+    assert loop.sm.phase is BridgePhase.FAILED
+    assert "held by the safety filter for 25 s" in loop.sm.detail, loop.sm.detail
+
+
+def test_that_a_vehicle_disarmed_in_the_air_during_take_off_fails_it() -> None:
+    loop = Loop(takeoff_altitude_m=10.0)
+    loop.run_until(BridgePhase.TAKEOFF)
+    _fly_takeoff(loop, 2.0, climb_share=1.0, altitude_m=None)
+    assert loop.ap.altitude_m > TAKEOFF_AIRBORNE_HEIGHT_M
+    loop.ap.armed = False
+    loop.step()
+    assert loop.sm.phase is BridgePhase.FAILED and loop.sm.detail == "disarmed during take-off"
 
 
 def test_that_an_airborne_take_off_the_filter_holds_ends_where_it_is_and_follows() -> None:
