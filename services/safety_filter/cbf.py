@@ -142,6 +142,8 @@ from services.safety_filter.rows import (
     safety_plane_rows,
 )
 
+# How often a failure repeating every tick may log its traceback.
+FAILURE_LOG_PERIOD_S = 10.0
 _log = logging.getLogger(__name__)
 
 # The robust memory's bound (commands): a dead time at 1 kHz with room to spare.
@@ -174,6 +176,9 @@ class SafetyFilter:
         # plan replays them: they are what the vehicle will still do before a new command
         # acts), and the one in force before them. Bounded whatever the trigger's rate.
         self._history: deque[tuple[float, np.ndarray]] = deque(maxlen=_HISTORY_MAX)
+        # A failure repeating every tick logs its traceback once per FAILURE_LOG_PERIOD_S.
+        self._failure_logged_mono_s = -math.inf
+        self._failures_unlogged = 0
         self._last_escape: np.ndarray | None = None
         # robust: the last command's correction u_safe − u_des and its issue time
         # (config.correction_carry); the stamp −inf carries nothing
@@ -249,7 +254,7 @@ class SafetyFilter:
         try:
             return self._filter(inputs)
         except Exception:  # a bug or a solver exception must not leave the vehicle unfiltered
-            _log.exception("safety filter failed; retreating")
+            self._log_failure("safety filter failed; retreating")
             self.reset()
             try:
                 return self._retreat_from_inputs(inputs, FilterStatus.RETREAT_SOLVER_ERROR)
@@ -267,6 +272,18 @@ class SafetyFilter:
                 )
 
     __call__ = filter
+
+    def _log_failure(self, what: str) -> None:
+        """The traceback of the first failure, then at most one a period, saying how many
+        were not logged (each still retreats, and the status counts them)."""
+        now_mono_s = time.monotonic()
+        if now_mono_s - self._failure_logged_mono_s < FAILURE_LOG_PERIOD_S:
+            self._failures_unlogged += 1
+            return
+        unlogged, self._failures_unlogged = self._failures_unlogged, 0
+        self._failure_logged_mono_s = now_mono_s
+        suffix = f" ({unlogged} more since the last report)" if unlogged else ""
+        _log.exception("%s%s", what, suffix)
 
     # -- internals ------------------------------------------------------------------------
     def _filter(self, inputs: FilterInputs) -> FilterResult:

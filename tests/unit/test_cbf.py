@@ -325,6 +325,24 @@ def test_solver_failure_retreats(monkeypatch: pytest.MonkeyPatch, raise_exc: boo
     assert r.barrier_satisfied
 
 
+def test_a_failure_repeating_every_tick_logs_its_traceback_once_a_period(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    monkeypatch.setattr(qp, "_new_solver", lambda: _FailingSolver(True))
+    f = SafetyFilter(FilterConfig(mode="paper"))
+    inputs = make_inputs([0, 0, 0], [0, 4, 0], [0, 0, 0], [0, 8.0, 0])
+    with caplog.at_level("ERROR", logger="services.safety_filter.cbf"):
+        results = [f.filter(inputs) for _ in range(50)]
+    assert all(r.status == FilterStatus.RETREAT_SOLVER_ERROR for r in results)  # each retreats
+    failures = [r for r in caplog.records if r.getMessage().startswith("safety filter failed")]
+    assert len(failures) == 1 and failures[0].exc_info is not None
+    # A period later the next one is logged, saying how many were not.
+    monkeypatch.setattr(f, "_failure_logged_mono_s", -math.inf)
+    with caplog.at_level("ERROR", logger="services.safety_filter.cbf"):
+        f.filter(inputs)
+    assert caplog.records[-1].getMessage().endswith("(49 more since the last report)")
+
+
 # -- warm start ---------------------------------------------------------------------------------
 
 
