@@ -64,6 +64,12 @@ TAKEOFF_CLEARED_SHARE = 0.5
 # Height above the take-off spot from which a held climb may end the take-off where it is: PX4
 # reports "in air" as soon as its thrust rises, before the vehicle has moved.
 TAKEOFF_AIRBORNE_HEIGHT_M = 1.0
+# PX4 disarms a vehicle armed on the ground that has not taken off in COM_DISARM_PRFLT (10 s by
+# default). A take-off the filter held (or left unanswered) that long is armed again, at most
+# TAKEOFF_REARMS_MAX times; a disarm sooner, or of a climb the filter cleared, is someone's
+# decision (an operator, a kill switch, a failsafe) and fails the take-off.
+TAKEOFF_REARM_MIN_ARMED_S = 5.0
+TAKEOFF_REARMS_MAX = 3
 # Keywords of the STATUSTEXTs that say why PX4 will not arm (Commander's preflight checks).
 ARM_REFUSAL_WORDS = ("arm", "denied", "preflight", "fail", "not ready", "health", "reject")
 
@@ -240,10 +246,12 @@ class OffboardStateMachine:
         self.arm_wait_s: float | None = None  # how long PX4 took to accept arming
         # TAKEOFF: the time of each kind, the last tick's, and since when the climb is held
         self.takeoff_time_s: dict[TakeoffTime, float] = dict.fromkeys(TakeoffTime, 0.0)
-        # ARMING: the time spent asking PX4 to arm (the climb cleared) or waiting for the
-        # filter's first answer; arm_timeout_s bounds it. Time the filter holds the climb counts
-        # as held take-off time instead.
-        self.arming_time_s = 0.0
+        # ARMING: the time spent asking PX4 to arm (the climb cleared: PX4 refusing) and
+        # waiting for the filter's answer; arm_timeout_s bounds the two together. Time the
+        # filter holds the climb counts as held take-off time instead.
+        self.arming_refused_s = 0.0
+        self.arming_unanswered_s = 0.0
+        self._takeoff_last_kind: TakeoffTime | None = None
         self._takeoff_tick_mono_s = 0.0
         self._takeoff_held_since_mono_s: float | None = None
         # The parameter check (services/mavlink_bridge/params.py): None while it runs, then
@@ -287,17 +295,18 @@ class OffboardStateMachine:
             # disarmed a held take-off): only the first tick of each phase starts at zero.
             self._takeoff_tick_mono_s = now_mono_s
             self._takeoff_held_since_mono_s = None
+            self._takeoff_last_kind = None
 
     def _start_takeoff_books(self) -> None:
         """A new take-off: nothing held, cleared or unanswered yet, no arming time spent."""
         self.takeoff_time_s = dict.fromkeys(TakeoffTime, 0.0)
-        self.arming_time_s = 0.0
+        self.arming_refused_s = self.arming_unanswered_s = 0.0
 
-    def _takeoff_climb(self, alt_m: float) -> tuple[float, float, float]:
-        """The climb the bridge asks the filter to clear: NED, climbing is negative z; slower
-        over the last metre."""
+    def _takeoff_climb(self, alt_m: float, start_m: float) -> tuple[float, float, float]:
+        """The climb the bridge asks the filter to clear from ``start_m`` up: NED, climbing is
+        negative z; slower over the last metre."""
         c = self.config
-        error_m = (self._start_altitude_m or 0.0) + c.takeoff_altitude_m - alt_m
+        error_m = start_m + c.takeoff_altitude_m - alt_m
         return (0.0, 0.0, -min(c.takeoff_climb_mps, max(0.3, error_m)))
 
     def _in_phase_s(self, now_mono_s: float) -> float:
@@ -319,8 +328,11 @@ class OffboardStateMachine:
             kind = TakeoffTime.CLEARED
         else:
             kind = TakeoffTime.HELD
-        if arming and kind is not TakeoffTime.HELD:
-            self.arming_time_s += dt_s
+        self._takeoff_last_kind = kind
+        if arming and kind is TakeoffTime.CLEARED:
+            self.arming_refused_s += dt_s
+        elif arming and kind is TakeoffTime.UNANSWERED:
+            self.arming_unanswered_s += dt_s
         else:
             self.takeoff_time_s[kind] += dt_s
         if kind is TakeoffTime.HELD:
@@ -338,10 +350,22 @@ class OffboardStateMachine:
         else:
             why = ("no fresh cmd/safe for it" if ap.in_mode(PX4_MAIN_OFFBOARD)
                    else f"autopilot in {ap.mode_name}, not OFFBOARD")
-            waited_s = self.arming_time_s if arming else t
+            waited_s = self.arming_unanswered_s if arming else t
             self.detail = (f"{not_arming}no answer to the take-off climb for {waited_s:.0f} s "
                            f"({why})")
         return kind
+
+    def _disarmed_for_a_held_takeoff(self, now_mono_s: float, ap: AutopilotView,
+                                     height_m: float) -> bool:
+        """Whether a disarm in TAKEOFF is PX4's auto-disarm of a take-off the filter held or
+        left unanswered on the ground (see TAKEOFF_REARM_MIN_ARMED_S)."""
+        return (
+            ap.landed_state != LANDED_IN_AIR
+            and height_m < TAKEOFF_AIRBORNE_HEIGHT_M
+            and self._takeoff_last_kind in (TakeoffTime.HELD, TakeoffTime.UNANSWERED)
+            and self._in_phase_s(now_mono_s) >= TAKEOFF_REARM_MIN_ARMED_S
+            and self.counters["takeoff.rearms"] < TAKEOFF_REARMS_MAX
+        )
 
     def _arm_tick(self, now_mono_s: float, kind: TakeoffTime,
                   commands: list[CommandRequest]) -> None:
@@ -354,13 +378,14 @@ class OffboardStateMachine:
             self._enter(BridgePhase.FAILED, now_mono_s, (
                 f"take-off held by the safety filter for {held_s:.0f} s on the ground: the "
                 "target is within its certified distance of the climb"))
-        elif self.arming_time_s > c.arm_timeout_s:
-            if self.arm_attempts == 0:
-                why = f"not armed: {self.detail}"
-            else:
+        elif self.arming_refused_s + self.arming_unanswered_s > c.arm_timeout_s:
+            if self.arming_refused_s >= self.arming_unanswered_s:
                 reasons = "; ".join(dict.fromkeys(self.arm_refusals[-5:])) or "no reason given"
-                why = (f"PX4 refused to arm for {c.arm_timeout_s:.0f} s "
-                       f"({self.arm_attempts} attempts): {reasons}")
+                why = (f"PX4 refused to arm for {self.arming_refused_s:.0f} s of a climb the "
+                       f"filter cleared ({self.arm_attempts} attempts): {reasons}")
+            else:
+                why = (f"not armed in {c.arm_timeout_s:.0f} s: no answer to the take-off climb "
+                       f"for {self.arming_unanswered_s:.0f} s (no fresh cmd/safe for it)")
             self._enter(BridgePhase.FAILED, now_mono_s, why)
         elif kind is TakeoffTime.CLEARED:
             if now_mono_s - self._last_arm_attempt_mono_s >= c.arm_retry_s:
@@ -375,9 +400,9 @@ class OffboardStateMachine:
                 if self.arm_last_result is not None
                 else "no answer yet"
             )
+            spent_s = self.arming_refused_s + self.arming_unanswered_s
             self.detail = (
-                f"waiting for PX4 to allow arming {self.arming_time_s:.0f}/"
-                f"{c.arm_timeout_s:.0f} s: {why}"
+                f"waiting for PX4 to allow arming {spent_s:.0f}/{c.arm_timeout_s:.0f} s: {why}"
             )
 
     def _check_takeoff_time(self, now_mono_s: float, alt_m: float, kind: TakeoffTime,
@@ -516,11 +541,11 @@ class OffboardStateMachine:
             elif ap.armed:
                 self._start_altitude_m = ap.altitude_m or 0.0
                 if self.arm_wait_s is None:
-                    self.arm_wait_s = self.arming_time_s
+                    self.arm_wait_s = self.arming_refused_s  # PX4's part, not the filter's
                 self._enter(
                     BridgePhase.TAKEOFF,
                     now_mono_s,
-                    f"armed after {self.arming_time_s:.0f} s, {self.arm_attempts} attempts",
+                    f"armed after {self.arming_refused_s:.0f} s, {self.arm_attempts} attempts",
                 )
             elif not ap.in_mode(PX4_MAIN_OFFBOARD):
                 self._enter(BridgePhase.OFFBOARD_REQUEST, now_mono_s, "left OFFBOARD while arming")
@@ -528,7 +553,8 @@ class OffboardStateMachine:
                 # Arm only for a climb the filter clears: PX4 disarms a vehicle that sits armed
                 # on the ground (COM_DISARM_PRFLT, 10 s), so a take-off the filter holds back
                 # waits here, disarmed, instead of being disarmed under it.
-                takeoff_request = self._takeoff_climb(ap.altitude_m or 0.0)
+                alt = ap.altitude_m or 0.0
+                takeoff_request = self._takeoff_climb(alt, start_m=alt)
                 answered = fresh is not None and fresh.nominal_law is NominalLaw.TAKEOFF
                 answer = fresh.velocity_ned_mps if fresh is not None and answered else ZERO
                 kind = self._count_takeoff_time(now_mono_s, takeoff_request, answer, answered,
@@ -545,22 +571,20 @@ class OffboardStateMachine:
                     f"at {alt:.1f} m",
                 )
                 self._stale_since_mono_s = None
-            elif not ap.armed and (
-                ap.landed_state == LANDED_IN_AIR or height_m >= TAKEOFF_AIRBORNE_HEIGHT_M
-            ):
-                self._enter(BridgePhase.FAILED, now_mono_s, "disarmed during take-off")
-            elif not ap.armed:
-                # Still on the ground: PX4 disarmed a take-off that did not lift off in time
-                # (COM_DISARM_PRFLT). Arm again once the filter clears the climb; the books run
-                # on, so the hold limit and the timeouts still bound the whole take-off.
+            elif not ap.armed and self._disarmed_for_a_held_takeoff(now_mono_s, ap, height_m):
+                # PX4 disarmed a take-off the filter did not let lift off (COM_DISARM_PRFLT). Arm
+                # again once the filter clears the climb; the books run on, so the hold limit
+                # and the timeouts still bound the whole take-off.
                 self.counters["takeoff.rearms"] += 1
                 self._enter(BridgePhase.ARMING, now_mono_s,
                             f"PX4 disarmed on the ground after {self._in_phase_s(now_mono_s):.0f} "
-                            "s of take-off: arming again once the filter clears the climb")
+                            "s of a held take-off: arming again once the filter clears the climb")
+            elif not ap.armed:
+                self._enter(BridgePhase.FAILED, now_mono_s, "disarmed during take-off")
             else:
                 # Only the filter's answer to this request flies; until it comes, zero (PX4
                 # stays put).
-                takeoff_request = self._takeoff_climb(alt)
+                takeoff_request = self._takeoff_climb(alt, self._start_altitude_m or 0.0)
                 answered = (
                     fresh is not None
                     and fresh.nominal_law is NominalLaw.TAKEOFF
@@ -641,6 +665,8 @@ class OffboardStateMachine:
 
     def on_statustext(self, text: str) -> None:
         lower = text.lower()
+        if lower.startswith("disarmed"):
+            return  # PX4 saying why it disarmed ("Disarmed by auto disarm") refuses nothing
         if self.phase in (BridgePhase.ARMING, BridgePhase.OFFBOARD_REQUEST) and any(
             w in lower for w in ARM_REFUSAL_WORDS
         ):

@@ -136,6 +136,7 @@ class ServiceRuntime:
         self._signals: SignalWatcher | None = None
         self._started_mono_s = time.monotonic()
         self._detail_said_mono_s = -math.inf
+        self._said_detail = ""
         self._status_seq = 0
         self._status_thread: threading.Thread | None = None
         # Service-specific typed fields of every status (e.g. the filter's parameters).
@@ -271,17 +272,22 @@ class ServiceRuntime:
             self.status_fields.get(k) != v for k, v in fields.items()
         )
         # A detail that counts (e.g. "held 3 s (it clears 0.12 of 1.50 m/s)") changes every
-        # tick: say it at most once a second (the periodic status carries the latest).
-        now_mono_s = time.monotonic()
-        if detail != self.detail and now_mono_s - self._detail_said_mono_s >= DETAIL_PERIOD_S:
+        # tick: say it at most once a second; the periodic status says one held back.
+        if (detail != self._said_detail
+                and time.monotonic() - self._detail_said_mono_s >= DETAIL_PERIOD_S):
             changed = True
         self.state, self.detail = state, detail
         self.status_fields.update(fields)
         if changed:
-            self._detail_said_mono_s = now_mono_s
-            said = [f"{k}={v}" for k, v in fields.items()]
-            self.log.info("state %s", " ".join([state.value, *said, detail]).rstrip())
+            self._say_state(fields)
             self._publish_status()
+
+    def _say_state(self, fields: dict[str, Any]) -> None:
+        """Log the state, with the typed fields of this change and the detail."""
+        detail = self.detail
+        self._said_detail, self._detail_said_mono_s = detail, time.monotonic()
+        said = [f"{k}={v}" for k, v in fields.items()]
+        self.log.info("state %s", " ".join([self.state.value, *said, detail]).rstrip())
 
     def _publish_status(self) -> None:
         if self._session is None:
@@ -306,6 +312,10 @@ class ServiceRuntime:
 
     def _status_loop(self) -> None:
         while not self.stop_event.wait(self.settings.status_period_s):
+            if self.detail != self._said_detail:
+                # a detail set_state held back: said with the typed fields that are words
+                self._say_state({k: v for k, v in self.status_fields.items()
+                                 if isinstance(v, str | int | float)})
             self._publish_status()
 
     # ---- zenoh entities --------------------------------------------------------------------

@@ -91,6 +91,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import sys
 import time
 from collections import deque
 from collections.abc import Sequence
@@ -176,9 +177,9 @@ class SafetyFilter:
         # plan replays them: they are what the vehicle will still do before a new command
         # acts), and the one in force before them. Bounded whatever the trigger's rate.
         self._history: deque[tuple[float, np.ndarray]] = deque(maxlen=_HISTORY_MAX)
-        # A failure repeating every tick logs its traceback once per FAILURE_LOG_PERIOD_S.
-        self._failure_logged_mono_s = -math.inf
-        self._failures_unlogged = 0
+        # A failure repeating every tick logs its traceback once per FAILURE_LOG_PERIOD_S:
+        # per (what failed, exception type), when it was last logged and how many were not.
+        self._failure_log: dict[tuple[str, str], tuple[float, int]] = {}
         self._last_escape: np.ndarray | None = None
         # robust: the last command's correction u_safe − u_des and its issue time
         # (config.correction_carry); the stamp −inf carries nothing
@@ -259,7 +260,7 @@ class SafetyFilter:
             try:
                 return self._retreat_from_inputs(inputs, FilterStatus.RETREAT_SOLVER_ERROR)
             except Exception:
-                _log.exception("retreat computation failed; commanding zero velocity")
+                self._log_failure("retreat computation failed; commanding zero velocity")
                 return FilterResult(
                     u_safe_ned_mps=np.zeros(3),
                     h_m=math.nan,
@@ -274,14 +275,16 @@ class SafetyFilter:
     __call__ = filter
 
     def _log_failure(self, what: str) -> None:
-        """The traceback of the first failure, then at most one a period, saying how many
-        were not logged (each still retreats, and the status counts them)."""
+        """Inside an ``except``: the traceback of the first failure of each kind, then at most
+        one a period, saying how many were not logged (each still retreats, and the status
+        counts them)."""
+        key = (what, type(sys.exc_info()[1]).__name__)
         now_mono_s = time.monotonic()
-        if now_mono_s - self._failure_logged_mono_s < FAILURE_LOG_PERIOD_S:
-            self._failures_unlogged += 1
+        logged_mono_s, unlogged = self._failure_log.get(key, (-math.inf, 0))
+        if now_mono_s - logged_mono_s < FAILURE_LOG_PERIOD_S:
+            self._failure_log[key] = (logged_mono_s, unlogged + 1)
             return
-        unlogged, self._failures_unlogged = self._failures_unlogged, 0
-        self._failure_logged_mono_s = now_mono_s
+        self._failure_log[key] = (now_mono_s, 0)
         suffix = f" ({unlogged} more since the last report)" if unlogged else ""
         _log.exception("%s%s", what, suffix)
 

@@ -207,17 +207,29 @@ def test_that_the_bridge_arms_only_for_a_climb_the_filter_clears() -> None:
     assert all(o.takeoff_request_ned_mps == (0.0, 0.0, -1.5) for o in arming[1:])
     assert all(o.setpoint_ned_mps == (0.0, 0.0, 0.0) for o in arming)  # nothing flies yet
     assert loop.sm.detail.startswith("not arming: take-off held by the safety filter 15 s")
-    assert loop.sm.arming_time_s < 0.2  # held time is not PX4 refusing to arm
+    # held time is neither PX4 refusing nor the filter silent (one tick before its first answer)
+    assert loop.sm.arming_refused_s == 0.0 and loop.sm.arming_unanswered_s <= DT + 1e-9
     # No answer at all: still not armed, said so, and counted as arming time.
     loop.arming_answer_share = None
     loop.cmd = None
     loop.step(int(2.0 / DT))
     assert not loop.ap.armed and loop.sm.detail.startswith("not arming: no answer"), \
         loop.sm.detail
-    # The filter clears the climb: the bridge arms and takes off.
+    assert 1.9 < loop.sm.arming_unanswered_s < 2.1
+    # The filter clears the climb: the bridge arms and takes off. The arm wait is PX4's part
+    # only (here it arms at the first request), not the filter's.
     loop.arming_answer_share = 1.0
     loop.run_until(BridgePhase.FOLLOW, max_s=loop.t + 10.0)
-    assert loop.sm.arm_wait_s is not None and 1.9 < loop.sm.arm_wait_s < 2.5
+    assert loop.sm.arm_wait_s is not None and loop.sm.arm_wait_s < 0.1
+
+
+def test_that_arming_nobody_answers_fails_after_the_arm_timeout_naming_the_filter() -> None:
+    loop = Loop(takeoff_altitude_m=3.0, arm_timeout_s=5.0)
+    loop.arming_answer_share = None
+    loop.run_until(BridgePhase.FAILED, max_s=20.0)
+    assert loop.sm.detail.startswith("not armed in 5 s: no answer to the take-off climb for 5 s"), \
+        loop.sm.detail
+    assert not loop.ap.armed and loop.sm.arm_attempts == 0
 
 
 def test_that_a_held_take_off_px4_disarms_on_the_ground_is_armed_again_not_failed() -> None:
@@ -236,6 +248,21 @@ def test_that_a_held_take_off_px4_disarms_on_the_ground_is_armed_again_not_faile
     _fly_takeoff(loop, 20.0, climb_share=0.1)
     assert loop.sm.phase is BridgePhase.FAILED
     assert "held by the safety filter for 25 s" in loop.sm.detail, loop.sm.detail
+
+
+@pytest.mark.parametrize("held_s, share", [(2.0, 0.1), (10.0, 1.0)])
+def test_that_a_disarm_on_the_ground_that_is_not_px4s_auto_disarm_of_a_held_take_off_fails(
+    held_s: float, share: float
+) -> None:
+    # 2 s into a held climb: too soon for COM_DISARM_PRFLT, someone disarmed it. A climb the
+    # filter cleared: not a held take-off. Either way the bridge does not arm again by itself.
+    loop = Loop(filter_takeoff=False, takeoff_altitude_m=3.0)
+    loop.run_until(BridgePhase.TAKEOFF)
+    _fly_takeoff(loop, held_s, climb_share=share)
+    loop.ap.armed, loop.ap.landed_state = False, LANDED_ON_GROUND
+    loop.step()
+    assert loop.sm.phase is BridgePhase.FAILED and loop.sm.detail == "disarmed during take-off"
+    assert loop.sm.counters["takeoff.rearms"] == 0
 
 
 def test_that_a_vehicle_disarmed_in_the_air_during_take_off_fails_it() -> None:

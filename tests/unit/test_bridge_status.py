@@ -119,6 +119,32 @@ def test_that_a_change_of_phase_alone_publishes_a_status(
             inbox.close()
 
 
+def test_that_a_detail_changing_every_tick_is_said_once_a_second_and_its_last_value_is_said(
+    zenoh_endpoint: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    # A held take-off's detail counts ("held 3 s (it clears 0.12 of 1.50 m/s)") and changed
+    # every tick: 50 log lines and statuses a second.
+    settings = _settings(zenoh_endpoint, "rt", status_period_s=0.3)
+    with caplog.at_level("INFO"), ServiceRuntime(
+        "mavlink-bridge", settings, install_signals=False
+    ) as rt:
+        for k in range(50):
+            rt.set_state(ServiceState.OK, f"count {k}")
+            time.sleep(0.002)
+        said_now = [r.getMessage() for r in caplog.records if "count" in r.getMessage()]
+        assert said_now == ["state ok count 0"]  # the first at once, the rest held back
+        deadline = time.monotonic() + 2.0  # the periodic status says the one held back
+        while time.monotonic() < deadline and not any(
+            r.getMessage() == "state ok count 49" for r in caplog.records
+        ):
+            time.sleep(0.05)
+        said = [r.getMessage() for r in caplog.records if "count" in r.getMessage()]
+        assert said == ["state ok count 0", "state ok count 49"]
+        # A change of state is said at once, whatever the detail did.
+        rt.set_state(ServiceState.DEGRADED, "count 50")
+        assert caplog.records[-1].getMessage() == "state degraded count 50"
+
+
 def test_that_a_status_from_a_peer_without_the_phase_field_still_validates() -> None:
     older = msgpack.packb(
         {

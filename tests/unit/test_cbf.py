@@ -337,7 +337,7 @@ def test_a_failure_repeating_every_tick_logs_its_traceback_once_a_period(
     failures = [r for r in caplog.records if r.getMessage().startswith("safety filter failed")]
     assert len(failures) == 1 and failures[0].exc_info is not None
     # A period later the next one is logged, saying how many were not.
-    monkeypatch.setattr(f, "_failure_logged_mono_s", -math.inf)
+    f._failure_log = {k: (-math.inf, n) for k, (_, n) in f._failure_log.items()}
     with caplog.at_level("ERROR", logger="services.safety_filter.cbf"):
         f.filter(inputs)
     assert caplog.records[-1].getMessage().endswith("(49 more since the last report)")
