@@ -128,9 +128,8 @@ def test_that_a_detail_changing_every_tick_is_said_once_a_second_and_its_last_va
     with caplog.at_level("INFO"), ServiceRuntime(
         "mavlink-bridge", settings, install_signals=False
     ) as rt:
-        for k in range(50):
+        for k in range(50):  # well inside one status period (0.3 s): no periodic say between
             rt.set_state(ServiceState.OK, f"count {k}")
-            time.sleep(0.002)
         said_now = [r.getMessage() for r in caplog.records if "count" in r.getMessage()]
         assert said_now == ["state ok count 0"]  # the first at once, the rest held back
         deadline = time.monotonic() + 2.0  # the periodic status says the one held back
