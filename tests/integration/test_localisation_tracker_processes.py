@@ -23,6 +23,7 @@ Run: ``.venv/bin/pytest -q tests/integration/test_localisation_tracker_processes
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import random
@@ -52,7 +53,7 @@ from schemas import (
     encoding_for,
 )
 from services.localisation.sensing import SensingConfig, default_config
-from services.localisation.service import MAX_SLEEP_S, TRUTH_MAX_GAP_S
+from services.localisation.service import MAX_SLEEP_S, TRUTH_EXTRAPOLATION_S, TRUTH_MAX_GAP_S
 from services.tracker.kalman_model import TrackerConfig
 from tests.support import REPO, Collector, ServiceProcess, wait_for
 
@@ -303,15 +304,27 @@ def sensing_figures(samples: list[Received], path: RoundedSquare, cfg: SensingCo
     )
 
 
-def truth_stall_s(stamps: list[float], t_from: float, t_to: float) -> float:
-    """How long within [t_from, t_to] the truth had gaps the adapter cannot interpolate over
-    (longer than TRUTH_MAX_GAP_S): its sample slots there are skipped, not counted."""
-    t = np.array([x for x in stamps if t_from - 1.0 <= x <= t_to + 1.0])
-    if t.size < 2:
-        return 0.0
-    lo, hi = np.maximum(t[:-1], t_from), np.minimum(t[1:], t_to)
-    gaps = t[1:] - t[:-1]
-    return float(np.sum(np.where((gaps > TRUTH_MAX_GAP_S) & (hi > lo), hi - lo, 0.0)))
+def truth_skipped_slots(truth_stamps: list[float], first_s: float, last_s: float,
+                        period_s: float, jitter_s: float) -> tuple[int, int]:
+    """How many sensor slots between the samples at ``first_s`` and ``last_s`` fell in a truth
+    gap the adapter cannot bridge (longer than TRUTH_MAX_GAP_S): those it skips, uncounted.
+
+    The slots lie on the grid first_s + j·period, each moved by up to ``jitter_s``. A slot
+    inside a gap is skipped unless it is within TRUTH_EXTRAPOLATION_S after the gap's start
+    (the adapter may extrapolate to it). Returns (fewest, most) skipped slots: the counts
+    with every slot's uncertainty taken against and for skipping. Counting slots, not seconds,
+    matters at 10 Hz: a 0.17 s gap skips one or two slots, not 1.7.
+    """
+    t = np.array(sorted(x for x in truth_stamps if first_s - 1.0 <= x <= last_s + 1.0))
+    n = round((last_s - first_s) / period_s) + 1
+    grid = first_s + period_s * np.arange(n)
+    fewest = most = 0
+    for a, b in itertools.pairwise(t):
+        if b - a <= TRUTH_MAX_GAP_S:
+            continue
+        fewest += int(np.sum((grid > a + TRUTH_EXTRAPOLATION_S + jitter_s) & (grid < b - jitter_s)))
+        most += int(np.sum((grid > a - jitter_s) & (grid < b + jitter_s)))
+    return fewest, most
 
 
 def loss_fraction_bounds(cfg: SensingConfig, window_s: float, n_taken: int) -> tuple[float, float]:
@@ -366,13 +379,23 @@ def report(title: str, **figures: object) -> None:
 SAMPLE_WINDOW_S = {"mocap": 3.0, "gps": 4.0, "uips": 3.5}  # enough samples for each rate
 
 
-def test_that_only_truth_gaps_the_adapter_cannot_bridge_count_as_stalled() -> None:
-    assert TRUTH_MAX_GAP_S < 0.3
-    stamps = [0.0, 0.01, 0.02, 0.32, 0.33, 0.33 + 0.5 * TRUTH_MAX_GAP_S, 2.0]
-    # 0.02 → 0.32 counts; the half-max gap does not; the last gap is cut at t_to = 1.0
-    last = 0.33 + 0.5 * TRUTH_MAX_GAP_S
-    assert truth_stall_s(stamps, 0.0, 1.0) == pytest.approx(0.3 + (1.0 - last))
-    assert truth_stall_s(stamps, 0.0, 0.02) == 0.0
+def test_that_only_slots_in_truth_gaps_the_adapter_cannot_bridge_count_as_skipped() -> None:
+    assert TRUTH_EXTRAPOLATION_S < 0.02 and TRUTH_MAX_GAP_S < 0.15
+
+    def truth_100hz_without(a: float, b: float) -> list[float]:
+        return [t for t in np.round(np.arange(0.0, 1.2, 0.01), 6) if not a < t < b]
+
+    # 10 Hz slots 0.0 … 1.0. A 0.17 s gap 0.21 → 0.38 (the CI case) holds the slot at 0.3
+    # only: one skipped, not 1.7.
+    stall = truth_100hz_without(0.21, 0.38)
+    assert truth_skipped_slots(stall, 0.0, 1.0, 0.1, 0.0) == (1, 1)
+    # slots jittered by up to 0.045 s may be 0.2 … 0.4 or only 0.3
+    assert truth_skipped_slots(stall, 0.0, 1.0, 0.1, 0.045) == (1, 3)
+    # a slot just after the gap opens may be extrapolated to: the fewest leaves it out
+    assert truth_skipped_slots(truth_100hz_without(0.095, 0.3), 0.0, 1.0, 0.1, 0.0) == (1, 2)
+    # a gap the adapter bridges skips nothing; nor does one outside the samples' span
+    assert truth_skipped_slots(truth_100hz_without(0.25, 0.25 + 0.09), 0.0, 1.0, 0.1, 0.0) == (0, 0)
+    assert truth_skipped_slots(stall, 0.5, 1.0, 0.1, 0.0) == (0, 0)
 
 
 @pytest.mark.parametrize("source", ["gps", "mocap", "uips"])
@@ -409,18 +432,23 @@ def test_that_each_localisation_process_matches_its_sensing_model(
            err_std_m=f.error_std_ned_m, noise_ratio=f.noise_ratio,
            noise_ratio_expected=ratio_expected, sigterm_s=took_s)
 
-    # Rate. The sensor clock (seq counts lost samples too) runs at rate_hz: 1 % covers the
-    # clipped sample jitter of uips (±0.45 period at the two ends over a few seconds: < 0.5 %).
-    # The one exception is a slot with no truth to sample: when this process's truth thread
-    # stalls for more than TRUTH_MAX_GAP_S (a loaded machine), the adapter skips those slots
-    # uncounted, as it should. CI once measured 114.3 Hz for 120 that way; the stall is
-    # measured here and taken out, so a real clock error still fails.
-    pose_stamps = [float(r.msg.stamp) for r in target]  # type: ignore[attr-defined]
-    stalled_s = truth_stall_s(truth.stamps, min(pose_stamps), max(pose_stamps))
-    expected_rate_hz = cfg.rate_hz * (1.0 - stalled_s / f.duration_s)
-    assert f.sample_rate_hz == pytest.approx(expected_rate_hz, rel=0.01), (
-        f"sample rate {f.sample_rate_hz:.2f} Hz; truth stalled {stalled_s:.3f} s of "
-        f"{f.duration_s:.2f} s, so {expected_rate_hz:.2f} Hz expected")
+    # Rate. The sensor clock (seq counts lost samples too) runs at rate_hz: the samples taken
+    # between the first and the last are the grid's slots, to 1 % (uips' jitter is clipped
+    # to ±0.45 period, which the rounding of the slot count absorbs). The one exception is a
+    # slot with no truth to sample: when the truth stream stalls for more than
+    # TRUTH_MAX_GAP_S (a loaded machine), the adapter skips those slots uncounted, as it
+    # should. CI measured 114.3 Hz for 120 and 9.74 for 10 that way; the slots that fell in
+    # the stalls are counted here and taken out, so a real clock error still fails.
+    pose_stamps = sorted(float(r.msg.stamp) for r in target)  # type: ignore[attr-defined]
+    period_s = 1.0 / cfg.rate_hz
+    slots = round(f.duration_s / period_s)  # grid intervals from the first to the last sample
+    fewest, most = truth_skipped_slots(truth.stamps, pose_stamps[0], pose_stamps[-1], period_s,
+                                       0.45 * period_s if cfg.sample_jitter_std_s > 0 else 0.0)
+    taken_intervals = f.sample_rate_hz * f.duration_s
+    tol = 0.01 * slots
+    assert slots - most - tol <= taken_intervals <= slots - fewest + tol, (
+        f"sample rate {f.sample_rate_hz:.2f} Hz: {taken_intervals:.1f} slots taken of "
+        f"{slots} on the {cfg.rate_hz:g} Hz clock, {fewest}–{most} skipped in truth stalls")
     # Delivered rate = rate x (1 - lost fraction); the lost fraction of this window lies in the
     # ~3σ band of the burst-loss model.
     assert loss_lo <= f.loss_fraction <= loss_hi, (f.loss_fraction, loss_lo, loss_hi)
