@@ -70,6 +70,11 @@ TAKEOFF_AIRBORNE_HEIGHT_M = 1.0
 # decision (an operator, a kill switch, a failsafe) and fails the take-off.
 TAKEOFF_REARM_MIN_ARMED_S = 5.0
 TAKEOFF_REARMS_MAX = 3
+# PX4 leaving OFFBOARD while the bridge waits to arm sends it back to ask for OFFBOARD; each
+# request is bounded by mode_switch_timeout_s, but a PX4 that takes OFFBOARD and drops it again
+# (an RC switch, a failsafe, the mode rejected after a check) would flap between the two for
+# good. The take-off fails on the next loss after this many.
+ARMING_OFFBOARD_LOSSES_MAX = 5
 # Keywords of the STATUSTEXTs that say why PX4 will not arm (Commander's preflight checks).
 ARM_REFUSAL_WORDS = ("arm", "denied", "preflight", "fail", "not ready", "health", "reject")
 
@@ -251,6 +256,7 @@ class OffboardStateMachine:
         # filter holds the climb counts as held take-off time instead.
         self.arming_refused_s = 0.0
         self.arming_unanswered_s = 0.0
+        self.arming_offboard_losses = 0  # this take-off's; ARMING_OFFBOARD_LOSSES_MAX bounds it
         self._takeoff_last_kind: TakeoffTime | None = None
         self._takeoff_tick_mono_s = 0.0
         self._takeoff_held_since_mono_s: float | None = None
@@ -266,6 +272,7 @@ class OffboardStateMachine:
             "cmd.future_blocked": 0,
             "cmd.stale_input_blocked": 0,
             "takeoff.rearms": 0,  # PX4 disarmed a held take-off on the ground; armed again
+            "arming.offboard_lost": 0,  # PX4 left OFFBOARD while the bridge waited to arm
         }
 
     # ---- inputs from the shell --------------------------------------------------------------
@@ -301,6 +308,7 @@ class OffboardStateMachine:
         """A new take-off: nothing held, cleared or unanswered yet, no arming time spent."""
         self.takeoff_time_s = dict.fromkeys(TakeoffTime, 0.0)
         self.arming_refused_s = self.arming_unanswered_s = 0.0
+        self.arming_offboard_losses = 0
 
     def _takeoff_climb(self, alt_m: float, start_m: float) -> tuple[float, float, float]:
         """The climb the bridge asks the filter to clear from ``start_m`` up: NED, climbing is
@@ -548,7 +556,17 @@ class OffboardStateMachine:
                     f"armed after {self.arming_refused_s:.0f} s, {self.arm_attempts} attempts",
                 )
             elif not ap.in_mode(PX4_MAIN_OFFBOARD):
-                self._enter(BridgePhase.OFFBOARD_REQUEST, now_mono_s, "left OFFBOARD while arming")
+                lost = self.arming_offboard_losses
+                if lost >= ARMING_OFFBOARD_LOSSES_MAX:
+                    self._enter(BridgePhase.FAILED, now_mono_s,
+                                f"PX4 left OFFBOARD {lost + 1} times while arming (now in "
+                                f"{ap.mode_name}): not taking off")
+                else:
+                    self.arming_offboard_losses = lost + 1
+                    self.counters["arming.offboard_lost"] += 1
+                    self._enter(BridgePhase.OFFBOARD_REQUEST, now_mono_s,
+                                f"left OFFBOARD while arming ({lost + 1} of "
+                                f"{ARMING_OFFBOARD_LOSSES_MAX} allowed)")
             else:
                 # Arm only for a climb the filter clears: PX4 disarms a vehicle that sits armed
                 # on the ground (COM_DISARM_PRFLT, 10 s), so a take-off the filter holds back

@@ -7,6 +7,7 @@ import pytest
 
 from schemas.models import BridgePhase, NominalLaw
 from services.mavlink_bridge.core import (
+    ARMING_OFFBOARD_LOSSES_MAX,
     LANDED_IN_AIR,
     LANDED_ON_GROUND,
     MAV_CMD_COMPONENT_ARM_DISARM,
@@ -312,6 +313,41 @@ def test_that_a_take_off_climb_nobody_answers_fails_after_its_timeout_saying_so(
     assert loop.sm.phase is BridgePhase.FAILED
     assert loop.sm.detail.startswith("take-off failed at 0.0 m: no answer"), loop.sm.detail
     assert 5.0 < loop.t - entered < 5.2
+
+
+def test_that_px4_dropping_offboard_again_and_again_while_arming_fails_the_take_off() -> None:
+    # PX4 takes OFFBOARD and leaves it before it arms (an RC mode switch, a failsafe): the bridge
+    # asks again, a bounded number of times, then fails on the ground rather than flap for good.
+    loop = Loop(takeoff_altitude_m=3.0)
+    loop.arming_answer_share = 0.0  # the filter holds the climb: the bridge waits to arm
+    for n in range(1, ARMING_OFFBOARD_LOSSES_MAX + 1):
+        loop.run_until(BridgePhase.ARMING)
+        loop.step(3)
+        loop.ap.main_mode, loop.ap.sub_mode = PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER
+        loop.step()
+        assert loop.sm.phase is BridgePhase.OFFBOARD_REQUEST, loop.sm.detail
+        assert f"({n} of {ARMING_OFFBOARD_LOSSES_MAX} allowed)" in loop.sm.detail
+        assert loop.sm.counters["arming.offboard_lost"] == n
+    loop.run_until(BridgePhase.ARMING)
+    loop.ap.main_mode, loop.ap.sub_mode = PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER
+    loop.step()
+    assert loop.sm.phase is BridgePhase.FAILED
+    assert loop.sm.detail.startswith(
+        f"PX4 left OFFBOARD {ARMING_OFFBOARD_LOSSES_MAX + 1} times while arming"), loop.sm.detail
+    assert not loop.ap.armed
+    assert not any(c == MAV_CMD_COMPONENT_ARM_DISARM and p[0] == 1 for _, c, p in loop.sent)
+
+
+def test_that_offboard_lost_while_arming_once_is_asked_for_again_and_the_flight_goes_on() -> None:
+    loop = Loop(takeoff_altitude_m=3.0)
+    loop.arming_answer_share = 0.0
+    loop.run_until(BridgePhase.ARMING)
+    loop.ap.main_mode, loop.ap.sub_mode = PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER
+    loop.step()
+    assert loop.sm.phase is BridgePhase.OFFBOARD_REQUEST
+    loop.arming_answer_share = 1.0
+    loop.run_until(BridgePhase.FOLLOW)
+    assert loop.sm.arming_offboard_losses == 1
 
 
 def test_that_a_stale_command_is_never_forwarded_and_the_bridge_brakes_then_holds() -> None:
