@@ -105,6 +105,7 @@ class CommandPublisher:
         self.age_s = 0.0
         self.seq = 0
         self.sent = 0
+        self.last_put_mono = time.monotonic()
         self._run = threading.Event()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, daemon=True)
@@ -129,6 +130,7 @@ class CommandPublisher:
             if self._run.is_set():
                 self._pub.put(encode(self.command()))
                 self.sent += 1
+                self.last_put_mono = time.monotonic()
             next_t += 0.05
             self._stop.wait(max(0.0, next_t - time.monotonic()))
 
@@ -137,9 +139,11 @@ class CommandPublisher:
         self._run.set()
 
     def pause(self) -> float:
+        """Stop sending; the time of the last command sent (what the bridge's deadlines run
+        from: a stall of this process after it can only make them look longer)."""
         self._run.clear()
         time.sleep(0.06)  # let a put in progress finish
-        return time.monotonic()
+        return self.last_put_mono
 
     def close(self) -> None:
         self._stop.set()

@@ -98,9 +98,11 @@ def truth(zsession: zenoh.Session) -> Iterator[TruthWatch]:
         watch.close()
 
 
-def rate_hz(samples: list[tuple[float, VehicleState]], since_mono: float, window_s: float) -> float:
-    """Samples per second whose arrival lies in [since, since + window)."""
-    n = sum(1 for t, _ in samples if since_mono <= t < since_mono + window_s)
+def rate_hz(samples: list[tuple[float, VehicleState]], since_unix: float, window_s: float) -> float:
+    """Samples per second whose stamp (the sim's clock) lies in [since, since + window): a
+    stall of this test's process delays arrivals, never stamps, so it cannot bunch or thin
+    the count."""
+    n = sum(1 for _, s in samples if since_unix <= s.stamp < since_unix + window_s)
     return n / window_s
 
 
@@ -154,7 +156,7 @@ def test_sim_publishes_truth_of_both_vehicles_at_100_hz(
     with sim_process(tmp_path, zenoh_endpoint, local, remote) as sim:
         wait_for(lambda: truth.of("follower") and truth.of("target"), 20, "truth of both")
         time.sleep(0.5)  # past start-up (session open, first ticks)
-        # 100 Hz nominal, judged on 2 s windows. The sim's loop skips (and counts) a tick that
+        # 100 Hz nominal, judged on 2 s windows of stamps. The sim's loop skips (and counts) a tick that
         # falls a whole 10 ms period behind rather than bunching it, so CPU starvation by other
         # processes shows up as a lower rate: measured 88-100 Hz at load average 6-7 on the
         # 2 shared cores. The bar: one window of up to three at >= 95 Hz (the sim can keep
@@ -162,8 +164,11 @@ def test_sim_publishes_truth_of_both_vehicles_at_100_hz(
         rates: list[dict[str, float]] = []
         t_first = time.monotonic()
         for _ in range(3):
-            t0 = time.monotonic()
+            t0 = time.time()
             time.sleep(2.05)
+            wait_for(lambda t0=t0: all(any(s.stamp >= t0 + 2.0 for _, s in truth.of(v))
+                                       for v in ("follower", "target")),
+                     2.0, "truth stamped past the window")
             rates.append({v: rate_hz(truth.of(v), t0, 2.0) for v in ("follower", "target")})
             if min(rates[-1].values()) >= 95.0:
                 break
@@ -315,8 +320,10 @@ def test_two_pairs_have_their_own_endpoints_and_truths(
         names = ("follower", "target", "follower-2", "target-2")
         wait_for(lambda: all(truth.of(n) for n in names), 20, "truth of both pairs")
         time.sleep(0.5)
-        t0 = time.monotonic()
+        t0 = time.time()
         time.sleep(1.1)
+        wait_for(lambda: all(any(s.stamp >= t0 + 1.0 for _, s in truth.of(n)) for n in names),
+                 2.0, "truth stamped past the window")
         for n in names:
             # every vehicle published by the one loop (the 100 Hz bar is the test above;
             # here >= 75 Hz, the same floor for a loaded machine)

@@ -256,7 +256,9 @@ def test_that_the_stack_flies_across_three_hosts_and_survives_a_cut_vehicle_link
         time.sleep(max(0.0, t_flying + CUT_AT_S - time.time()))
         cut["down_unix"] = time.time()
         net.set_link("vehicle", up=False)
+        cut["down_done_unix"] = time.time()  # the link is down from here for sure
         time.sleep(CUT_FOR_S)
+        cut["up_called_unix"] = time.time()  # ... and until here
         net.set_link("vehicle", up=True)
         cut["up_unix"] = time.time()
 
@@ -294,7 +296,11 @@ def test_that_the_stack_flies_across_three_hosts_and_survives_a_cut_vehicle_link
     cut_down, cut_up = cut["down_unix"], cut["up_unix"]
     before = [c for c in observed.cmds if c["rx"] < cut_down]
     after = [c for c in observed.cmds if c["rx"] > cut_up]
-    during = [c for c in observed.cmds if cut_down + 0.1 < c["rx"] < cut_up - 0.1]
+    # A command made while the link was surely down ("t", the filter's stamp: one clock
+    # across the namespaces) that arrived before it surely came back crossed the cut. Judged
+    # on stamps: the observer's own arrival time can be late on a loaded machine, never early.
+    during = [c for c in observed.cmds
+              if c["t"] > cut["down_done_unix"] and c["rx"] < cut["up_called_unix"]]
     assert len(before) > 50 and len(after) > 50, (len(before), len(after))
     assert not during, f"{len(during)} commands crossed a cut link"
     forwarded = [b["c"].get("bridge.setpoints.filter", b["c"].get("setpoints.filter", 0))

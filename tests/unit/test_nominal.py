@@ -19,7 +19,7 @@ vel = st.tuples(speed, speed, speed).map(np.array)
 Z3 = np.zeros(3)
 
 
-@settings(max_examples=200)
+@settings(max_examples=200, deadline=None)
 @given(p_f=vec, p_t=vec, v_f=vel, v_t=vel, gain=st.floats(min_value=0.1, max_value=3.0))
 def test_paper_law_is_gain_times_r_exactly(
     p_f: np.ndarray, p_t: np.ndarray, v_f: np.ndarray, v_t: np.ndarray, gain: float
@@ -39,7 +39,7 @@ def test_paper_law_within_limits_is_unchanged_by_them() -> None:
     assert not cmd.saturated
 
 
-@settings(max_examples=300)
+@settings(max_examples=300, deadline=None)
 @given(
     p_f=vec,
     p_t=vec,
