@@ -286,6 +286,20 @@ class FilterMode(StrEnum):
     ROBUST = "robust"  # margins for lag, estimate error, target bounds (docs/robust-cbf.md)
 
 
+class CarryRelease(StrEnum):
+    """How the robust core lets go of the correction it carries (``correction_carry``)."""
+
+    # β per filter period, always: the reference climbs back to u_des while the follower's
+    # velocity, a second behind its command, builds up toward the target; when they meet the
+    # boundary drops under the command (a sawtooth, docs/robust-cbf.md "Smoothness").
+    DECAY = "decay"
+    # β per period only where the released reference is certified for a follower already
+    # flying it (its velocity and the commands in flight equal to it); otherwise the whole
+    # correction is kept this tick. The reference stops where it will still be certified once
+    # the follower has caught up with it.
+    STEADY = "steady"
+
+
 class FilterTrigger(StrEnum):
     """What makes the safety filter compute a command (services/safety_filter/service.py)."""
 
@@ -353,6 +367,9 @@ class FilterParameters(BaseModel):
     correction_carry: NonNegFloat | None = Field(
         default=None, lt=1.0,
         description="share of its last correction the robust core carries per filter period",
+    )
+    carry_release: CarryRelease | None = Field(
+        default=None, description="how the robust core lets go of the correction it carries"
     )
 
 

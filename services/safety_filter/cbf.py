@@ -106,13 +106,14 @@ import piqp
 from services.safety_filter.backup import (
     BackupCertificate,
     _Other,
+    _Others,
     _others_for_backup,
     _repeated,
     backup_certificate,
     backup_certificate_reference,
     certificate_and_rows,
 )
-from services.safety_filter.config import FilterConfig, FilterMode, LimitShape
+from services.safety_filter.config import CarryRelease, FilterConfig, FilterMode, LimitShape
 from services.safety_filter.filter_types import (
     _COINCIDENT_N_NED,
     ConstraintRow,
@@ -164,6 +165,13 @@ __all__ = [  # the core's public API (its parts' modules hold the rest)
 
 # A carried correction smaller than this is none: the command is u_des itself (UNCHANGED).
 _CARRY_NEGLIGIBLE_MPS = 1e-3
+# CarryRelease.STEADY: bisection steps for the share of a tick's release that stays certified
+# once flown, after the whole release failed (each step is one plan and one certificate). 1
+# (half or nothing): lock-step, the four scenarios, the jumps as with none (hold or release)
+# and more of the distance back with an aggressive law (a chase settles 7.38 m from a hovering
+# target; 7.79 with none, 7.11 with 3 steps, 6.81 with DECAY); 3 steps gave back a third of the
+# smoothing on GPS for 0.05 m and cost 40 % more of a robust run.
+_STEADY_RELEASE_STEPS = 1
 
 
 class SafetyFilter:
@@ -371,7 +379,22 @@ class SafetyFilter:
         dirs, ub = _escapes(c, n, self._last_escape)
         fixed = planes + self._limit_rows
         iters = 0
-        u_ref, carrying = self._reference(now_s, u_des, pf, others)
+        u_ref, carrying, u_held = self._reference(now_s, u_des, pf, others)
+        carry_held = False
+        if carrying and c.carry_release is CarryRelease.STEADY and not self._steady_certified(
+            u_ref, pf, others, ub, floor_z
+        ):
+            # Release only as much as stays certified once flown: the largest share of this
+            # tick's release (bisection; the held reference itself is the fallback).
+            lo, hi = 0.0, 1.0
+            for _ in range(_STEADY_RELEASE_STEPS):
+                mid = 0.5 * (lo + hi)
+                if self._steady_certified(u_held + mid * (u_ref - u_held), pf, others, ub,
+                                          floor_z):
+                    lo = mid
+                else:
+                    hi = mid
+            u_ref, carry_held = u_held + lo * (u_ref - u_held), True
         kept = FilterStatus.FILTERED if carrying else FilterStatus.UNCHANGED
 
         def cert_all(u: np.ndarray) -> np.ndarray:
@@ -394,7 +417,7 @@ class SafetyFilter:
             if coincident and status in (FilterStatus.UNCHANGED, FilterStatus.FILTERED):
                 status = FilterStatus.RETREAT_COINCIDENT
             res = self._result(u, h_m, status, rows_t + fixed, us, iters, ok)
-            flags: tuple[str, ...] = ()
+            flags: tuple[str, ...] = ("carry:held",) if carry_held else ()
             if c.geofence_ned_m is not None and ok:
                 # The escape is a straight flight: its guarantee ends where it meets the fence.
                 _, det = backup_certificate(
@@ -480,29 +503,52 @@ class SafetyFilter:
 
     def _reference(
         self, now_s: float, u_des: np.ndarray, pf: np.ndarray, others: Sequence[_Other],
-    ) -> tuple[np.ndarray, bool]:
-        """(u_ref, whether anything is carried): u_des plus the carried share of the last
-        correction, decaying as β per filter period since it was issued (so irregular
-        track-triggered ticks carry the same per second). Only the part of it that points
-        away from every vehicle in ``others`` (seen from the follower at ``pf``) is carried: the
-        alternation it damps is along −n, and a correction made for another geometry (a
-        track that jumped, a target that passed overhead) must not steer toward one."""
+    ) -> tuple[np.ndarray, bool, np.ndarray]:
+        """(u_ref, whether anything is carried, u_held): u_des plus the carried share of the
+        last correction, decaying as β per filter period since it was issued (so irregular
+        track-triggered ticks carry the same per second); u_held carries all of it (no
+        release, for CarryRelease.STEADY). Only the part of it that points away from every
+        vehicle in ``others`` (seen from the follower at ``pf``) is carried: the alternation it
+        damps is along −n, and a correction made for another geometry (a track that jumped, a
+        target that passed overhead) must not steer toward one."""
         beta = self._config.correction_carry
         if beta <= 0.0 or now_s < self._last_correction_stamp_s:  # off, or a clock step back
-            return u_des, False
+            return u_des, False, u_des
         periods = (now_s - self._last_correction_stamp_s) / self._config.tick_s  # inf: none yet
-        carried_ned_mps = beta**periods * self._last_correction_ned_mps
+        carried_ned_mps = self._away_part(beta**periods * self._last_correction_ned_mps, pf,
+                                          others)
+        if float(np.max(np.abs(carried_ned_mps))) < _CARRY_NEGLIGIBLE_MPS:
+            return u_des, False, u_des
+        held_ned_mps = self._away_part(self._last_correction_ned_mps, pf, others)
+        return u_des + carried_ned_mps, True, u_des + held_ned_mps
+
+    def _away_part(
+        self, d_ned_mps: np.ndarray, pf: np.ndarray, others: Sequence[_Other]
+    ) -> np.ndarray:
+        """``d`` less its part toward each vehicle in turn (seen from the follower at pf)."""
         for other in others:
             gap = other.position_ned_m - pf
             norm = float(np.linalg.norm(gap))
             if norm > self._config.coincident_tol_m:
                 n = gap / norm
-                toward_mps = float(n @ carried_ned_mps)
+                toward_mps = float(n @ d_ned_mps)
                 if toward_mps > 0.0:
-                    carried_ned_mps = carried_ned_mps - toward_mps * n
-        if float(np.max(np.abs(carried_ned_mps))) < _CARRY_NEGLIGIBLE_MPS:
-            return u_des, False
-        return u_des + carried_ned_mps, True
+                    d_ned_mps = d_ned_mps - toward_mps * n
+        return d_ned_mps
+
+    def _steady_certified(
+        self, u_ref: np.ndarray, pf: np.ndarray, others: _Others, ub: np.ndarray,
+        floor_z: float | None,
+    ) -> bool:
+        """Whether ``u_ref`` (bounded into the limits) is certified, with some escape of
+        ``ub``, for a follower at pf already flying it: its velocity and every command in
+        flight equal to it. It only chooses the reference (CarryRelease.STEADY); what the core
+        returns is certified on the true state as always."""
+        c = self._config
+        u = self._bounded(u_ref)
+        plan = _Plan(c, pf, u, [])
+        cert, _ = backup_certificate(c, plan, others, _repeated(u, ub.shape[0]), ub, floor_z)
+        return bool(np.max(cert.value_m) >= 0.0)
 
     def _bounded(self, d: np.ndarray) -> np.ndarray:
         """Scale d down (keeping its direction) until it satisfies the input limits."""

@@ -17,7 +17,7 @@ from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from schemas.models import FilterMode, FilterTrigger
+from schemas.models import CarryRelease, FilterMode, FilterTrigger
 
 
 class LimitShape(StrEnum):
@@ -154,6 +154,14 @@ class FilterConfig(BaseModel):
         description="share β = w/(1+w) of the last correction (u_safe − u_des) carried into "
         "the next reference, per filter period of elapsed time (only its part pointing away "
         "from every vehicle); 0 keeps u_des itself",
+    )
+    # STEADY: lock-step, seed 0, the four scenarios: command jump p99 mocap 0.60–1.01 →
+    # 0.45–0.61, uips 1.48–1.99 → 0.90–1.32, gps 2.10–2.59 → 1.32–1.87 m/s, at +0.05–0.21 m
+    # of mean distance; one or two more plans and certificates per carrying tick.
+    carry_release: CarryRelease = Field(
+        CarryRelease.STEADY,
+        description="decay: release the carried correction by β per period always; steady: "
+        "only where the released reference is certified for a follower already flying it",
     )
     backup_horizon_s: Positive = Field(
         6.0, le=60.0, description="backup rollout length; beyond it the gap must be opening"

@@ -193,6 +193,7 @@ class FilterNode:
             trigger=c.trigger,
             dead_time_s=c.dead_time_s,
             correction_carry=c.correction_carry,
+            carry_release=c.carry_release,
         )
 
     def follow_autopilot(self, values: Mapping[str, float]) -> dict[str, str]:

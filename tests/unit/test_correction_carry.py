@@ -8,6 +8,7 @@ import numpy as np
 import piqp
 import pytest
 
+from schemas.models import CarryRelease
 from services.lockstep.scenario import run_scenario
 from services.safety_filter.cbf import FilterConfig, FilterInputs, FilterResult, SafetyFilter
 from services.safety_filter.filter_types import FilterStatus
@@ -159,3 +160,46 @@ def test_that_carrying_the_correction_stops_the_alternation_in_lock_step() -> No
     assert on["barrier_row_violation_max_mps"] == 0.0
     assert on["violation_time_s"] == 0.0
     assert on["mean_distance"] < off["mean_distance"] + 0.5
+
+
+def test_that_a_steady_release_holds_the_correction_only_where_flying_the_release_is_uncertified(
+) -> None:
+    """CarryRelease.STEADY lets the correction decay only where the released reference is
+    certified for a follower already flying it. Still charging at a target 8 m ahead, it is
+    not: the correction is held, and the result says so ("carry:held"), certified as ever.
+    With the target 200 m away it is released exactly as DECAY releases it."""
+    tick_s = FilterConfig().tick_s
+    for release, held in ((CarryRelease.STEADY, True), (CarryRelease.DECAY, False)):
+        flt = SafetyFilter(FilterConfig(mode="robust", carry_release=release))
+        first = flt.filter(_approach(0.0))
+        nxt = flt.filter(_approach(tick_s))
+        assert first.status is nxt.status is FilterStatus.FILTERED
+        assert nxt.barrier_satisfied and nxt.certificate_m >= 0.0
+        assert ("carry:held" in nxt.active_constraints) is held, (release, nxt.active_constraints)
+        far = SafetyFilter(FilterConfig(mode="robust", carry_release=release))
+        correction = far.filter(_approach(0.0)).u_safe_ned_mps - U_DES_NED_MPS
+        res = far.filter(_far(tick_s))
+        assert "carry:held" not in res.active_constraints
+        np.testing.assert_allclose(res.u_safe_ned_mps, U_DES_NED_MPS + 0.9 * correction,
+                                   atol=1e-9)
+
+
+def test_that_a_steady_release_smooths_the_command_in_lock_step() -> None:
+    """forward / uips: released by β regardless, the reference climbs back to u_des while the
+    follower's velocity catches up, and the boundary then drops under the command (a sawtooth,
+    jump p99 ~2 m/s); held where flying it would not stay certified, the jumps shrink by a
+    third or more, every command still passes the independent replay, and the mean distance
+    grows by < 0.5 m."""
+    runs = {
+        release: run_scenario(
+            "forward", source="uips", mode="robust", law="follow", duration_s=15.0,
+            filter_overrides={"carry_release": release},
+        ).metrics
+        for release in CarryRelease
+    }
+    decay, steady = runs[CarryRelease.DECAY], runs[CarryRelease.STEADY]
+    jump = {k: m["smoothness"]["safe_cmd_jump_mps"]["p99"] for k, m in runs.items()}
+    assert jump[CarryRelease.STEADY] < 0.67 * jump[CarryRelease.DECAY], jump
+    assert steady["barrier_row_violation_max_mps"] == 0.0
+    assert steady["violation_time_s"] == 0.0
+    assert steady["mean_distance"] < decay["mean_distance"] + 0.5

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from schemas import FilterMode, SafeCommand, ServiceStatus, decode, encode
+from schemas.models import CarryRelease
 from services.run.launcher import DEFAULT_COMPOSE, load_stack
 from services.runtime.config import ConfigError
 from services.safety_filter import cbf
@@ -184,6 +185,11 @@ def test_that_the_robust_cores_period_is_the_filters_rate_and_is_reported() -> N
     params = FilterNode(cfg).parameters()
     assert params.rate_hz == 100.0 and params.dead_time_s == cfg.dead_time_s
     assert params.correction_carry == cfg.correction_carry
+    assert params.carry_release is cfg.carry_release is CarryRelease.STEADY
+    decay = build_config([], env={"SAFEFOLLOW__FILTER__CARRY_RELEASE": "decay"}).filter
+    assert FilterNode(decay).parameters().carry_release is CarryRelease.DECAY
+    with pytest.raises(ConfigError, match="carry_release"):
+        build_config([], env={"SAFEFOLLOW__FILTER__CARRY_RELEASE": "sometimes"})
     assert FilterConfig().dead_time_ticks == round(FilterConfig().dead_time_s / 0.02)  # 50 Hz
     with pytest.raises(ValueError, match="shorter than the filter period"):
         FilterConfig(rate_hz=10.0)  # a 0.07 s hold cannot cover a 0.1 s period
