@@ -546,7 +546,7 @@ class SafetyFilter:
         returns is certified on the true state as always."""
         c = self._config
         u = self._bounded(u_ref)
-        plan = _Plan(c, pf, u, [])
+        plan = _Plan.steady(c, pf, u)
         cert, _ = backup_certificate(c, plan, others, _repeated(u, ub.shape[0]), ub, floor_z)
         return bool(np.max(cert.value_m) >= 0.0)
 

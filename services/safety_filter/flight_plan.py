@@ -431,6 +431,30 @@ class _Plan:
         # the certificate kernel's per-tick arguments (backup._kernel_args), built on first use
         self._kernel_args: tuple | None = None
 
+    @classmethod
+    def steady(cls, config: FilterConfig, p_f: np.ndarray, u: np.ndarray) -> _Plan:
+        """The plan of a follower at ``p_f`` already flying ``u`` (within the limits): its
+        velocity and every command in flight equal to u, so the loop sits at its equilibrium
+        (v = u, I = c_d·u) and the dead time is a straight line. The same as
+        ``_Plan(config, p_f, u, [])`` (a unit test checks it) without its arithmetic."""
+        c = config
+        k = _plan_constants(c)
+        plan = cls.__new__(cls)
+        plan.config = c
+        plan.taus = k.taus
+        plan.t_c = c.dead_time_s
+        plan.t_b = c.dead_time_s + c.hold_s
+        u = np.asarray(u, dtype=float)
+        plan.x_hist = p_f + k.inside[:, None] * u
+        st = np.stack([p_f + c.dead_time_s * u, u, c.follower_drag_per_s * u], axis=1)
+        plan.state_c0 = st
+        plan.x_c0, plan.v_c0, plan.i_c0 = st[:, 0], st[:, 1], st[:, 2]
+        plan._phi_h, plan._gam_h = k.phi_h, k.gam_h
+        plan.mask_c, plan.mask_b = k.mask_c, k.mask_b
+        plan.vel_err, plan.rho = k.vel_err, k.rho
+        plan._kernel_args = None
+        return plan
+
     def positions(self, u_cand: np.ndarray, u_backup: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Follower positions (P, T, 3) on the grid and its velocity at the horizon (P, 3)."""
         c = self.config
