@@ -294,9 +294,11 @@ class CarryRelease(StrEnum):
     # boundary drops under the command (a sawtooth, docs/robust-cbf.md "Smoothness").
     DECAY = "decay"
     # β per period only where the released reference is certified for a follower already
-    # flying it (its velocity and the commands in flight equal to it); otherwise the whole
-    # correction is kept this tick. The reference stops where it will still be certified once
-    # the follower has caught up with it.
+    # flying it (its velocity and the commands in flight equal to it); else half of the
+    # release, else the whole correction is kept this tick. The reference stops climbing back
+    # where more of it would not stay certified once the follower has caught up; what is kept
+    # is not checked that way and does not decay while the check fails (every command is
+    # certified on the true state as always).
     STEADY = "steady"
 
 

@@ -557,13 +557,13 @@ class OffboardStateMachine:
                 )
             elif not ap.in_mode(PX4_MAIN_OFFBOARD):
                 lost = self.arming_offboard_losses
+                self.counters["arming.offboard_lost"] += 1
                 if lost >= ARMING_OFFBOARD_LOSSES_MAX:
                     self._enter(BridgePhase.FAILED, now_mono_s,
                                 f"PX4 left OFFBOARD {lost + 1} times while arming (now in "
                                 f"{ap.mode_name}): not taking off")
                 else:
                     self.arming_offboard_losses = lost + 1
-                    self.counters["arming.offboard_lost"] += 1
                     self._enter(BridgePhase.OFFBOARD_REQUEST, now_mono_s,
                                 f"left OFFBOARD while arming ({lost + 1} of "
                                 f"{ARMING_OFFBOARD_LOSSES_MAX} allowed)")

@@ -124,7 +124,7 @@ from services.safety_filter.filter_types import (
     RowKind,
     _vec3,
 )
-from services.safety_filter.flight_plan import _escapes, _Plan
+from services.safety_filter.flight_plan import _clamp_setpoint, _escapes, _Plan
 from services.safety_filter.qp import (
     QpSolver,
     _max_violation,
@@ -357,7 +357,9 @@ class SafetyFilter:
         every vehicle's reachable set for ever; else the QP on the certificate's rows
         linearised at u_ref; else u_des if it is certified; else the largest step from the
         best certified escape toward u_ref; else that escape (uncertified: reported). Every
-        returned command's certificate is evaluated exactly, never assumed."""
+        returned command's certificate is evaluated exactly, never assumed. With
+        CarryRelease.STEADY the carry is released only as far as the released reference is
+        certified for a follower already flying it (this picks u_ref, nothing else)."""
         c = self._config
         t0 = time.perf_counter()
         pf = _vec3(inputs.follower_position_ned_m)
@@ -417,7 +419,9 @@ class SafetyFilter:
             if coincident and status in (FilterStatus.UNCHANGED, FilterStatus.FILTERED):
                 status = FilterStatus.RETREAT_COINCIDENT
             res = self._result(u, h_m, status, rows_t + fixed, us, iters, ok)
-            flags: tuple[str, ...] = ("carry:held",) if carry_held else ()
+            flags: tuple[str, ...] = ()
+            if carry_held and status is not FilterStatus.UNCHANGED:  # not the u_des fallback
+                flags += ("carry:held",)
             if c.geofence_ned_m is not None and ok:
                 # The escape is a straight flight: its guarantee ends where it meets the fence.
                 _, det = backup_certificate(
@@ -427,7 +431,7 @@ class SafetyFilter:
                 lo, hi = (np.asarray(x, dtype=float) for x in c.geofence_ned_m)
                 x_end = det[0][0, -1]
                 if np.any(x_end < lo) or np.any(x_end > hi):
-                    flags = ("backup:leaves_fence",)
+                    flags += ("backup:leaves_fence",)
             return dataclasses.replace(
                 res,
                 certificate_m=value,
@@ -540,12 +544,12 @@ class SafetyFilter:
         self, u_ref: np.ndarray, pf: np.ndarray, others: _Others, ub: np.ndarray,
         floor_z: float | None,
     ) -> bool:
-        """Whether ``u_ref`` (bounded into the limits) is certified, with some escape of
-        ``ub``, for a follower at pf already flying it: its velocity and every command in
-        flight equal to it. It only chooses the reference (CarryRelease.STEADY); what the core
-        returns is certified on the true state as always."""
+        """Whether ``u_ref`` (bounded into the limits, clamped as PX4 does) is certified, with
+        some escape of ``ub``, for a follower at pf already flying it: its velocity and every
+        command in flight equal to it. It only chooses the reference (CarryRelease.STEADY);
+        what the core returns is certified on the true state as always."""
         c = self._config
-        u = self._bounded(u_ref)
+        u = _clamp_setpoint(c, self._bounded(u_ref))  # what PX4 would fly of it
         plan = _Plan.steady(c, pf, u)
         cert, _ = backup_certificate(c, plan, others, _repeated(u, ub.shape[0]), ub, floor_z)
         return bool(np.max(cert.value_m) >= 0.0)

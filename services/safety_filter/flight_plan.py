@@ -433,10 +433,10 @@ class _Plan:
 
     @classmethod
     def steady(cls, config: FilterConfig, p_f: np.ndarray, u: np.ndarray) -> _Plan:
-        """The plan of a follower at ``p_f`` already flying ``u`` (within the limits): its
-        velocity and every command in flight equal to u, so the loop sits at its equilibrium
-        (v = u, I = c_d·u) and the dead time is a straight line. The same as
-        ``_Plan(config, p_f, u, [])`` (a unit test checks it) without its arithmetic."""
+        """The plan of a follower at ``p_f`` already flying ``u`` as PX4 clamps it: its
+        velocity and every command in flight equal to that, so the loop sits at its
+        equilibrium (v = u, I = c_d·u) and the dead time is a straight line. The same as
+        ``_Plan(config, p_f, clamped u, [])`` (a unit test checks it) without its arithmetic."""
         c = config
         k = _plan_constants(c)
         plan = cls.__new__(cls)
@@ -444,7 +444,7 @@ class _Plan:
         plan.taus = k.taus
         plan.t_c = c.dead_time_s
         plan.t_b = c.dead_time_s + c.hold_s
-        u = np.asarray(u, dtype=float)
+        u = _clamp_setpoint(c, u)  # a follower cannot cruise faster than PX4 lets it
         plan.x_hist = p_f + k.inside[:, None] * u
         st = np.stack([p_f + c.dead_time_s * u, u, c.follower_drag_per_s * u], axis=1)
         plan.state_c0 = st

@@ -31,7 +31,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -451,14 +451,12 @@ def test_that_each_localisation_process_matches_its_sensing_model(
         f"{slots} on the {cfg.rate_hz:g} Hz clock, {fewest}–{most} skipped in truth stalls")
     # The lost fraction of this window lies in the ~3σ band of the burst-loss model. It is
     # counted from seq, so every sample must come once and in order (a duplicate or a reorder
-    # would hide a loss). What is delivered is then the clock's rate less the losses; not the
-    # configured rate: the slots skipped in a truth stall carry no seq (CI: a 0.17 s stall
-    # made gps deliver 2.5 % under 10 Hz x (1 - loss) with nothing lost).
+    # would hide a loss). The delivered rate is then the clock's less the losses by definition,
+    # so it is not checked against the configured rate: the slots skipped in a truth stall
+    # carry no seq (CI: a 0.17 s stall made gps deliver 2.5 % under 10 Hz x (1 - loss)).
     target_seqs = [r.msg.seq for r in target]  # type: ignore[attr-defined]
     assert all(b > a for a, b in itertools.pairwise(target_seqs)), "seq not increasing"
     assert loss_lo <= f.loss_fraction <= loss_hi, (f.loss_fraction, loss_lo, loss_hi)
-    assert f.delivered_rate_hz == pytest.approx(f.sample_rate_hz * (1.0 - f.loss_fraction),
-                                                rel=0.02)
     # The follower is observed by the same process at the same rate (same model, own streams).
     assert len(follower) >= 0.5 * len(target)
 
@@ -526,13 +524,25 @@ def aged_allowance_m(age_s: np.ndarray, fresh_age_s: float) -> np.ndarray:
     return AGED_VEL_ERR_MPS * e + 0.5 * AGED_ACCEL_MPS2 * e * e
 
 
+def stalled_truth_gaps(truth_stamps: list[float]) -> list[tuple[float, float]]:
+    """The gaps in the truth this test published longer than the adapter bridges."""
+    t = sorted(truth_stamps)
+    return [(a, b) for a, b in itertools.pairwise(t) if b - a > TRUTH_MAX_GAP_S]
+
+
 def track_figures(tracks: list[Received], path: RoundedSquare, bias_ned_m: np.ndarray,
-                  fresh_age_s: float = math.inf) -> TrackFigures:
+                  fresh_age_s: float = math.inf,
+                  truth_gaps: Sequence[tuple[float, float]] = ()) -> TrackFigures:
     """``fresh_age_s``: the largest measurement age of a track whose source sampled on time
-    (two periods and the latency); older tracks get aged_allowance_m on their bounds."""
+    (two periods and the latency). An older track gets aged_allowance_m on its bounds only if
+    a stall of the truth (``truth_gaps``, seen by this test) overlaps the time since its newest
+    measurement: a tracker that stops fusing by itself is not excused."""
     msgs: list[TrackState] = [r.msg for r in tracks]  # type: ignore[misc]
     stamps = np.array([m.stamp for m in msgs])
-    allowance = aged_allowance_m(np.array([m.measurement_age_s for m in msgs]), fresh_age_s)
+    excused = np.array([any(a < m.stamp and b > m.newest_measurement_stamp for a, b in truth_gaps)
+                        for m in msgs], dtype=bool)
+    ages = np.array([m.measurement_age_s for m in msgs])
+    allowance = np.where(excused, aged_allowance_m(ages, fresh_age_s), 0.0)
     pos = np.array([m.position_ned_m for m in msgs])
     vel = np.array([m.velocity_ned_mps for m in msgs])
     perr = pos - path.positions(stamps)
@@ -603,7 +613,8 @@ def test_that_the_tracker_follows_the_moving_target_with_each_source(
     assert all(r.msg.source == source for r in window)  # type: ignore[attr-defined]
     raw = sensing_figures(_window(poses, t_from - 1.0, t_to), truth.path, cfg)
     f = track_figures(window, truth.path, raw.error_mean_ned_m,
-                      fresh_age_s=2.0 / cfg.rate_hz + cfg.latency_mean_s + 0.010)
+                      fresh_age_s=2.0 / cfg.rate_hz + cfg.latency_mean_s + 0.010,
+                      truth_gaps=stalled_truth_gaps(truth.stamps))
     report(f"tracker {source}", n=f.n, rate_hz=f.rate_hz, pos_rms_m=f.pos_rms_m,
            pos_max_m=f.pos_max_m, pos_max_beyond_allowance_m=f.pos_max_beyond_allowance_m,
            pos_rms_debiased_m=f.pos_rms_debiased_m,
@@ -745,9 +756,10 @@ def test_that_switching_from_gps_to_mocap_lowers_the_error_without_a_jump(
     assert np.all(step <= bound), (worst, step[worst], bound[worst], dt[worst])
     # The error drops to the mocap track's (test 2 bound) and well below the gps track's.
     # (less the prediction allowance of a track aged by a truth stall, as test 2)
-    ages_after = np.array([r.msg.measurement_age_s for r in after])  # type: ignore[attr-defined]
     fresh_s = 2.0 / mocap.rate_hz + mocap.latency_mean_s + 0.010
-    assert (err_after - aged_allowance_m(ages_after, fresh_s)).max() < TRACK_BOUNDS["mocap"].pos_max_m
+    after_f = track_figures(after, truth.path, np.zeros(3), fresh_age_s=fresh_s,
+                            truth_gaps=stalled_truth_gaps(truth.stamps))
+    assert after_f.pos_max_beyond_allowance_m < TRACK_BOUNDS["mocap"].pos_max_m
     assert err_after.mean() < 0.2 * err_before.mean()
 
 
@@ -866,7 +878,8 @@ def test_that_bad_pose_payloads_are_rejected_and_counted_without_disturbing_the_
     window = _window(tracks, t_from, t_to)
     mocap_cfg = default_config("mocap")
     f = track_figures(window, truth.path, np.zeros(3),
-                      fresh_age_s=2.0 / mocap_cfg.rate_hz + mocap_cfg.latency_mean_s + 0.010)
+                      fresh_age_s=2.0 / mocap_cfg.rate_hz + mocap_cfg.latency_mean_s + 0.010,
+                      truth_gaps=stalled_truth_gaps(truth.stamps))
     counters = {k: delta(final, k) for k in sorted(final.counters)
                 if k.startswith(("rejected.", "rx.PoseEstimate", "update."))}
     report("bad payloads", counters=counters, tracks=f.n, rate_hz=f.rate_hz,

@@ -169,9 +169,9 @@ def test_pymavlink_offboard_guide_flow() -> None:
             assert c.latest["EXTENDED_SYS_STATE"].landed_state == mavlink2.MAV_LANDED_STATE_IN_AIR
             # 5. stop the stream: offboard loss at 1 s, POSCTL failsafe at ~2 s
             t_stop = time.monotonic()
-            c.wait(lambda: _custom(c.latest["HEARTBEAT"]) == (3, 0), 4.0)
-            # ~2 s, seen on the 1 Hz heartbeat up to ~1 s later; 4.5 s still fails a missing
-            # failsafe (the wait above gives up at 4 s)
+            c.wait(lambda: _custom(c.latest["HEARTBEAT"]) == (3, 0), 6.0)
+            # ~2 s, seen on the 1 Hz heartbeat up to ~1 s later: under 4.5 s, or the failsafe
+            # came late (a missing one ends the wait above at 6 s)
             assert 1.5 < time.monotonic() - t_stop < 4.5
             assert any("offboard" in t.lower() for t in c.texts)
             assert proc.poll() is None

@@ -334,6 +334,7 @@ def test_that_px4_dropping_offboard_again_and_again_while_arming_fails_the_take_
     assert loop.sm.phase is BridgePhase.FAILED
     assert loop.sm.detail.startswith(
         f"PX4 left OFFBOARD {ARMING_OFFBOARD_LOSSES_MAX + 1} times while arming"), loop.sm.detail
+    assert loop.sm.counters["arming.offboard_lost"] == ARMING_OFFBOARD_LOSSES_MAX + 1
     assert not loop.ap.armed
     assert not any(c == MAV_CMD_COMPONENT_ARM_DISARM and p[0] == 1 for _, c, p in loop.sent)
 

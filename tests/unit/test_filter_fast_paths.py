@@ -120,32 +120,31 @@ def test_a_horizon_that_ends_before_the_escape_is_refused() -> None:
     FilterConfig(mode="robust", dead_time_s=2.0, hold_s=1.0, backup_horizon_s=3.5)
 
 
-@pytest.mark.parametrize("rate_hz", [50.0, 120.0])
+@pytest.mark.parametrize(("rate_hz", "shape"), [(50.0, "norm"), (120.0, "norm"),
+                                               (50.0, "box"), (50.0, "none")])
 def test_the_steady_plan_is_the_general_plan_of_a_follower_already_flying_its_command(
-    rate_hz: float,
+    rate_hz: float, shape: str,
 ) -> None:
     """_Plan.steady (CarryRelease.STEADY's check) skips the dead-time arithmetic: a follower
-    flying u with u in flight sits at the loop's equilibrium. It must be the plan the general
-    constructor makes of that state, and its certificate the same, on random states."""
-    c = FilterConfig(mode="robust", rate_hz=rate_hz)
+    flying u (as PX4 clamps it) with it in flight sits at the loop's equilibrium. It must be the
+    plan the general constructor makes of that state, and its certificate the same, on random
+    states, commands past the limits included (a box or no limit rows let them through)."""
+    c = FilterConfig(mode="robust", rate_hz=rate_hz, limit_shape=shape)
     rng = np.random.default_rng(7)
     others = backup._others_for_backup(c, _inputs_for_plan(rng))
     ub = flight_plan._escapes(c, np.array([1.0, 0.0, 0.0]), None)[1]
-    checked = 0
-    while checked < 300:
+    for _ in range(300):
         pf = rng.normal(size=3) * 10.0
-        u = rng.normal(size=3) * 4.0
-        u[2] = np.clip(u[2], -c.v_z_up_max_mps, c.v_z_dn_max_mps)
-        if math.hypot(u[0], u[1]) > 0.9 * c.v_xy_max_mps:
-            continue
-        general, steady = flight_plan._Plan(c, pf, u, []), flight_plan._Plan.steady(c, pf, u)
+        u = rng.normal(size=3) * 8.0
+        flown = flight_plan._clamp_setpoint(c, u)
+        general = flight_plan._Plan(c, pf, flown, [])
+        steady = flight_plan._Plan.steady(c, pf, u)
         np.testing.assert_allclose(steady.x_hist, general.x_hist, rtol=0, atol=1e-12)
         np.testing.assert_allclose(steady.state_c0, general.state_c0, rtol=0, atol=1e-12)
-        cand = backup._repeated(u, ub.shape[0])
+        cand = backup._repeated(flown, ub.shape[0])
         a = backup.backup_certificate(c, general, others, cand, ub, None)[0].value_m
         b = backup.backup_certificate(c, steady, others, cand, ub, None)[0].value_m
         np.testing.assert_allclose(b, a, rtol=0, atol=1e-9)
-        checked += 1
 
 
 def _inputs_for_plan(rng: np.random.Generator) -> object:
