@@ -551,7 +551,12 @@ class SafetyFilter:
         c = self._config
         u = _clamp_setpoint(c, self._bounded(u_ref))  # what PX4 would fly of it
         plan = _Plan.steady(c, pf, u)
-        cert, _ = backup_certificate(c, plan, others, _repeated(u, ub.shape[0]), ub, floor_z)
+        # the first escape (last tick's, when it had one) usually certifies: try it alone
+        first, _ = backup_certificate(c, plan, others, u[None], ub[:1], floor_z)
+        if first.value_m[0] >= 0.0:
+            return True
+        cert, _ = backup_certificate(c, plan, others, _repeated(u, ub.shape[0] - 1), ub[1:],
+                                     floor_z)
         return bool(np.max(cert.value_m) >= 0.0)
 
     def _bounded(self, d: np.ndarray) -> np.ndarray:
