@@ -124,7 +124,7 @@ from services.safety_filter.filter_types import (
     RowKind,
     _vec3,
 )
-from services.safety_filter.flight_plan import _clamp_setpoint, _escapes, _Plan
+from services.safety_filter.flight_plan import _escapes, _Plan
 from services.safety_filter.qp import (
     QpSolver,
     _max_violation,
@@ -519,11 +519,11 @@ class SafetyFilter:
         if beta <= 0.0 or now_s < self._last_correction_stamp_s:  # off, or a clock step back
             return u_des, False, u_des
         periods = (now_s - self._last_correction_stamp_s) / self._config.tick_s  # inf: none yet
-        carried_ned_mps = self._away_part(beta**periods * self._last_correction_ned_mps, pf,
-                                          others)
+        # the away part scales with the correction: take it once, release a share of it
+        held_ned_mps = self._away_part(self._last_correction_ned_mps, pf, others)
+        carried_ned_mps = beta**periods * held_ned_mps
         if float(np.max(np.abs(carried_ned_mps))) < _CARRY_NEGLIGIBLE_MPS:
             return u_des, False, u_des
-        held_ned_mps = self._away_part(self._last_correction_ned_mps, pf, others)
         return u_des + carried_ned_mps, True, u_des + held_ned_mps
 
     def _away_part(
@@ -549,7 +549,7 @@ class SafetyFilter:
         command in flight equal to it. It only chooses the reference (CarryRelease.STEADY);
         what the core returns is certified on the true state as always."""
         c = self._config
-        u = _clamp_setpoint(c, self._bounded(u_ref))  # what PX4 would fly of it
+        u = self._bounded(u_ref)  # the plan and the kernel clamp it as PX4 would
         plan = _Plan.steady(c, pf, u)
         # the first escape (last tick's, when it had one) usually certifies: try it alone
         first, _ = backup_certificate(c, plan, others, u[None], ub[:1], floor_z)

@@ -391,12 +391,8 @@ class _Plan:
         issued_s: Sequence[float] | None = None,
         now_s: float | None = None,
     ) -> None:
-        self.config = config
         c = config
         k = _plan_constants(c)
-        self.taus = k.taus
-        self.t_c = c.dead_time_s  # the candidate starts acting here
-        self.t_b = c.dead_time_s + c.hold_s  # the backup starts acting here
         cmds, lengths_s = dead_time_segments(c, v_f, history_ned_mps, issued_s, now_s)
         # PX4's integrator holds the drag of the current speed (its steady state). The dead
         # time and the candidate's hold use the linear loop (closed-form maps), the backup
@@ -414,16 +410,27 @@ class _Plan:
             x_b = np.einsum("kai,ai->ka", A[:, :, 0, :], s0) + np.einsum(
                 "kja,ja->ka", B[:, :, :, 0], U
             )
-            self.x_hist = W @ x_b  # grid points inside the dead time, from the boundaries
+            x_hist = W @ x_b  # grid points inside the dead time, from the boundaries
         else:
             # Commands at their own times: segment by segment in closed form (compiled: a
             # 120 Hz track gives 36 segments), each grid point inside from its segment's start.
             _, a, s1, s2 = _loop_modes(c)
-            self.x_hist, st = _dead_time_kernel(
+            x_hist, st = _dead_time_kernel(
                 s0, np.ascontiguousarray(U), lengths_s, inside, a, s1, s2,
                 float(c.follower_drag_per_s),
             )
-        self.state_c0 = st  # (axis, [x, v, I]) when the candidate starts acting
+        self._set(c, k, x_hist, st)
+
+    def _set(self, config: FilterConfig, k: _PlanConstants, x_hist: np.ndarray,
+             st: np.ndarray) -> None:
+        """The plan's fields: the configuration's constants, the positions inside the dead
+        time and the state (axis, [x, v, I]) when the candidate starts acting."""
+        self.config = config
+        self.taus = k.taus
+        self.t_c = config.dead_time_s  # the candidate starts acting here
+        self.t_b = config.dead_time_s + config.hold_s  # the backup starts acting here
+        self.x_hist = x_hist
+        self.state_c0 = st
         self.x_c0, self.v_c0, self.i_c0 = st[:, 0], st[:, 1], st[:, 2]
         self._phi_h, self._gam_h = k.phi_h, k.gam_h
         self.mask_c, self.mask_b = k.mask_c, k.mask_b
@@ -439,20 +446,10 @@ class _Plan:
         ``_Plan(config, p_f, clamped u, [])`` (a unit test checks it) without its arithmetic."""
         c = config
         k = _plan_constants(c)
-        plan = cls.__new__(cls)
-        plan.config = c
-        plan.taus = k.taus
-        plan.t_c = c.dead_time_s
-        plan.t_b = c.dead_time_s + c.hold_s
         u = _clamp_setpoint(c, u)  # a follower cannot cruise faster than PX4 lets it
-        plan.x_hist = p_f + k.inside[:, None] * u
         st = np.stack([p_f + c.dead_time_s * u, u, c.follower_drag_per_s * u], axis=1)
-        plan.state_c0 = st
-        plan.x_c0, plan.v_c0, plan.i_c0 = st[:, 0], st[:, 1], st[:, 2]
-        plan._phi_h, plan._gam_h = k.phi_h, k.gam_h
-        plan.mask_c, plan.mask_b = k.mask_c, k.mask_b
-        plan.vel_err, plan.rho = k.vel_err, k.rho
-        plan._kernel_args = None
+        plan = cls.__new__(cls)
+        plan._set(c, k, p_f + k.inside[:, None] * u, st)
         return plan
 
     def positions(self, u_cand: np.ndarray, u_backup: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -304,6 +304,12 @@ def sensing_figures(samples: list[Received], path: RoundedSquare, cfg: SensingCo
     )
 
 
+def stalled_truth_gaps(truth_stamps: list[float]) -> list[tuple[float, float]]:
+    """The gaps in the truth this test published longer than the adapter bridges."""
+    t = sorted(truth_stamps)
+    return [(a, b) for a, b in itertools.pairwise(t) if b - a > TRUTH_MAX_GAP_S]
+
+
 def truth_skipped_slots(truth_stamps: list[float], first_s: float, last_s: float,
                         period_s: float, jitter_s: float) -> tuple[int, int]:
     """How many sensor slots between the samples at ``first_s`` and ``last_s`` fell in a truth
@@ -315,13 +321,10 @@ def truth_skipped_slots(truth_stamps: list[float], first_s: float, last_s: float
     with every slot's uncertainty taken against and for skipping. Counting slots, not seconds,
     matters at 10 Hz: a 0.17 s gap skips one or two slots, not 1.7.
     """
-    t = np.array(sorted(x for x in truth_stamps if first_s - 1.0 <= x <= last_s + 1.0))
     n = round((last_s - first_s) / period_s) + 1
     grid = first_s + period_s * np.arange(n)
     fewest = most = 0
-    for a, b in itertools.pairwise(t):
-        if b - a <= TRUTH_MAX_GAP_S:
-            continue
+    for a, b in stalled_truth_gaps(truth_stamps):
         fewest += int(np.sum((grid > a + TRUTH_EXTRAPOLATION_S + jitter_s) & (grid < b - jitter_s)))
         most += int(np.sum((grid > a - jitter_s) & (grid < b + jitter_s)))
     return fewest, most
@@ -524,10 +527,10 @@ def aged_allowance_m(age_s: np.ndarray, fresh_age_s: float) -> np.ndarray:
     return AGED_VEL_ERR_MPS * e + 0.5 * AGED_ACCEL_MPS2 * e * e
 
 
-def stalled_truth_gaps(truth_stamps: list[float]) -> list[tuple[float, float]]:
-    """The gaps in the truth this test published longer than the adapter bridges."""
-    t = sorted(truth_stamps)
-    return [(a, b) for a, b in itertools.pairwise(t) if b - a > TRUTH_MAX_GAP_S]
+def fresh_track_age_s(cfg: SensingConfig) -> float:
+    """The largest measurement age of a track whose source sampled on time: two periods, the
+    mean latency and 10 ms of scheduling."""
+    return 2.0 / cfg.rate_hz + cfg.latency_mean_s + 0.010
 
 
 def track_figures(tracks: list[Received], path: RoundedSquare, bias_ned_m: np.ndarray,
@@ -613,7 +616,7 @@ def test_that_the_tracker_follows_the_moving_target_with_each_source(
     assert all(r.msg.source == source for r in window)  # type: ignore[attr-defined]
     raw = sensing_figures(_window(poses, t_from - 1.0, t_to), truth.path, cfg)
     f = track_figures(window, truth.path, raw.error_mean_ned_m,
-                      fresh_age_s=2.0 / cfg.rate_hz + cfg.latency_mean_s + 0.010,
+                      fresh_age_s=fresh_track_age_s(cfg),
                       truth_gaps=stalled_truth_gaps(truth.stamps))
     report(f"tracker {source}", n=f.n, rate_hz=f.rate_hz, pos_rms_m=f.pos_rms_m,
            pos_max_m=f.pos_max_m, pos_max_beyond_allowance_m=f.pos_max_beyond_allowance_m,
@@ -756,8 +759,7 @@ def test_that_switching_from_gps_to_mocap_lowers_the_error_without_a_jump(
     assert np.all(step <= bound), (worst, step[worst], bound[worst], dt[worst])
     # The error drops to the mocap track's (test 2 bound) and well below the gps track's.
     # (less the prediction allowance of a track aged by a truth stall, as test 2)
-    fresh_s = 2.0 / mocap.rate_hz + mocap.latency_mean_s + 0.010
-    after_f = track_figures(after, truth.path, np.zeros(3), fresh_age_s=fresh_s,
+    after_f = track_figures(after, truth.path, np.zeros(3), fresh_age_s=fresh_track_age_s(mocap),
                             truth_gaps=stalled_truth_gaps(truth.stamps))
     assert after_f.pos_max_beyond_allowance_m < TRACK_BOUNDS["mocap"].pos_max_m
     assert err_after.mean() < 0.2 * err_before.mean()
@@ -876,9 +878,8 @@ def test_that_bad_pose_payloads_are_rejected_and_counted_without_disturbing_the_
     sub_s.undeclare()  # type: ignore[attr-defined]
 
     window = _window(tracks, t_from, t_to)
-    mocap_cfg = default_config("mocap")
     f = track_figures(window, truth.path, np.zeros(3),
-                      fresh_age_s=2.0 / mocap_cfg.rate_hz + mocap_cfg.latency_mean_s + 0.010,
+                      fresh_age_s=fresh_track_age_s(default_config("mocap")),
                       truth_gaps=stalled_truth_gaps(truth.stamps))
     counters = {k: delta(final, k) for k in sorted(final.counters)
                 if k.startswith(("rejected.", "rx.PoseEstimate", "update."))}
